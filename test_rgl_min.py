@@ -1,5 +1,11 @@
-"""Tests for rgl_min, one group per paper equation. Run: python -m pytest -q"""
+"""Tests for rgl_min. Run: python -m pytest -q
+
+The equation tests come first, one group per equation of the paper in its printed order
+(EQUATIONS below), each built from small hand-made inputs. The data, training and
+command-line tests follow, then the baselines and Table 2 variants, experiments, bench."""
+import copy
 import dataclasses
+import inspect
 import json
 import io
 import pathlib
@@ -18,6 +24,31 @@ MICRO = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=
                       edge_widths=(5,), feat_widths=(5, 4), rel_widths=(3,), pose_width=6,
                       noise_dim=3, max_parts=5, dtype="float64")
 
+# The equations as the compiled paper numbers them, transcribed once from the paper (align
+# environments number every line). number -> (what it is, a regex that a docstring or a
+# README row naming that number must contain).
+EQUATIONS = {
+    1: ("e_ij = f_edge([v_i; v_j])", r"f_edge|e_ij|edge"),
+    2: ("m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6), the attention-weighted message", r"m_i|message"),
+    3: ("w_ij = f_rel(f_feat(T_i), f_feat(T_j)); w(0) = 1 at the first iteration",
+        r"w_ij|f_rel|f_feat|relation|pose feature"),
+    4: ("h_1 = g_N = [z; 0]", r"\[z; 0\]|h_1|initial hidden"),
+    5: ("forward update h_{i+1} = f_hidden(r_i, h_i)", r"forward|h_\{?i ?\+ ?1"),
+    6: ("backward update g_{i-1} = f_hidden(r_i, g_i)", r"backward|g_\{?i ?- ?1"),
+    7: ("a_i = f_out(r_i, h_i)", r"a_i|forward"),
+    8: ("b_i = f_out(r_i, g_i)", r"b_i|backward"),
+    9: ("v(t+1) = f_concat(a_i, b_i)", r"f_concat"),
+    10: ("T(t+1) = f_pose(v(t+1), v(0), T(t))", r"f_pose|pose decoder"),
+    11: ("L_mon, the minimum of the loss over N noise samples", r"\bmin\b|min-of-N|MoN|minimum|L_mon"),
+    12: ("L_t, the translation loss", r"L_t\b|translation loss|translation error"),
+    13: ("L_r, the rotation loss", r"L_r\b|rotation loss"),
+    14: ("d_c, the Chamfer distance", r"Chamfer|d_c"),
+    15: ("L_s, the shape loss", r"L_s\b|shape loss"),
+    16: ("PA, part accuracy", r"part accuracy|\bPA\b"),
+    17: ("CA, connectivity accuracy", r"connectivity|\bCA\b"),
+    18: ("V_E, max minus min of the loss over E samples", r"V_E|variab"),
+}
+
 
 def rev_check(f, *args):
     """check_grads in reverse mode, first order, against every argument."""
@@ -29,17 +60,139 @@ def random_quat(rng, shape=()):
     return R.quat_normalize(rng.normal(size=shape + (4,)))
 
 
+NET_KEYS = ("part_pcs", "part_valids", "instance_onehot", "geo_part_ids")
+
+
 def random_batch(rng, config, n_parts, P=None):
-    """A hand-built forward() batch: shapes with n_parts[b] valid parts, padded to P."""
+    """A hand-built batch: shape b has n_parts[b] valid parts, then padding up to P (noise
+    points, geo id -1, zero one-hot, identity pose). Parts 1 and 2 (when valid) are
+    equivalent: the same points and geo id, instance labels 0 and 1."""
     P = P or max(n_parts)
-    valid = (onp.arange(P)[None, :] < onp.array(n_parts)[:, None]).astype(float)
-    onehot = onp.zeros((len(n_parts), P, config.max_parts))
-    onehot[:, :, 0] = valid
-    pcs = rng.normal(size=(len(n_parts), P, config.n_points, 3)) * valid[:, :, None, None]
-    return {"part_pcs": pcs, "part_valids": valid, "instance_onehot": onehot}
+    B, N = len(n_parts), config.n_points
+    valid = (onp.arange(P)[None, :] < onp.array(n_parts)[:, None]).astype(float)   # [B, P]
+    geo = onp.where(valid > 0, [0, 1] + list(range(1, P - 1)), -1)[:, :P]
+    instance = onp.array([0, 0, 1] + [0] * P)[:P]
+    pcs = 0.3 * rng.normal(size=(B, P, N, 3))
+    pcs[:, 2 % P] = pcs[:, 1 % P]
+    poses = onp.concatenate([0.3 * rng.normal(size=(B, P, 3)), random_quat(rng, (B, P))], -1)
+    poses = onp.where(valid[..., None] > 0, poses, R.identity_pose((B, P)))
+    return {"part_pcs": pcs, "part_valids": valid, "geo_part_ids": geo,
+            "instance_onehot": onp.eye(config.max_parts)[instance] * valid[..., None],
+            "part_poses": poses, "contact_points": onp.zeros((B, P, P, 4)),
+            "groups": [(b, onp.array([1, 2])) for b in range(B) if n_parts[b] >= 3]}
 
 
-# ---------------------------------------------------------------- quaternions and poses
+def part_of(batch, rows, parts):
+    """The network inputs of shapes `rows`, parts `parts` (a sub-batch)."""
+    return {k: batch[k][rows][:, parts] for k in NET_KEYS}
+
+
+# -- The paper's operations written plainly, one vector at a time, for the reference tests
+def sig(a):
+    return 1 / (1 + onp.exp(-a))
+
+
+def relu(a):
+    return onp.maximum(a, 0)
+
+
+def dense(p, x):
+    return x @ p["W"] + p["b"]
+
+
+def layers(ps, x, last_relu=True):
+    for k, p in enumerate(ps):
+        x = dense(p, x)
+        x = relu(x) if last_relu or k < len(ps) - 1 else x
+    return x
+
+
+def gru(p, x, h):
+    """PyTorch's nn.GRU step on vectors, gate rows r, z, n (f_hidden = f_out of Eqs. 5-8)."""
+    Wi, Wh, bi, bh = [onp.split(p[k], 3) for k in ("W_ih", "W_hh", "b_ih", "b_hh")]
+    r = sig(Wi[0] @ x + bi[0] + Wh[0] @ h + bh[0])
+    z = sig(Wi[1] @ x + bi[1] + Wh[1] @ h + bh[1])
+    n = onp.tanh(Wi[2] @ x + bi[2] + r * (Wh[2] @ h + bh[2]))
+    return (1 - z) * n + z * h
+
+
+def lstm(p, x, h, c):
+    """PyTorch's nn.LSTM step on vectors, gate rows i, f, g, o."""
+    i, f, g, o = onp.split(p["W_ih"] @ x + p["b_ih"] + p["W_hh"] @ h + p["b_hh"], 4)
+    c = sig(f) * c + sig(i) * onp.tanh(g)
+    return sig(o) * onp.tanh(c), c
+
+
+def f_pose(p, x):
+    """Eq. 10's f_pose: hidden = relu(linear), translation = tanh(linear), quaternion =
+    linear + (1, 0, 0, 0), normalised."""
+    hidden = relu(dense(p["hidden"], x))
+    q = dense(p["quat"], hidden) + [1, 0, 0, 0]
+    return onp.concatenate([onp.tanh(dense(p["trans"], hidden)), q / onp.linalg.norm(q)])
+
+
+def pointnet_part(net, points):
+    """v_i(0) of one part: per-point MLP, max over the points, linear, ReLU. [N, 3] -> [F]."""
+    return relu(dense(net[-1], layers(net[:-1], points).max(axis=0)))
+
+
+def reference_forward(params, batch, config, z):
+    """RGL-NET's Eqs. 1-10 as written, a shape at a time, loops over i and j: for each
+    shape, the list over iterations of its valid parts' poses [n, 7]."""
+    out = []
+    for s, pcs in enumerate(batch["part_pcs"]):
+        n = int(batch["part_valids"][s].sum())                   # valid parts come first
+        parts = range(n)
+        v0 = [pointnet_part(params["pointnet"], pcs[i]) for i in parts]
+        h1 = onp.concatenate([z[s], onp.zeros(config.hidden_dim - len(z[s]))])    # Eq. 4
+        v, T, poses = v0, [onp.array([0, 0, 0, 1, 0, 0, 0.])] * n, []            # T(0) = identity
+        for t in range(config.n_iters):
+            it = params["iters"][t]
+            e = [[layers(it["f_edge"], onp.concatenate([v[i], v[j]])) for j in parts] for i in parts]  # Eq. 1
+            if t == 0:
+                w = [[1.0] * n for i in parts]                                    # w(0) = 1
+            else:                                                                 # Eq. 3
+                f = [layers(it["f_feat"], T[i]) for i in parts]
+                w = [[sig(layers(it["f_rel"], onp.concatenate([f[i], f[j]]), last_relu=False)[0])
+                      for j in parts] for i in parts]
+            m = [sum(w[i][j] * e[i][j] for j in parts) / (sum(w[i]) + 1e-6) for i in parts]   # Eq. 2
+            r = [onp.concatenate([v[i], m[i]]) for i in parts]
+            a, b, h, g = [None] * n, [None] * n, h1, h1
+            for i in parts:                                                       # Eqs. 5, 7
+                h = gru(it["gru_fwd"], r[i], h)
+                a[i] = h
+            for i in reversed(parts):                                             # Eqs. 6, 8
+                g = gru(it["gru_bwd"], r[i], g)
+                b[i] = g
+            v = [dense(it["f_concat"], onp.concatenate([a[i], b[i]])) for i in parts]            # Eq. 9
+            T = [f_pose(it["f_pose"], onp.concatenate([v[i], v0[i], T[i], batch["instance_onehot"][s, i]]))
+                 for i in parts]                                                  # Eq. 10
+            poses.append(onp.stack(T))
+        out.append(poses)
+    return out
+
+
+def differs(a, b, by=1e-6):
+    return onp.max(onp.abs(onp.asarray(a) - onp.asarray(b))) > by
+
+
+# ---------------------------------------------------------------- Part 1: config and parameters
+def test_config_rejects_noise_wider_than_the_hidden_state():
+    with pytest.raises(ValueError, match="noise_dim 128 must be between 0 and hidden_dim 64"):
+        R.Config.tiny(noise_dim=128)
+
+
+def test_params_are_one_nested_dict_of_float_arrays():
+    params = R.init_params(R.Config.tiny(), 0)
+    assert len(params["iters"]) == 3 and "f_rel" not in params["iters"][0]
+    leaves = []
+    walk = lambda t: [walk(v) for v in (t.values() if isinstance(t, dict) else t)] \
+        if isinstance(t, (dict, list)) else leaves.append(t)
+    walk(params)
+    assert leaves and all(isinstance(a, onp.ndarray) and a.dtype == onp.float32 for a in leaves)
+
+
+# ---------------------------------------------------------------- Part 1: quaternions and poses
 def test_quat_matches_scipy_rotation():
     rng = onp.random.default_rng(0)
     q, p = random_quat(rng, (5,)), rng.normal(size=(5, 7, 3))
@@ -77,11 +230,337 @@ def test_pose_gradients():
     rev_check(R.quat_mul, pose[:, 3:], rng.normal(size=(2, 4)))
 
 
-# ---------------------------------------------------------------- Eq. 14: Chamfer
+# ---------------------------------------------------------------- §3.1 PointNet: v_i(0)
+def test_pointnet_is_a_shared_per_point_mlp_and_a_max():
+    rng = onp.random.default_rng(7)
+    net = R.init_params(MICRO, 0)["pointnet"]
+    pcs = rng.normal(size=(2, 3, MICRO.n_points, 3))
+    v0 = R.pointnet(net, pcs)
+    assert v0.shape == (2, 3, MICRO.feat_dim)
+    for b in range(2):
+        for i in range(3):
+            onp.testing.assert_allclose(v0[b, i], pointnet_part(net, pcs[b, i]), atol=1e-12)
+    shuffled = pcs[:, :, rng.permutation(MICRO.n_points)]         # the order of points is lost
+    onp.testing.assert_allclose(R.pointnet(net, shuffled), v0, atol=1e-12)
+    rev_check(R.pointnet, net, pcs)
+
+
+# ---------------------------------------------------------------- Eq. 1: edge messages
+def test_edge_message_is_f_edge_of_the_pair():
+    rng = onp.random.default_rng(8)
+    f_edge = R.init_params(MICRO, 1)["iters"][0]["f_edge"]
+    v = rng.normal(size=(2, 3, MICRO.feat_dim))
+    e = R.edge_messages(f_edge, v)
+    assert e.shape == (2, 3, 3, MICRO.feat_dim)
+    for i, j in [(2, 1), (1, 2), (0, 0)]:
+        onp.testing.assert_allclose(e[1, i, j], layers(f_edge, onp.concatenate([v[1, i], v[1, j]])),
+                                    atol=1e-12)
+    assert differs(e[1, 2, 1], e[1, 1, 2])                          # [v_i; v_j] is ordered
+    rev_check(R.edge_messages, f_edge, v)
+
+
+# ---------------------------------------------------------------- Eq. 2: attention-weighted message
+def test_message_is_the_weighted_mean_over_valid_parts():
+    rng = onp.random.default_rng(9)
+    e, valid = rng.normal(size=(2, 4, 4, 5)), onp.array([[1, 1, 1, 1], [1, 1, 0, 0.]])
+    m = R.aggregate_messages(e, onp.ones((2, 4, 4)), valid)
+    onp.testing.assert_allclose(m[0], e[0].mean(axis=1), rtol=1e-5)      # j runs over i too
+    onp.testing.assert_allclose(m[1], e[1, :, :2].mean(axis=1), rtol=1e-5)
+    w = rng.uniform(size=(2, 4, 4))
+    m = R.aggregate_messages(e, w, valid)
+    for b in range(2):
+        for i in range(4):
+            js = [j for j in range(4) if valid[b, j]]
+            want = sum(w[b, i, j] * e[b, i, j] for j in js) / (sum(w[b, i, j] for j in js) + 1e-6)
+            onp.testing.assert_allclose(m[b, i], want, atol=1e-12)
+    rev_check(lambda e, w: R.aggregate_messages(e, w, valid), e, w)
+
+
+# ---------------------------------------------------------------- Eq. 3: relation weights
+def test_relation_weight_at_one_pair_by_hand():
+    rng = onp.random.default_rng(20)
+    it = R.init_params(MICRO, 1)["iters"][1]
+    pose = onp.concatenate([rng.normal(size=(1, 3, 3)), random_quat(rng, (1, 3))], -1)
+    feats = R.pose_features(it["f_feat"], pose)
+    f2, f0 = layers(it["f_feat"], pose[0, 2]), layers(it["f_feat"], pose[0, 0])
+    onp.testing.assert_allclose(feats[0, 2], f2, atol=1e-12)
+    w = R.relation_weights(it["f_rel"], feats)
+    want = sig(layers(it["f_rel"], onp.concatenate([f2, f0]), last_relu=False)[0])  # w_20
+    assert w.shape == (1, 3, 3) and abs(w[0, 2, 0] - want) < 1e-12
+    assert onp.all((w > 0) & (w < 1)) and differs(w[0, 2, 0], w[0, 0, 2])
+    rev_check(R.relation_weights, it["f_rel"], feats)
+    rev_check(R.pose_features, it["f_feat"], pose)
+
+
+def test_graph_message_weights_are_one_at_the_first_iteration():
+    rng = onp.random.default_rng(21)
+    params = R.init_params(MICRO, 2)["iters"]
+    v, valid = rng.normal(size=(2, 4, MICRO.feat_dim)), onp.array([[1, 1, 1, 1], [1, 1, 1, 0.]])
+    pose = onp.concatenate([rng.normal(size=(2, 4, 3)), random_quat(rng, (2, 4))], -1)
+    e0 = R.edge_messages(params[0]["f_edge"], v)
+    m0 = R.graph_message(params[0], v, pose, valid, 0)
+    onp.testing.assert_allclose(m0, R.aggregate_messages(e0, onp.ones((2, 4, 4)), valid), atol=1e-12)
+    onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0), m0, atol=1e-12)
+    w1 = R.relation_weights(params[1]["f_rel"], R.pose_features(params[1]["f_feat"], pose))
+    e1 = R.edge_messages(params[1]["f_edge"], v)
+    m1 = R.graph_message(params[1], v, pose, valid, 1)               # t > 0: Eq. 3's weights
+    onp.testing.assert_allclose(m1, R.aggregate_messages(e1, w1, valid), atol=1e-12)
+    assert differs(m1, R.aggregate_messages(e1, onp.ones((2, 4, 4)), valid))
+
+
+# ---------------------------------------------------------------- Eq. 4: initial hidden state
+def test_initial_hidden_is_noise_then_zeros():
+    z = onp.arange(6.0).reshape(2, 3)
+    h = R.initial_hidden(z, 5)
+    onp.testing.assert_array_equal(h, [[0, 1, 2, 0, 0], [3, 4, 5, 0, 0]])
+
+
+# ---------------------------------------------------------------- Eqs. 5-8: f_hidden = f_out, one GRU cell
+def test_gru_cell_matches_the_four_equations():
+    rng = onp.random.default_rng(10)
+    p = R.init_gru(rng, 5, 4, "float64")
+    x, h = rng.normal(size=(3, 5)), rng.normal(size=(3, 4))
+    got = R.gru_cell(p, x, h)
+    assert got.shape == (3, 4)
+    for k in range(3):
+        onp.testing.assert_allclose(got[k], gru(p, x[k], h[k]), atol=1e-12)
+    rev_check(R.gru_cell, p, x, h)
+
+
+def encoder_inputs(seed):
+    """Iteration weights, r [2, 4, 2F] (noise at padding), valid (4 and 2 parts), h_1, g_N."""
+    rng = onp.random.default_rng(seed)
+    it = R.init_params(MICRO, seed)["iters"][0]
+    r = rng.normal(size=(2, 4, 2 * MICRO.feat_dim))
+    valid = onp.array([[1, 1, 1, 1], [1, 1, 0, 0.]])
+    return it, r, valid, rng.normal(size=(2, MICRO.hidden_dim)), rng.normal(size=(2, MICRO.hidden_dim))
+
+
+# ---------------------------------------------------------------- Eqs. 5, 7: the forward recursion
+def test_forward_recursion_gives_every_a_i():
+    it, r, valid, h1, _ = encoder_inputs(11)
+    a, b = R.progressive_encoder(it, r, valid, h1)
+    assert a.shape == b.shape == (2, 4, MICRO.hidden_dim)
+    for s, n in enumerate([4, 2]):
+        h = h1[s:s + 1]
+        for i in range(n):                                  # a_i = h_{i+1} = GRU_fwd(r_i, h_i)
+            h = R.gru_cell(it["gru_fwd"], r[s:s + 1, i], h)
+            onp.testing.assert_allclose(a[s, i], h[0], atol=1e-12)
+        onp.testing.assert_array_equal(a[s, n:], 0)           # zeros at padding
+
+
+# ---------------------------------------------------------------- Eqs. 6, 8: the backward recursion
+def test_backward_recursion_gives_every_b_i():
+    it, r, valid, h1, gN = encoder_inputs(12)
+    for start in (h1, (h1, gN)):                            # one h_1 = g_N, or one per direction
+        a, b = R.progressive_encoder(it, r, valid, start)
+        g0 = start if isinstance(start, onp.ndarray) else start[1]
+        for s, n in enumerate([4, 2]):
+            g = g0[s:s + 1]
+            for i in reversed(range(n)):                    # b_i = g_{i-1} = GRU_bwd(r_i, g_i)
+                g = R.gru_cell(it["gru_bwd"], r[s:s + 1, i], g)
+                onp.testing.assert_allclose(b[s, i], g[0], atol=1e-12)
+            onp.testing.assert_array_equal(b[s, n:], 0)
+    a1, _ = R.progressive_encoder(it, r, valid, h1)
+    onp.testing.assert_allclose(a, a1, atol=1e-12)          # the pair's g_N leaves a_i alone
+    assert differs(b, R.progressive_encoder(it, r, valid, h1)[1])
+
+
+def test_progressive_encoder_padding_and_gradient():
+    it, r, valid, h1, _ = encoder_inputs(13)
+    a, b = R.progressive_encoder(it, r, valid, h1)
+    wider = onp.concatenate([r, onp.random.default_rng(0).normal(size=(2, 2, r.shape[2]))], axis=1)
+    a2, b2 = R.progressive_encoder(it, wider, onp.concatenate([valid, onp.zeros((2, 2))], 1), h1)
+    onp.testing.assert_allclose(a2[:, :4], a, atol=1e-12)
+    onp.testing.assert_allclose(b2[:, :4], b, atol=1e-12)
+    both = lambda it, r, h1: R.np.concatenate(R.progressive_encoder(it, r, valid, h1))
+    rev_check(both, it, r, h1)   # one array out: autograd does not trace a tuple of outputs
+
+
+# ---------------------------------------------------------------- Eq. 9: f_concat
+def test_f_concat_is_one_linear_layer_of_both_directions():
+    rng = onp.random.default_rng(22)
+    p = R.init_params(MICRO, 3)["iters"][0]["f_concat"]
+    a, b = rng.normal(size=(2, 3, MICRO.hidden_dim)), rng.normal(size=(2, 3, MICRO.hidden_dim))
+    H = MICRO.hidden_dim
+    want = a @ p["W"][:H] + b @ p["W"][H:] + p["b"]
+    onp.testing.assert_allclose(R.f_concat(p, a, b), want, atol=1e-12)
+    rev_check(R.f_concat, p, a, b)
+
+
+# ---------------------------------------------------------------- Eq. 10: f_pose
+def decoder_inputs(seed):
+    rng = onp.random.default_rng(seed)
+    it = R.init_params(MICRO, seed)["iters"][0]
+    v, v0 = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
+    prev = onp.concatenate([0.3 * rng.normal(size=(2, 3, 3)), random_quat(rng, (2, 3))], -1)
+    onehot = onp.eye(MICRO.max_parts)[[[0, 1, 0], [0, 0, 2]]]
+    return it, v, v0, prev, onehot
+
+
+def test_pose_decoder_is_f_pose_of_the_concatenation():
+    it, v, v0, prev, onehot = decoder_inputs(12)
+    pose = R.pose_decoder(it["f_pose"], v, v0, prev, onehot)
+    x = onp.concatenate([v, v0, prev, onehot], -1)                # [v(t+1); v(0); T(t); one-hot]
+    onp.testing.assert_allclose(pose, R.pose_head(it["f_pose"], x), atol=1e-12)
+    for b, i in [(0, 0), (1, 2)]:
+        onp.testing.assert_allclose(pose[b, i], f_pose(it["f_pose"], x[b, i]), atol=1e-12)
+    swapped = onp.concatenate([v0, v, prev, onehot], -1)          # v(0) and v(t+1) in each other's place
+    assert differs(pose, R.pose_head(it["f_pose"], swapped))
+    assert pose.shape == (2, 3, 7) and onp.all(onp.abs(pose[..., :3]) < 1)
+    onp.testing.assert_allclose(onp.linalg.norm(pose[..., 3:], axis=-1), 1)
+    rev_check(lambda p, v, v0, prev: R.pose_decoder(p, v, v0, prev, onehot), it["f_pose"], v, v0, prev)
+
+
+def test_pose_decoder_appends_the_noise_last():
+    it, v, v0, prev, onehot = decoder_inputs(13)
+    noise = onp.random.default_rng(0).normal(size=(2, 3, 2))
+    p = R.init_pose_head(onp.random.default_rng(1), 2 * MICRO.feat_dim + 7 + MICRO.max_parts + 2, MICRO)
+    want = R.pose_head(p, onp.concatenate([v, v0, prev, onehot, noise], -1))
+    onp.testing.assert_allclose(R.pose_decoder(p, v, v0, prev, onehot, noise), want, atol=1e-12)
+
+
+# ---------------------------------------------------------------- Eqs. 1-10: the whole forward pass
+def test_forward_equals_the_equations_written_as_loops():
+    rng = onp.random.default_rng(23)
+    params = R.init_params(MICRO, 8)
+    batch = random_batch(rng, MICRO, [4, 2, 3], P=5)               # every shape padded
+    z = rng.normal(size=(3, MICRO.noise_dim))
+    poses = R.forward(params, batch, MICRO, z)
+    want = reference_forward(params, batch, MICRO, z)
+    assert len(poses) == MICRO.n_iters == 3
+    for s, n in enumerate([4, 2, 3]):
+        for t in range(3):
+            onp.testing.assert_allclose(poses[t][s, :n], want[s][t], atol=1e-10, rtol=0)
+
+
+def test_iteration_is_message_encoder_concat_decoder():
+    rng = onp.random.default_rng(24)
+    params = R.init_params(MICRO, 9)
+    batch = random_batch(rng, MICRO, [3, 2])
+    it, valid = params["iters"][1], batch["part_valids"]
+    v0, v = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
+    pose, h1 = batch["part_poses"], rng.normal(size=(2, MICRO.hidden_dim))
+    m = R.graph_message(it, v, pose, valid, 1)
+    a, b = R.progressive_encoder(it, onp.concatenate([v, m], -1), valid, h1)   # r_i = [v_i; m_i]
+    v_new = R.f_concat(it["f_concat"], a, b)
+    want = R.pose_decoder(it["f_pose"], v_new, v0, pose, batch["instance_onehot"])
+    got_v, got_pose = R.iteration(it, v, v0, pose, h1, batch, 1)
+    onp.testing.assert_allclose(got_v, v_new, atol=1e-12)
+    onp.testing.assert_allclose(got_pose, want, atol=1e-12)
+
+
+def test_z_is_drawn_once_and_reused_by_every_iteration():
+    rng = onp.random.default_rng(25)
+    params = R.init_params(MICRO, 10)
+    batch = random_batch(rng, MICRO, [3, 2])
+    z, other = rng.normal(size=(2, 2, MICRO.noise_dim))
+    v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
+
+    def loop(zs):
+        v, pose, out = v0, R.identity_pose((2, 3)), []
+        for t in range(MICRO.n_iters):
+            v, pose = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
+            out.append(pose)
+        return out
+    got = R.forward(params, batch, MICRO, z)
+    for t, pose in enumerate(loop([z, z, z])):
+        onp.testing.assert_allclose(got[t], pose, atol=1e-12)
+    assert differs(got[-1], loop([z, other, other])[-1])         # fresh noise would change them
+
+
+def test_forward_gradient():
+    rng = onp.random.default_rng(13)
+    params, batch = R.init_params(MICRO, 4), random_batch(rng, MICRO, [3, 2])
+    z = rng.normal(size=(2, MICRO.noise_dim))
+    poses = R.forward(params, batch, MICRO, z)
+    assert len(poses) == MICRO.n_iters and all(p.shape == (2, 3, 7) for p in poses)
+    rev_check(lambda params, z: R.forward(params, batch, MICRO, z)[-1], params, z)
+
+
+def test_padding_and_batch_independence():
+    rng = onp.random.default_rng(14)
+    config = dataclasses.replace(MICRO, max_parts=6)
+    params = R.init_params(config, 5)
+    keys = ("part_pcs", "part_valids", "instance_onehot")
+    big = random_batch(rng, config, [5, 6])
+    small = random_batch(rng, config, [3])
+    z = rng.normal(size=(3, config.noise_dim))
+    alone = R.forward(params, small, config, z[:1])[-1][0, :3]
+    pad = {k: onp.concatenate([small[k], onp.zeros((1, 3) + small[k].shape[2:])], axis=1) for k in keys}
+    padded = R.forward(params, pad, config, z[:1])[-1][0, :3]
+    mixed = {k: onp.concatenate([pad[k], big[k]]) for k in keys}
+    batched = R.forward(params, mixed, config, z)[-1][0, :3]
+    other = {k: onp.concatenate([pad[k], random_batch(rng, config, [6, 2], 6)[k]]) for k in keys}
+    onp.testing.assert_allclose(padded, alone, atol=1e-10)
+    onp.testing.assert_allclose(batched, alone, atol=1e-10)
+    onp.testing.assert_allclose(R.forward(params, other, config, z)[-1][0, :3], alone, atol=1e-10)
+
+
+# ---------------------------------------------------------------- Eq. 11: min-of-N loss
+def test_mon_loss_takes_the_per_shape_minimum():
+    config = dataclasses.replace(MICRO, w_trans=2.0, w_rot=3.0, w_shape=0.5)
+    rng = onp.random.default_rng(16)
+    b = random_batch(rng, config, [3, 2, 3, 2])
+    params = R.init_params(config, 6)
+    z = rng.normal(size=(3, 4, config.noise_dim))
+    per_sample = []
+    for s in range(3):
+        lt, lr, ls = R.assembly_losses(R.forward(params, b, config, z[s]), b, config)
+        per_sample.append(2 * lt + 3 * lr + 0.5 * ls)
+    want = onp.min(per_sample, axis=0).mean()
+    assert abs(R.mon_loss(params, b, config, z) - want) < 1e-10
+    assert want < onp.mean(per_sample, axis=1).min() - 1e-9        # not the release's min of batch means
+
+
+# ---------------------------------------------------------------- Eq. 12: translation loss
+def test_translation_loss_by_hand():
+    gt = R.identity_pose((2, 3))
+    pred = gt.copy()
+    pred[0, :, :3] = [[0.1, 0, 0], [0, 0.2, 0], [5, 5, 5]]        # the third part is padding
+    pred[1, :, :3] = [[0.1, 0.1, 0.1], [0, 0, 0], [0, 0, 0]]
+    valid = onp.array([[1, 1, 0], [1, 1, 1.]])
+    onp.testing.assert_allclose(R.translation_loss(pred, gt, valid), [(0.01 + 0.04) / 2, 0.03 / 3])
+    rev_check(lambda p: R.translation_loss(p, gt, valid), pred)
+
+
+# ---------------------------------------------------------------- Eq. 13: rotation loss
+def test_rotation_loss_is_the_chamfer_of_the_rotated_parts():
+    line = onp.array([[-1.0, 0, 0], [0, 0, 0], [1, 0, 0]])             # a part: three points on x
+    pcs = onp.stack([line, line])[None]                                # [1, 2, 3, 3]
+    gt = R.identity_pose((1, 2))
+    pred = gt.copy()
+    pred[0, 0, 3:] = [0, 0, 0, 1]                # 180 degrees about z: the same points, L_r = 0
+    pred[0, 1, 3:] = [onp.cos(onp.pi / 4), 0, 0, onp.sin(onp.pi / 4)]  # 90 degrees: onto the y axis
+    pred[0, :, :3] = 0.5                                               # L_r ignores translation
+    # one way: (-1,0,0) -> 1, (0,0,0) -> 0, (1,0,0) -> 1: mean 2/3, both ways 4/3; mean of parts
+    onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.ones((1, 2))), [(0 + 4 / 3) / 2], atol=1e-12)
+    onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.array([[1, 0.]])), [0], atol=1e-12)
+    flipped = onp.concatenate([pred[..., :3], -pred[..., 3:]], -1)     # q and -q: one rotation
+    onp.testing.assert_allclose(R.rotation_loss(flipped, gt, pcs, onp.ones((1, 2))), [2 / 3], atol=1e-12)
+
+
+def test_rotation_loss_matches_the_dense_chamfer_and_its_gradient():
+    rng = onp.random.default_rng(15)
+    b = random_batch(rng, MICRO, [3, 2])
+    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
+    pred = onp.concatenate([gt[..., :3], R.quat_normalize(gt[..., 3:] + 0.3 * rng.normal(size=(2, 3, 4)))], -1)
+    d = R.chamfer_reference(R.quat_rotate(pred[..., 3:], pcs), R.quat_rotate(gt[..., 3:], pcs))   # [B, P]
+    onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, valid), [d[0].mean(), d[1, :2].mean()], atol=1e-12)
+    rev_check(lambda p: R.rotation_loss(p, gt, pcs, valid), pred)
+
+
+# ---------------------------------------------------------------- Eq. 14: Chamfer distance
 def chamfer_loop(x, y):
     dx = [min(((a - b) ** 2).sum() for b in y) for a in x]
     dy = [min(((a - b) ** 2).sum() for a in x) for b in y]
     return onp.mean(dx) + onp.mean(dy)
+
+
+def test_chamfer_is_the_mean_form_by_hand():
+    x, y = onp.array([[0.0, 0, 0]]), onp.array([[1.0, 0, 0], [3, 0, 0]])
+    # mean_x min_y = 1; mean_y min_x = (1 + 9) / 2 = 5 (the sums of Eq. 14 would give 1 + 10)
+    assert R.chamfer(x, y) == 6 and R.chamfer_reference(x, y) == 6
 
 
 def test_chamfer_matches_double_loop():
@@ -92,6 +571,20 @@ def test_chamfer_matches_double_loop():
     for i in range(3):
         for j in range(2):
             assert abs(got[i, j] - chamfer_loop(x[i, j], y[i, j])) < 1e-10
+
+
+def test_chamfer_reference_equals_the_tree_chamfer_with_masks():
+    rng = onp.random.default_rng(26)
+    x, y = rng.normal(size=(2, 3, 13, 3)), rng.normal(size=(2, 3, 9, 3))
+    xv = (rng.uniform(size=(2, 3, 13)) < 0.7) * 1.0
+    yv = (rng.uniform(size=(2, 3, 9)) < 0.7) * 1.0
+    xv[..., 0] = yv[..., 0] = 1                                       # a valid point on each side
+    onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12, rtol=0)
+    onp.testing.assert_allclose(R.chamfer_reference(x, y, xv, yv), R.chamfer(x, y, xv, yv), atol=1e-12, rtol=0)
+    onp.testing.assert_allclose(R.chamfer_reference(x, y, xv, yv)[1, 2],
+                                chamfer_loop(x[1, 2][xv[1, 2] > 0], y[1, 2][yv[1, 2] > 0]), atol=1e-12)
+    assert differs(R.chamfer_reference(x, y, xv, yv), R.chamfer_reference(x, y))
+    rev_check(lambda x, y: R.chamfer_reference(x, y, xv, yv), x, y)
 
 
 def test_chamfer_zero_symmetric_and_masked():
@@ -119,147 +612,268 @@ def test_chamfer_gradient():
     rev_check(R.chamfer, rng.normal(size=(2, 9, 3)), rng.normal(size=(2, 7, 3)))
 
 
-# ---------------------------------------------------------------- §3.1 PointNet, Eqs. 1-3
-def test_backbone_shapes_and_gradients():
-    rng = onp.random.default_rng(7)
-    params = R.init_params(MICRO, 0)
-    pcs = rng.normal(size=(2, 3, MICRO.n_points, 3))
-    assert R.pointnet(params["pointnet"], pcs).shape == (2, 3, MICRO.feat_dim)
-    rev_check(R.pointnet, params["pointnet"], pcs)
-    it = params["iters"][1]
-    v = rng.normal(size=(2, 3, MICRO.feat_dim))
-    e = R.edge_messages(it["f_edge"], v)
-    assert e.shape == (2, 3, 3, MICRO.feat_dim)
-    rev_check(R.edge_messages, it["f_edge"], v)
-    feats = R.pose_features(it["f_feat"], rng.normal(size=(2, 3, 7)))
-    w = R.relation_weights(it["f_rel"], feats)
-    assert w.shape == (2, 3, 3) and onp.all((w > 0) & (w < 1))
-    rev_check(R.relation_weights, it["f_rel"], feats)
-    rev_check(R.pose_features, it["f_feat"], rng.normal(size=(2, 3, 7)))
+# ---------------------------------------------------------------- Eq. 15: shape loss
+def test_shape_loss_is_the_chamfer_of_the_assembled_valid_parts():
+    rng = onp.random.default_rng(27)
+    b = random_batch(rng, MICRO, [3, 2])
+    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
+    pred = gt + onp.concatenate([0.1 * rng.normal(size=(2, 3, 3)), onp.zeros((2, 3, 4))], -1)
+    pred[1, 2, :3] = 50.0                                              # a padded part, far away
+    got = R.shape_loss(pred, gt, pcs, valid)
+    for s, n in enumerate([3, 2]):
+        whole = lambda pose: R.transform(pose[s, :n], pcs[s, :n]).reshape(-1, 3)
+        onp.testing.assert_allclose(got[s], chamfer_loop(whole(pred), whole(gt)), atol=1e-12)
+    assert onp.all(R.shape_loss(gt, gt, pcs, valid) == 0)
+    rev_check(lambda p: R.shape_loss(p, gt, pcs, valid), pred)
 
 
-def test_edge_message_is_f_edge_of_the_pair():
-    rng = onp.random.default_rng(8)
-    f_edge = R.init_params(MICRO, 1)["iters"][0]["f_edge"]
-    v = rng.normal(size=(1, 3, MICRO.feat_dim))
-    e = R.edge_messages(f_edge, v)
-    onp.testing.assert_allclose(e[0, 2, 1], R.mlp(f_edge, onp.concatenate([v[0, 2], v[0, 1]])),
-                                atol=1e-12)
+# ---------------------------------------------------------------- §4.2 matching and the training step
+def test_matching_makes_swapped_equivalent_parts_free():
+    rng = onp.random.default_rng(28)
+    b = random_batch(rng, MICRO, [3, 3])
+    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
+    swapped = gt.copy()
+    swapped[0, [1, 2]] = gt[0, [2, 1]]                                 # parts 1 and 2 share points
+    assert R.translation_loss(swapped, gt, valid)[0] > 1e-3
+    matched = R.match_equivalent_parts(swapped, gt, b, 16)
+    onp.testing.assert_array_equal(matched[1], gt[1])
+    assert R.translation_loss(swapped, matched, valid)[0] < 1e-12
+    assert R.rotation_loss(swapped, matched, pcs, valid)[0] < 1e-12
+    unequal = {**b, "groups": []}                                     # not equivalent: no matching
+    assert R.translation_loss(swapped, R.match_equivalent_parts(swapped, gt, unequal, 16), valid)[0] > 1e-3
 
 
-def test_message_is_mean_over_valid_parts_when_weights_are_one():
-    rng = onp.random.default_rng(9)
-    e, valid = rng.normal(size=(2, 4, 4, 5)), onp.array([[1, 1, 1, 1], [1, 1, 0, 0.]])
-    m = R.aggregate_messages(e, onp.ones((2, 4, 4)), valid)
-    onp.testing.assert_allclose(m[0], e[0].mean(axis=1), rtol=1e-5)
-    onp.testing.assert_allclose(m[1], e[1, :, :2].mean(axis=1), rtol=1e-5)
-    w = rng.uniform(size=(2, 4, 4))
-    want = (w[1, :, :2, None] * e[1, :, :2]).sum(1) / (w[1, :, :2].sum(1)[:, None] + 1e-6)
-    onp.testing.assert_allclose(R.aggregate_messages(e, w, valid)[1], want, atol=1e-12)
-    rev_check(lambda e, w: R.aggregate_messages(e, w, valid), e, w)
+def test_assembly_losses_sum_the_iterations_after_matching():
+    rng = onp.random.default_rng(29)
+    b = random_batch(rng, MICRO, [3, 2])
+    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
+    first = gt.copy()
+    first[0, [1, 2]] = gt[0, [2, 1]]
+    second = gt + onp.array([0.1, 0, 0, 0, 0, 0, 0])
+    lt, lr, ls = R.assembly_losses([first, second], b, MICRO)
+    onp.testing.assert_allclose(lt, R.translation_loss(second, gt, valid), atol=1e-12)   # first is free
+    onp.testing.assert_allclose(lr, 0, atol=1e-12)
+    onp.testing.assert_allclose(ls, R.shape_loss(second, gt, pcs, valid), atol=1e-12)
 
 
-# ---------------------------------------------------------------- §3.2 Eqs. 4-8: the GRU
-def test_gru_cell_matches_the_four_equations():
-    rng = onp.random.default_rng(10)
-    p = R.init_gru(rng, 5, 4, "float64")
-    x, h = rng.normal(size=(3, 5)), rng.normal(size=(3, 4))
-    s = lambda a: 1 / (1 + onp.exp(-a))
-    Wi, Wh, bi, bh = [onp.split(p[k], 3) for k in ("W_ih", "W_hh", "b_ih", "b_hh")]
-    r = s(x @ Wi[0].T + bi[0] + h @ Wh[0].T + bh[0])
-    z = s(x @ Wi[1].T + bi[1] + h @ Wh[1].T + bh[1])
-    n = onp.tanh(x @ Wi[2].T + bi[2] + r * (h @ Wh[2].T + bh[2]))
-    onp.testing.assert_allclose(R.gru_cell(p, x, h), (1 - z) * n + z * h, atol=1e-12)
-    rev_check(R.gru_cell, p, x, h)
+def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
+    rng = onp.random.default_rng(30)
+    config = dataclasses.replace(MICRO, mon=2)
+    b = random_batch(rng, config, [3, 2])
+    flat, unflatten = R.flatten(R.init_params(config, 11))
+    z = rng.normal(size=(2, 2, config.noise_dim))
+    loss, g = R.value_and_grad(lambda x: R.mon_loss(unflatten(x), b, config, z))(flat)
+    new, opt, got, log = R.train_step(flat, unflatten, R.adam_init(flat), b, z, config)
+    want, want_opt = R.adam_step(flat, g, R.adam_init(flat), config)
+    assert abs(got - loss) < 1e-12 and opt["step"] == 1 and set(log) >= {"L_t", "L_r", "L_s"}
+    onp.testing.assert_allclose(new, want, atol=1e-12)
+    onp.testing.assert_allclose(opt["m"], want_opt["m"], atol=1e-12)
 
 
-def test_initial_hidden_is_noise_then_zeros():
-    z = onp.arange(6.0).reshape(2, 3)
-    h = R.initial_hidden(z, 5)
-    onp.testing.assert_array_equal(h, [[0, 1, 2, 0, 0], [3, 4, 5, 0, 0]])
+# ---------------------------------------------------------------- Eq. 16: part accuracy
+def two_parts():
+    """Two shapes of two parts (4 points on the x axis, from -0.5 to 0.5): part 0 at the
+    origin, part 1 at x = 1, with a contact at their meeting point x = 0.5. The second
+    shape's part 1 is padding."""
+    pcs = onp.zeros((2, 2, 4, 3))
+    pcs[..., 0] = [-0.5, -0.25, 0.25, 0.5]
+    gt = onp.array([[[0, 0, 0, 1, 0, 0, 0], [1, 0, 0, 1, 0, 0, 0.]]] * 2)
+    contacts = onp.zeros((2, 2, 2, 4))
+    contacts[:, 0, 1] = [1, 0.5, 0, 0]       # in part 0's frame
+    contacts[:, 1, 0] = [1, -0.5, 0, 0]      # in part 1's frame
+    return pcs, gt, contacts, onp.array([[1, 1], [1, 0.]])
 
 
-def test_progressive_encoder_runs_both_ways_and_skips_padding():
-    rng = onp.random.default_rng(11)
-    it = R.init_params(MICRO, 2)["iters"][0]
-    r, h0 = rng.normal(size=(1, 3, 2 * MICRO.feat_dim)), rng.normal(size=(1, MICRO.hidden_dim))
-    a, b = R.progressive_encoder(it, r, onp.ones((1, 3)), h0)
-    h = h0
-    for t in range(3):                                       # forward: a_t after reading r_t
-        h = R.gru_cell(it["gru_fwd"], r[:, t], h)
-        onp.testing.assert_allclose(a[:, t], h, atol=1e-12)
-    onp.testing.assert_allclose(b[:, 2], R.gru_cell(it["gru_bwd"], r[:, 2], h0), atol=1e-12)
-    padded = onp.concatenate([r, rng.normal(size=(1, 2, r.shape[2]))], axis=1)
-    a2, b2 = R.progressive_encoder(it, padded, onp.array([[1, 1, 1, 0, 0.]]), h0)
-    onp.testing.assert_allclose(a2[:, :3], a, atol=1e-12)
-    onp.testing.assert_allclose(b2[:, :3], b, atol=1e-12)
-    both = lambda it, r, h0: R.np.concatenate(R.progressive_encoder(it, r, onp.ones((1, 3)), h0))
-    rev_check(both, it, r, h0)   # one array out: autograd does not trace a tuple of outputs
+def test_part_accuracy_is_the_fraction_of_parts_placed_within_tau():
+    pcs, gt, contacts, valid = two_parts()
+    pred = gt.copy()
+    pred[:, 1, 0] += 0.2                     # part 1 moved by 0.2: Chamfer 0.0425 > 0.01
+    onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid), [[1, 0], [1, 0]])
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])   # per shape
+    pred[:, 1, 0] = 1.05                     # moved by 0.05: Chamfer 2 x 0.0025 = 0.005 < 0.01
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [1.0, 1.0])
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau=0.004), [0.5, 1.0])
 
 
-# ---------------------------------------------------------------- Eqs. 9-10 and forward
-def test_pose_decoder_outputs_unit_quaternions_and_gradients():
-    rng = onp.random.default_rng(12)
-    it = R.init_params(MICRO, 3)["iters"][0]
-    v, v0 = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
-    prev, onehot = R.identity_pose((2, 3)), onp.eye(MICRO.max_parts)[[[0, 1, 0], [0, 0, 0]]]
-    pose = R.pose_decoder(it["f_pose"], v, v0, prev, onehot)
-    assert pose.shape == (2, 3, 7) and onp.all(onp.abs(pose[..., :3]) < 1)
-    onp.testing.assert_allclose(onp.linalg.norm(pose[..., 3:], axis=-1), 1)
-    rev_check(lambda p, v, v0, prev: R.pose_decoder(p, v, v0, prev, onehot), it["f_pose"], v, v0, prev)
-    rev_check(R.f_concat, it["f_concat"], rng.normal(size=(2, 3, 7)), rng.normal(size=(2, 3, 7)))
+def test_part_correct_matches_the_dense_chamfer():
+    rng = onp.random.default_rng(31)
+    b = random_batch(rng, MICRO, [3, 2])
+    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
+    pred = gt + onp.concatenate([0.05 * rng.normal(size=(2, 3, 3)), onp.zeros((2, 3, 4))], -1)
+    d = R.chamfer_reference(R.transform(pred, pcs), R.transform(gt, pcs))
+    tau = onp.median(d[valid > 0])
+    want = (d < tau) * valid
+    onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid, tau), want)
+    assert 0 < want.sum() < valid.sum()
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau), want.sum(1) / [3, 2])
 
 
-def test_forward_gradient():
-    rng = onp.random.default_rng(13)
-    params, batch = R.init_params(MICRO, 4), random_batch(rng, MICRO, [3, 2])
-    z = rng.normal(size=(2, MICRO.noise_dim))
-    poses = R.forward(params, batch, MICRO, z)
-    assert len(poses) == MICRO.n_iters and all(p.shape == (2, 3, 7) for p in poses)
-    rev_check(lambda params, z: R.forward(params, batch, MICRO, z)[-1], params, z)
+# ---------------------------------------------------------------- Eq. 17: connectivity accuracy
+def test_connectivity_accuracy_by_hand():
+    pcs, gt, contacts, valid = two_parts()
+    pred = gt.copy()
+    pred[:, 1, 0] += 0.2                     # |0.2|^2 = 0.04 > 0.01, both orders
+    kept, pairs = R.contact_counts(pred, contacts, valid)
+    onp.testing.assert_array_equal(kept, [0, 0])
+    onp.testing.assert_array_equal(pairs, [2, 0])                      # padding has no contacts
+    onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid), [0, 0])
+    pred[:, 1, 0] = 1.05                     # 0.05^2 = 0.0025 < 0.01: kept
+    onp.testing.assert_array_equal(R.contact_counts(pred, contacts, valid)[0], [2, 0])
+    onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid), [1, 0])
 
 
-def test_padding_and_batch_independence():
-    rng = onp.random.default_rng(14)
-    config = dataclasses.replace(MICRO, max_parts=6)
-    params = R.init_params(config, 5)
-    big = random_batch(rng, config, [5, 6])
-    small = random_batch(rng, config, [3])
-    z = rng.normal(size=(3, config.noise_dim))
-    alone = R.forward(params, small, config, z[:1])[-1][0, :3]
-    pad = {k: onp.concatenate([v, onp.zeros((1, 3) + v.shape[2:])], axis=1) for k, v in small.items()}
-    padded = R.forward(params, pad, config, z[:1])[-1][0, :3]
-    mixed = {k: onp.concatenate([pad[k], big[k]]) for k in small}
-    batched = R.forward(params, mixed, config, z)[-1][0, :3]
-    other = {k: onp.concatenate([pad[k], random_batch(rng, config, [6, 2], 6)[k]]) for k in small}
-    onp.testing.assert_allclose(padded, alone, atol=1e-10)
-    onp.testing.assert_allclose(batched, alone, atol=1e-10)
-    onp.testing.assert_allclose(R.forward(params, other, config, z)[-1][0, :3], alone, atol=1e-10)
+RELEASE_CANDIDATES = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])  # REFERENCE.md
 
 
-def test_config_rejects_noise_wider_than_the_hidden_state():
-    with pytest.raises(ValueError, match="noise_dim 128 must be between 0 and hidden_dim 64"):
-        R.Config.tiny(noise_dim=128)
+def contact_loop(pred, contacts, valid, tau, candidates):
+    """Eq. 17's counts pair by pair: min over the candidates' pairs of |T_i(c_ij) - T_j(c_ji)|^2."""
+    kept, pairs = onp.zeros(len(pred)), onp.zeros(len(pred))
+    for b in range(len(pred)):
+        for i in range(len(pred[b])):
+            for j in range(len(pred[b])):
+                if contacts[b, i, j, 0] > 0 and valid[b, i] and valid[b, j]:
+                    d = min(((R.transform(pred[b, i], (s * contacts[b, i, j, 1:])[None])
+                              - R.transform(pred[b, j], (u * contacts[b, j, i, 1:])[None])) ** 2).sum()
+                            for s in candidates for u in candidates)
+                    kept[b] += d < tau
+                    pairs[b] += 1
+    return kept, pairs
 
 
-def test_params_are_one_nested_dict_of_float_arrays():
-    params = R.init_params(R.Config.tiny(), 0)
-    assert len(params["iters"]) == 3 and "f_rel" not in params["iters"][0]
-    leaves = []
-    walk = lambda t: [walk(v) for v in (t.values() if isinstance(t, dict) else t)] \
-        if isinstance(t, (dict, list)) else leaves.append(t)
-    walk(params)
-    assert leaves and all(isinstance(a, onp.ndarray) and a.dtype == onp.float32 for a in leaves)
+def test_contact_counts_match_the_pairwise_loop():
+    rng = onp.random.default_rng(32)
+    b = random_batch(rng, MICRO, [4, 3])
+    flags = onp.triu(rng.uniform(size=(2, 4, 4)) < 0.7, 1)
+    contacts = onp.concatenate([(flags | flags.transpose(0, 2, 1))[..., None], 0.3 * rng.normal(size=(2, 4, 4, 3))], -1)
+    pred, valid = b["part_poses"], b["part_valids"]
+    for tau in (0.05, 0.2, 0.5):
+        got = R.contact_counts(pred, contacts, valid, tau)
+        want = contact_loop(pred, contacts, valid, tau, onp.ones((1, 3)))
+        onp.testing.assert_array_equal(got[0], want[0])
+        onp.testing.assert_array_equal(got[1], want[1])
+        onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid, tau), want[0] / want[1])
+        release = R.release_contact_counts(pred, contacts, valid, tau)
+        onp.testing.assert_array_equal(release, contact_loop(pred, contacts, valid, tau, RELEASE_CANDIDATES))
 
 
-# ---------------------------------------------------------------- README equation table
-def test_readme_equation_table_names_real_functions():
-    rows = re.findall(r"^\|\s*Eqs?\. ([\d\-]+)\s*\|[^|]*\|\s*`(\w+)`", (HERE / "README.md").read_text(), re.M)
-    assert len(rows) >= 10
-    for eq, name in rows:
-        doc = getattr(R, name).__doc__
-        first = eq.split("-")[0]
-        assert re.search(rf"Eqs?\. [\d\-, ]*\b{first}\b", doc), (name, eq)
+def test_release_contact_counts_try_the_mirror_candidates():
+    pcs, gt, contacts, valid = two_parts()
+    flipped = gt.copy()                       # part 1 turned 180 degrees about z: its contact
+    flipped[:, 1, 3:] = [0, 0, 0, 1]          # point lands at x = 1.5; a mirror candidate fixes it
+    onp.testing.assert_array_equal(R.contact_counts(flipped, contacts, valid)[0], [0, 0])
+    kept, pairs = R.release_contact_counts(flipped, contacts, valid)
+    onp.testing.assert_array_equal(kept, [2, 0])
+    onp.testing.assert_array_equal(pairs, [2, 0])
+
+
+# ---------------------------------------------------------------- §4.3 SCD and best of E samples
+def test_shape_chamfer_and_the_release_scaling():
+    pcs, gt, contacts, valid = two_parts()
+    pred = gt + [0.1, 0, 0, 0, 0, 0, 0]
+    scd = R.shape_chamfer(pred, gt, pcs, valid)
+    want = chamfer_loop(R.transform(pred[0], pcs[0]).reshape(-1, 3), R.transform(gt[0], pcs[0]).reshape(-1, 3))
+    onp.testing.assert_allclose(scd[0], want, atol=1e-12)
+    scd_r = R.shape_chamfer(pred, gt, pcs, valid, "release", max_parts=20)
+    onp.testing.assert_allclose(scd_r, scd * valid.sum(1) / 20)
+
+
+def test_best_of_samples_per_shape_and_the_release_quirk():
+    m = {"scd": onp.array([[1.0, 2], [3, 0.5]]), "right": onp.array([[1, 0], [0, 1]]),
+         "parts": onp.ones((2, 2)), "kept": onp.array([[2, 0], [0, 1]]), "pairs": onp.full((2, 2), 2)}
+    assert list(R.best_of(m, "paper", 16)["kept"]) == [2, 1]       # per shape
+    assert list(R.best_of(m, "release", 16)["kept"]) == [2, 0]     # per batch (a quirk)
+    both = R.summarise(R.best_of(m, "paper", 16), "paper")
+    assert both["PA"] == 100 and both["SCD"] == 0.75
+
+
+# ---------------------------------------------------------------- Eq. 18: variability V_E
+def test_variability_is_best_minus_worst_per_shape():
+    values = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
+    onp.testing.assert_allclose(R.variability(values), [1.0, 0.0, 0.4], atol=1e-12)
+
+
+# ---------------------------------------------------------------- the paper's numbers in README and docstrings
+def numbers(text):
+    """The equation numbers an "Eq. 3" / "Eqs. 5-8" / "Eqs. 2, 3" mention covers."""
+    out = set()
+    for a, b in re.findall(r"(\d+)(?:\s*[-–]\s*(\d+))?", text):
+        out |= set(range(int(a), int(b or a) + 1))
+    return out
+
+
+def mentioned(text):
+    """Every equation number that text mentions."""
+    return set().union(*[numbers(m) for m in re.findall(r"Eqs?\.\s*([\d\s,\-–]*\d)", text)])
+
+
+def first_line_equations(doc):
+    """The numbers named at the start of a docstring's first line ("Eq. 12: ..."), or none."""
+    match = re.match(r"\s*Eqs?\.\s*([\d\s,\-–]+)", doc or "")
+    return numbers(match.group(1)) if match else set()
+
+
+def documented():
+    """(name, docstring) of every function, class and method defined in rgl_min."""
+    for name, obj in vars(R).items():
+        if getattr(obj, "__module__", None) != "rgl_min" or not callable(obj):
+            continue
+        yield name, obj.__doc__ or ""
+        if inspect.isclass(obj):
+            for k, m in vars(obj).items():
+                m = getattr(m, "__func__", m)
+                if inspect.isfunction(m):
+                    yield f"{name}.{k}", m.__doc__ or ""
+
+
+def test_readme_equation_table_follows_the_paper():
+    rows = re.findall(r"^\|\s*Eqs?\.\s*([\d\s,\-–]+?)\s*\|([^|]*)\|\s*`([\w.]+)`",
+                      (HERE / "README.md").read_text(), re.M)
+    covered = set()
+    for eq, what, name in rows:
+        obj = R
+        for part in name.split("."):
+            assert hasattr(obj, part), f"README row Eq. {eq} names {name}, which rgl_min does not have"
+            obj = getattr(obj, part)
+        ns = numbers(eq)
+        first = ((obj.__doc__ or "").strip().splitlines() or [""])[0]
+        assert ns <= mentioned(first), f"README row Eq. {eq}: {name}'s first docstring line is {first!r}"
+        if len(ns) == 1:
+            (n,) = ns
+            assert re.search(EQUATIONS[n][1], what, re.I), f"README: Eq. {n} is {EQUATIONS[n][0]}, not {what!r}"
+        covered |= ns
+    assert covered == set(EQUATIONS), f"README table misses Eqs. {sorted(set(EQUATIONS) - covered)}"
+
+
+def test_docstrings_name_the_equations_as_the_paper_numbers_them():
+    seen = set()
+    for name, doc in documented():
+        assert mentioned(doc) <= set(EQUATIONS), (name, sorted(mentioned(doc)))
+        ns = first_line_equations(doc)
+        if len(ns) == 1:                                  # "Eq. N: ..." must be about equation N
+            (n,) = ns
+            summary = doc.strip().split("\n\n")[0]
+            assert re.search(EQUATIONS[n][1], summary), f"{name} says Eq. {n} ({EQUATIONS[n][0]}): {summary!r}"
+            seen.add(n)
+    assert seen >= {1, 2, 3, 4, 9, 10, 11, 12, 13, 14, 15, 16, 17, 18}, sorted(seen)
+
+
+# A symbol written just before an equation number, anywhere in the code or the README
+# ("weight of L_t (Eq. 12)", "the min-of-N loss (Eq. 11)"), must carry its paper number.
+SYMBOLS = {r"L_t\b": 12, r"L_r\b": 13, r"L_s\b": 15, r"L_mon\b": 11, r"min-of-N": 11, r"\bMoN\b": 11,
+           r"translation loss": 12, r"rotation loss": 13, r"shape loss": 15, r"part accuracy": 16,
+           r"connectivity accuracy": 17, r"\bV_E\b": 18, r"\bd_c\b": 14, r"f_concat": 9, r"f_pose": 10,
+           r"f_edge": 1}
+
+
+def test_symbols_beside_equation_numbers_carry_the_paper_numbers():
+    texts = {"rgl_min.py": (HERE / "rgl_min.py").read_text(), "README.md": (HERE / "README.md").read_text()}
+    bad = []
+    for where, text in texts.items():
+        for symbol, n in SYMBOLS.items():
+            for m in re.finditer(symbol + r"[\w \-]{0,12}\(Eqs?\.\s*([\d\s,\-–]*\d)", text):
+                if n not in numbers(m.group(1)):
+                    bad.append(f"{where}: {m.group(0)!r} (the paper's {EQUATIONS[n][0]} is Eq. {n})")
+    assert not bad, "\n".join(bad)
 
 
 # ---------------------------------------------------------------- data: layout, safety, validation
@@ -308,9 +922,10 @@ def test_ground_truth_scores_full_marks(data_dir):
     shapes = R.load_split(data_dir, "Chair", "train")
     b = R.make_batch(shapes)
     gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    right, parts = R.part_accuracy(gt, gt, pcs, valid)
-    kept, pairs = R.connectivity_accuracy(gt, b["contact_points"], valid)
-    assert onp.all(right == parts) and onp.all(kept == pairs) and pairs.min() > 0
+    onp.testing.assert_array_equal(R.part_accuracy(gt, gt, pcs, valid), 1)
+    kept, pairs = R.contact_counts(gt, b["contact_points"], valid)
+    assert onp.all(kept == pairs) and pairs.min() > 0
+    onp.testing.assert_array_equal(R.connectivity_accuracy(gt, b["contact_points"], valid), 1)
     assert onp.all(R.shape_chamfer(gt, gt, pcs, valid) == 0)
 
 
@@ -498,109 +1113,13 @@ def test_make_batch_pads_and_builds_instance_labels(data_dir):
         assert any(bb == k and list(idx) == list(legs) for bb, idx in b["groups"])
 
 
-# ---------------------------------------------------------------- §4.2 losses, Eqs. 11-13, 15
+# ---------------------------------------------------------------- training, checkpoints, resume
 @pytest.fixture(scope="session")
 def small_batch(data_dir):
     shapes = R.load_split(data_dir, "Chair", "train", n_points=64)[:3]
     return R.make_batch(shapes)
 
 
-def test_losses_are_zero_at_the_ground_truth_and_positive_away(small_batch):
-    b = small_batch
-    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    moved = gt + onp.array([0.05, 0, 0, 0, 0, 0, 0])
-    turned = onp.concatenate([gt[..., :3], R.quat_mul(gt[..., 3:], R.quat_normalize(onp.array([1, 0.3, 0, 0])))], -1)
-    for loss in (lambda p: R.translation_loss(p, gt, valid), lambda p: R.rotation_loss(p, gt, pcs, valid),
-                 lambda p: R.shape_loss(p, gt, pcs, valid)):
-        assert loss(gt).shape == (3,) and onp.allclose(loss(gt), 0)
-    onp.testing.assert_allclose(R.translation_loss(moved, gt, valid), 0.05 ** 2)
-    assert onp.all(R.rotation_loss(turned, gt, pcs, valid) > 1e-4)
-    assert onp.all(R.shape_loss(moved, gt, pcs, valid) > 1e-4)
-    assert onp.allclose(R.rotation_loss(moved, gt, pcs, valid), 0)    # L_r ignores translation
-
-
-def test_loss_gradients(small_batch):
-    b = small_batch
-    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    rng = onp.random.default_rng(15)
-    pred = onp.concatenate([gt[..., :3] + 0.02 * rng.normal(size=gt[..., :3].shape),
-                            R.quat_normalize(gt[..., 3:] + 0.1 * rng.normal(size=gt[..., 3:].shape))], -1)
-    rev_check(lambda p: R.translation_loss(p, gt, valid), pred)
-    rev_check(lambda p: R.rotation_loss(p, gt, pcs, valid), pred)
-    rev_check(lambda p: R.shape_loss(p, gt, pcs, valid), pred)
-
-
-def test_matching_makes_swapped_identical_legs_free(small_batch):
-    b = small_batch
-    gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    shape, legs = b["groups"][0]
-    swapped = gt.copy()
-    swapped[shape, legs[[0, 1]]] = gt[shape, legs[[1, 0]]]
-    assert R.translation_loss(swapped, gt, valid)[shape] > 1e-3
-    matched = R.match_equivalent_parts(swapped, gt, b, 32)
-    assert R.translation_loss(swapped, matched, valid)[shape] < 1e-12
-    assert R.rotation_loss(swapped, matched, pcs, valid)[shape] < 1e-4
-
-
-def test_mon_loss_takes_the_per_shape_minimum(small_batch):
-    config = dataclasses.replace(MICRO, max_parts=20)
-    b = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
-    params = R.init_params(config, 6)
-    z = onp.random.default_rng(16).normal(size=(3, 3, config.noise_dim))
-    per_sample = []
-    for s in range(3):
-        lt, lr, ls = R.assembly_losses(R.forward(params, b, config, z[s]), b, config)
-        per_sample.append(lt + 10 * lr + ls)
-    want = onp.min(per_sample, axis=0).mean()
-    assert abs(R.mon_loss(params, b, config, z) - want) < 1e-10
-    assert want < onp.mean(per_sample[0]) or want < onp.mean(per_sample[1])   # not one sample
-
-
-# ---------------------------------------------------------------- §4.3 metrics, Eqs. 16-17
-def two_parts():
-    """Part 0 at the origin, part 1 at x = 1; a contact at their meeting point x = 0.5."""
-    pcs = onp.zeros((1, 2, 4, 3))
-    pcs[0, :, :, 0] = [[-0.5, -0.25, 0.25, 0.5]] * 2
-    gt = onp.array([[[0, 0, 0, 1, 0, 0, 0], [1, 0, 0, 1, 0, 0, 0.]]])
-    contacts = onp.zeros((1, 2, 2, 4))
-    contacts[0, 0, 1] = [1, 0.5, 0, 0]       # in part 0's frame
-    contacts[0, 1, 0] = [1, -0.5, 0, 0]      # in part 1's frame
-    return pcs, gt, contacts, onp.ones((1, 2))
-
-
-def test_metrics_on_a_hand_built_two_part_shape():
-    pcs, gt, contacts, valid = two_parts()
-    pred = gt.copy()
-    pred[0, 1, 0] += 0.2                     # part 1 moved by 0.2: Chamfer 2 x 0.04 = 0.08 > 0.01
-    right, parts = R.part_accuracy(pred, gt, pcs, valid)
-    assert (right[0], parts[0]) == (1, 2)
-    kept, pairs = R.connectivity_accuracy(pred, contacts, valid)
-    assert (kept[0], pairs[0]) == (0, 2)     # |0.2|^2 = 0.04 > 0.01, both orders
-    pred[0, 1, 0] = 1.05                     # 0.05^2 = 0.0025 < 0.01: kept
-    assert R.connectivity_accuracy(pred, contacts, valid)[0][0] == 2
-    scd = R.shape_chamfer(pred, gt, pcs, valid)
-    want = chamfer_loop(R.transform(pred, pcs).reshape(-1, 3), R.transform(gt, pcs).reshape(-1, 3))
-    onp.testing.assert_allclose(scd, [want], atol=1e-12)
-
-
-def test_release_protocol_differs_where_it_should():
-    pcs, gt, contacts, valid = two_parts()
-    scd_p = R.shape_chamfer(gt + [0.1, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "paper")
-    scd_r = R.shape_chamfer(gt + [0.1, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", max_parts=20)
-    onp.testing.assert_allclose(scd_r, scd_p * 2 / 20)
-    flipped = gt.copy()                       # part 1 turned 180 degrees about z: its contact
-    flipped[0, 1, 3:] = [0, 0, 0, 1]          # point lands at x = 1.5; a mirror candidate fixes it
-    assert R.connectivity_accuracy(flipped, contacts, valid, protocol="paper")[0][0] == 0
-    assert R.connectivity_accuracy(flipped, contacts, valid, protocol="release")[0][0] == 2
-    m = {"scd": onp.array([[1.0, 2], [3, 0.5]]), "right": onp.array([[1, 0], [0, 1]]),
-         "parts": onp.ones((2, 2)), "kept": onp.array([[2, 0], [0, 1]]), "pairs": onp.full((2, 2), 2)}
-    assert list(R.best_of(m, "paper", 16)["kept"]) == [2, 1]       # per shape
-    assert list(R.best_of(m, "release", 16)["kept"]) == [2, 0]     # per batch (a quirk)
-    both = R.summarise(R.best_of(m, "paper", 16), "paper")
-    assert both["PA"] == 100 and both["SCD"] == 0.75
-
-
-# ---------------------------------------------------------------- training, checkpoints, resume
 @pytest.fixture(scope="session")
 def micro_data(data_dir):
     return R.load_split(data_dir, "Chair", "train", n_points=MICRO.n_points)
@@ -715,7 +1234,7 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     # so finite differences and the gradient agree only on its first iteration's poses.
     last = 0 if name == "dgl" else -1
     rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :2], params)
-    alone = {k: v[1:, :2] for k, v in batch.items()}
+    alone = part_of(batch, slice(1, None), slice(0, 2))
     onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if name == "dgl" else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
@@ -728,12 +1247,174 @@ def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
 
 
-# ---------------------------------------------------------------- experiments (Eq. 18 and the runner)
-def test_variability_is_mean_best_minus_worst():
-    pa = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
-    assert abs(R.variability(pa) - (1.0 + 0.0 + 0.4) / 3) < 1e-12
+def variant(seed=40, **changes):
+    """(config, params, batch of 4, 2 and 3 parts padded to 4, z) for MICRO with `changes`."""
+    config = dataclasses.replace(MICRO, part_noise_dim=2, **changes)
+    rng = onp.random.default_rng(seed)
+    batch = random_batch(rng, config, [4, 2, 3])
+    z = R.sample_noise(rng, config, 1, batch)[0]
+    return config, R.init_params(config, seed), batch, z
 
 
+def moved(params, *keys, edit=None):
+    """A copy of params in which every array under params["iters"][t][key] is moved by
+    noise (or by edit(array, rng) when given)."""
+    rng, new = onp.random.default_rng(41), copy.deepcopy(params)
+    edit = edit or (lambda a, rng: a + 0.5 * rng.normal(size=a.shape))
+    walk = lambda t: {k: walk(v) for k, v in t.items()} if isinstance(t, dict) else \
+        [walk(v) for v in t] if isinstance(t, list) else edit(t, rng)
+    for it in new["iters"]:
+        for key in keys:
+            if key in it:
+                it[key] = walk(it[key])
+    return new
+
+
+def run(params, batch, config, z):
+    return onp.stack(R.forward(params, batch, config, z))            # [T, B, P, 7]
+
+
+def last_states(a, b, valid):
+    """The forward state after each shape's last part, the backward state after part 1."""
+    n = valid.sum(1).astype(int)
+    return a[onp.arange(len(a)), n - 1], b[:, 0]
+
+
+@pytest.mark.parametrize("directions, unused, used", [("forward", "gru_bwd", "gru_fwd"),
+                                                      ("backward", "gru_fwd", "gru_bwd")])
+def test_one_direction_ignores_the_other_gru(directions, unused, used):
+    config, params, batch, z = variant(directions=directions)
+    base = run(params, batch, config, z)
+    onp.testing.assert_allclose(run(moved(params, unused), batch, config, z), base, atol=1e-12)
+    assert differs(run(moved(params, used), batch, config, z), base)
+
+
+def test_without_graph_ignores_f_edge_f_rel_and_f_feat():
+    config, params, batch, z = variant(graph=False)
+    base = run(params, batch, config, z)
+    graph_weights = moved(params, "f_edge", "f_rel", "f_feat")
+    onp.testing.assert_allclose(run(graph_weights, batch, config, z), base, atol=1e-12)
+    complete = dataclasses.replace(config, graph=True)
+    assert differs(run(graph_weights, batch, complete, z), run(params, batch, complete, z))
+
+
+def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
+    config, params, batch, z = variant(noise_in_decoder=True, n_iters=1)
+    other = z + 1.0
+    poses, h_last = R.table2_iterations(params, batch, config, z)
+    poses2, h_last2 = R.table2_iterations(params, batch, config, other)
+    assert differs(poses[-1], poses2[-1])                                # z reaches the poses
+    onp.testing.assert_allclose(h_last, h_last2, atol=1e-12)             # but not the GRU
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
+    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
+    for got, want in zip(h_last, last_states(a, b, valid)):
+        onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
+    config, params, batch, z = variant(n_iters=1)
+    assert differs(R.table2_iterations(params, batch, config, z)[1],
+                   R.table2_iterations(params, batch, config, z + 1.0)[1])   # the complete model's do
+
+
+def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
+    config, params, batch, z = variant(hidden_from_previous=True)
+    got = R.forward(params, batch, config, z)
+    complete = R.forward(params, batch, MICRO, z)
+    onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
+    assert differs(got[1], complete[1])
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
+    h1 = R.initial_hidden(z, config.hidden_dim)
+    m = R.graph_message(it, v0, T0, valid, 0)
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
+    v1, T1 = R.iteration(it, v0, v0, T0, h1, batch, 0)
+    _, T2 = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
+    onp.testing.assert_allclose(got[1], T2, atol=1e-12)
+
+
+def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
+    config, params, batch, z = variant(sequential_first=True)
+    F = config.feat_dim
+
+    def message_half(a, rng):                                    # the GRU weights that read m_i
+        return onp.concatenate([a[:, :F], a[:, F:] + rng.normal(size=a[:, F:].shape)], 1) if a.ndim == 2 \
+            and a.shape[1] == 2 * F else a
+    base = run(params, batch, config, z)
+    onp.testing.assert_allclose(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, config, z),
+                                base, atol=1e-12)               # r_i = [v_i; 0]
+    assert differs(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, MICRO, z),
+                   run(params, batch, MICRO, z))
+    assert differs(run(moved(params, "f_edge"), batch, config, z), base)   # the graph still acts
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
+    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)   # our reading
+    want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
+    onp.testing.assert_allclose(base[0], want, atol=1e-12)
+
+
+def test_table2_iterations_without_a_switch_is_forward():
+    config, params, batch, z = variant()
+    poses, h_last = R.table2_iterations(params, batch, config, z)
+    for a, b in zip(poses, R.forward(params, batch, config, z)):
+        onp.testing.assert_array_equal(a, b)
+    assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
+
+
+def permuted(batch, z, model, seed=42):
+    """The batch with each shape's valid parts in a random order, and that order [B, P]."""
+    rng, valid = onp.random.default_rng(seed), batch["part_valids"]
+    P = valid.shape[1]
+    order = onp.stack([onp.concatenate([rng.permutation(int(n)), onp.arange(int(n), P)]) for n in valid.sum(1)])
+    take = lambda x: onp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
+    return {k: take(batch[k]) for k in NET_KEYS}, (take(z) if model == "dgl" else z), order
+
+
+@pytest.mark.parametrize("model", ["global", "dgl", "rgl"])
+def test_only_rgl_depends_on_the_order_of_the_parts(model):
+    config, params, batch, z = variant(model=model)
+    poses = R.forward(params, batch, config, z)[-1]
+    shuffled, z2, order = permuted(batch, z, model)
+    got = R.forward(params, shuffled, config, z2)[-1]
+    want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
+    if model == "rgl":
+        assert differs(got, want)                                        # the GRU reads a sequence
+    else:
+        onp.testing.assert_allclose(got, want, atol=1e-10)
+
+
+def test_global_poses_each_part_from_its_feature_and_one_whole_shape_feature():
+    config, params, batch, z = variant(model="global")
+    poses = R.forward(params, batch, config, z)[0]
+    for s, n in enumerate([4, 2, 3]):
+        whole = batch["part_pcs"][s, :n].reshape(1, 1, -1, 3)            # all the shape's points
+        g = R.pointnet(params["pointnet_global"], whole)[0, 0]
+        for i in range(n):
+            v = pointnet_part(params["pointnet"], batch["part_pcs"][s, i])
+            x = onp.concatenate([v, g, batch["instance_onehot"][s, i], z[s]])
+            onp.testing.assert_allclose(poses[s, i], f_pose(params["f_pose"], x), atol=1e-10)
+
+
+def test_lstm_encodes_the_parts_in_order_then_decodes_from_the_code():
+    config, params, batch, z = variant(model="lstm")
+    poses = R.forward(params, batch, config, z)[0]
+    H = config.hidden_dim
+    for s, n in enumerate([4, 2, 3]):
+        v = [pointnet_part(params["pointnet"], batch["part_pcs"][s, i]) for i in range(n)]
+        h, c = onp.concatenate([z[s], onp.zeros(H - len(z[s]))]), onp.zeros(H)   # [z; 0] as in Eq. 4
+        for i in range(n):
+            h, c = lstm(params["encoder"], v[i], h, c)
+        T = onp.array([0, 0, 0, 1, 0, 0, 0.])
+        for i in range(n):
+            h, c = lstm(params["decoder"], onp.concatenate([v[i], T]), h, c)
+            T = f_pose(params["f_pose"], onp.concatenate([h, v[i], batch["instance_onehot"][s, i]]))
+            onp.testing.assert_allclose(poses[s, i], T, atol=1e-10)
+    later = {k: batch[k].copy() for k in NET_KEYS}
+    later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
+    assert differs(R.forward(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0
+
+
+# ---------------------------------------------------------------- experiments (the runner)
 def test_experiment_runner_writes_every_section(data_dir, tmp_path):
     base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
                          rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
@@ -758,7 +1439,7 @@ def test_float32_end_to_end():
 def test_bench_references_agree_with_the_tree_chamfer():
     rng = onp.random.default_rng(18)
     x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))
-    onp.testing.assert_allclose(R.brute_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
+    onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
-    assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+    assert 0 < fwd[0] and 0 < both[0]

@@ -1,26 +1,47 @@
-"""rgl_min: RGL-NET in one NumPy + autograd file.
+"""rgl_min: RGL-NET in one NumPy + autograd file, to be read beside the paper.
 
 "RGL-NET: A Recurrent Graph Learning Framework for Progressive Part Assembly"
-(Harish, Nagar, Raman; WACV 2022), written to be read beside the paper.
+(Harish, Nagar, Raman; WACV 2022). Given the point clouds of a shape's parts, each in
+its own canonical frame, predict every part's pose so that the parts assemble.
 
-Pipeline. Each part's point cloud, in its own canonical frame, is encoded by a
-shared PointNet into v_i(0). Three iterations then refine every part's pose T_i:
-a graph over all part pairs exchanges edge messages e_ij (Eq. 1) weighted by
-relation weights w_ij computed from the current poses (Eqs. 2-3); a bidirectional
-GRU walks the parts in order, seeded with noise (Eqs. 4-8), so each placement
-knows the parts before and after it; its outputs become the new part features
-(Eq. 9) from which a decoder regresses each pose (Eq. 10). Training uses
-Chamfer-based losses (Eqs. 11-15); evaluation uses part and connectivity
-accuracy (Eqs. 16-17).
+Pipeline. A shared PointNet encodes each part into v_i(0). Three iterations then refine
+every part's pose T_i: a graph over all part pairs exchanges edge messages e_ij (Eq. 1)
+weighted by relation weights w_ij computed from the current poses (Eqs. 2-3); a
+bidirectional GRU walks the parts in order, seeded with noise (Eqs. 4-8), so each
+placement knows the parts before and after it; its outputs become the new part features
+(Eq. 9) from which a decoder regresses each pose (Eq. 10). Training minimises
+Chamfer-based losses (Eqs. 11-15); evaluation counts placed parts and kept contacts
+(Eqs. 16-17) and the spread over noise samples (Eq. 18).
 
-Symbols (shapes in docstrings use them):
+Contents (search for the banner text; Parts 1-3 are the whole paper method):
+    PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
+                                    PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
+    PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
+    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18 | mean-pose baseline
+    APPENDIX A  data files and checkpoints (not in the paper)
+    APPENDIX B  the synthetic data generator (not in the paper)
+    APPENDIX C  Table 1 baselines and the Table 2 variants
+    APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
+    APPENDIX E  bench (not in the paper)
+    APPENDIX F  speed-ups: primitives with hand-written gradients (not in the paper)
+    APPENDIX G  figures and the command line (not in the paper)
+
+Sizes (docstrings give shapes with them):
     B  shapes in a batch          P  parts per shape (padded to the batch's max)
     N  points per part            F  part feature width (paper 256)
-    H  GRU hidden width (256)     Z  noise width (noise_dim)
-A pose is [c (3), q (4)]: translation, then a unit quaternion, scalar first (w, x, y, z).
+    H  GRU hidden width (256)     Z  noise width (noise_dim)      S  noise samples
+Paper symbol -> code:
+    P_i -> part_pcs[:, i]   v_i(0) -> v0   v_i(t) -> v   e_ij -> e   w_ij -> w   m_i -> m
+    r_i = [v_i; m_i] -> r   h_i / g_i (forward / backward GRU states; h_1 = g_N = [z; 0]) -> h / g, h1
+    a_i / b_i (their outputs) -> a / b   T_i(t) -> pose [.., 7] = [c (3), q (4)], q scalar first
+    f_edge, f_feat, f_rel, f_concat, f_pose -> params["iters"][t]["f_edge"] ...;
+    f_hidden = f_out = one GRU cell -> params["iters"][t]["gru_fwd"] / ["gru_bwd"]
+    iteration t = 0, 1, 2 in code is the paper's t = 1, 2, 3 (T(0) is the start pose).
+`np` is autograd's traced numpy (differentiable), `onp` plain numpy (never traced),
+`getval(x)` the plain value inside a traced array.
 
 Commands:
-    python rgl_min.py train --tiny        # train on data_sample/ Chair in about a minute
+    python rgl_min.py train --tiny        # train on data_sample/ Chair in under a minute
     python -m pytest -q                   # the tests
 """
 import argparse
@@ -50,9 +71,12 @@ from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
 
 
-# ----------------------------------------------------------------------------
-# Config and parameters
-# ----------------------------------------------------------------------------
+# ======================================================================================
+# PART 1  THE MODEL (§3)
+# Read Parts 1-3 beside the paper: they are its whole method.
+# ======================================================================================
+
+# ---- Config and parameters -----------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Every setting of the network; the defaults are the paper's sizes."""
@@ -68,10 +92,10 @@ class Config:
     noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128)
     max_parts: int = 20                       # loaders skip larger shapes; width of the instance one-hot
     dtype: str = "float32"                    # "float64" for gradient checks
-    w_trans: float = 1.0                      # weight of L_t (Eq. 11), as released
-    w_rot: float = 10.0                       # weight of L_r (Eq. 12), as released
+    w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
+    w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 13)
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11)
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
@@ -80,10 +104,11 @@ class Config:
     weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
     match_points: int = 100                   # points per part for matching equivalent parts, as released
+    # Not the paper's network: the Table 1 baselines and the Table 2 variants (appendix C).
     model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
     directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
-    hidden_from_previous: bool = False        # Table 2: h(0) of iteration t > 0 = last hidden of t - 1
-    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h(0) = 0
+    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
+    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
     part_noise_dim: int = 16                  # dgl: per-part noise of its pose decoder, as released
@@ -95,12 +120,12 @@ class Config:
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
-                             f"{self.hidden_dim} (h(0) = [z; 0], Eq. 4)")
+                             f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
 
     @classmethod
     def tiny(cls, **changes):
         """A small CPU preset: the same architecture with narrower layers and 64 points per
-        part, trained for 200 steps of 4 shapes (about a minute on 2 cores). Chosen on the
+        part, trained for 200 steps of 4 shapes (under a minute on 2 cores). Chosen on the
         val split: lr 3e-3 (val PA 68 % against 62 % with the release's 1e-3 at 200 steps);
         one noise sample per shape (mon = 1) as the min-of-N loss would double the time."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
@@ -131,7 +156,8 @@ def init_gru(rng, n_in, hidden, dtype, gates=3):
 
 
 def init_iteration(rng, c, t):
-    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0)."""
+    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0).
+    NOTE: every iteration has its own f_feat and f_concat; the release shares one of each."""
     F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
     it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
           "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
@@ -162,9 +188,7 @@ def init_params(config, seed=0):
     return params
 
 
-# ----------------------------------------------------------------------------
-# Quaternions and poses (scalar first, like the PartNet poses)
-# ----------------------------------------------------------------------------
+# ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
 def quat_mul(q, r):
     """Hamilton product q * r of quaternions [..., 4] (w, x, y, z)."""
     w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -197,7 +221,8 @@ QUAT_TO_MATRIX = rotation_tensor()
 
 
 def quat_to_matrix(q):
-    """Rotation matrix of a unit quaternion: [..., 4] -> [..., 3, 3] (one einsum, see above)."""
+    """Rotation matrix of a unit quaternion: [..., 4] -> [..., 3, 3], R_ij = sum_kl C_ijkl q_k q_l
+    with C = rotation_tensor() (one einsum: faster to trace than the nine entries written out)."""
     return np.einsum("...k,...l,ijkl->...ij", q, q, QUAT_TO_MATRIX.astype(getval(q).dtype))
 
 
@@ -208,7 +233,8 @@ def quat_rotate(q, points):
 
 
 def identity_pose(shape, dtype="float64"):
-    """T(0): translation 0 and quaternion (1, 0, 0, 0). Returns [*shape, 7]."""
+    """T(0): translation 0 and quaternion (1, 0, 0, 0), as the paper's T_k(0)(P_k) = P_k.
+    Returns [*shape, 7]. NOTE: the release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
     return onp.broadcast_to(onp.array([0, 0, 0, 1, 0, 0, 0], dtype), tuple(shape) + (7,)).copy()
 
 
@@ -217,9 +243,51 @@ def transform(pose, points):
     return quat_rotate(pose[..., 3:], points) + pose[..., None, :3]
 
 
-# ----------------------------------------------------------------------------
-# Chamfer distance (Eq. 14): neighbours from a k-d tree, distances traced by autograd
-# ----------------------------------------------------------------------------
+# ---- Chamfer distance (Eq. 14): the plain one, and neighbours from a k-d tree --------
+def valid_mean(values, mask, axis=-1):
+    """Mean of values over `axis` counting only entries where mask is 1 (0 if none).
+    Every loss averages over valid parts through it: [B, P] x [B, P] -> [B]."""
+    return np.sum(values * mask, axis=axis) / np.maximum(np.sum(mask, axis=axis), 1)
+
+
+def chamfer_reference(x, y, x_valid=None, y_valid=None):
+    """Eq. 14 as written, from all pairwise squared distances: x [..., N, 3], y [..., M, 3] -> [...].
+
+    d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2 in the paper.
+    NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
+    Masks x_valid [..., N], y_valid [..., M] (1 = real point) keep padded points out.
+    The plain version: `chamfer` below computes the same with a k-d tree (tested equal)."""
+    xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
+    yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
+    d = np.sum((x[..., :, None, :] - y[..., None, :, :]) ** 2, axis=-1)    # [..., N, M]
+    x_to_y = np.min(d + 1e30 * (1 - yv[..., None, :]), axis=-1)           # [..., N]: padded y never nearest
+    y_to_x = np.min(d + 1e30 * (1 - xv[..., :, None]), axis=-2)           # [..., M]
+    return valid_mean(x_to_y, xv) + valid_mean(y_to_x, yv)
+
+
+def chamfer(x, y, x_valid=None, y_valid=None):
+    """Eq. 14, the Chamfer distance used everywhere (x [..., N, 3], y [..., M, 3] -> [...]):
+    chamfer_reference's values, with each point's nearest neighbour found by one k-d tree
+    (nearest_valid) and the distances |x - y_nn|^2 traced by autograd. Same masks; every
+    pair needs a valid point on both sides. Tested equal to chamfer_reference."""
+    lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
+    xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
+    xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
+    yv = onp.ones(yf.shape[:2]) if y_valid is None else onp.reshape(y_valid, (-1, M))
+    if onp.any((xv.sum(1) > 0) != (yv.sum(1) > 0)):
+        raise ValueError("chamfer: a pair has valid points on one side only")
+    xv, yv = xv.astype(getval(x).dtype), yv.astype(getval(y).dtype)
+    d = one_way_chamfer(xf, yf, xv, yv) + one_way_chamfer(yf, xf, yv, xv)
+    return np.reshape(d, lead)
+
+
+def one_way_chamfer(x, y, x_valid, y_valid):
+    """mean over valid x of min over valid y of |x - y|^2; x [K, N, 3], y [K, M, 3] -> [K]."""
+    idx = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), y_valid)
+    near = take_rows(np.reshape(y, (-1, 3)), idx)              # [K, N, 3] nearest points (appendix F)
+    return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
+
+
 def nearest_valid(x, y, y_valid):
     """For each point of x, the flat index into y.reshape(-1, 3) of its nearest valid point
     of y in the same pair. Raw arrays x [K, N, 3], y [K, M, 3], y_valid [K, M] -> [K, N].
@@ -239,59 +307,10 @@ def nearest_valid(x, y, y_valid):
     return keep[j].reshape(x.shape[:2])
 
 
-def valid_mean(values, mask, axis=-1):
-    """Mean of values over `axis` counting only entries where mask is 1 (0 if none).
-    Every loss averages over valid parts through it: [B, P] x [B, P] -> [B]."""
-    return np.sum(values * mask, axis=axis) / np.maximum(np.sum(mask, axis=axis), 1)
-
-
-@primitive
-def take_rows(a, idx):
-    """a[idx] for a [M, 3] and integer idx of any shape -> [*idx.shape, 3]."""
-    return a[idx]
-
-
-def take_rows_vjp(ans, a, idx):
-    """Scatter-add the gradient back to the rows (bincount: faster than np.add.at)."""
-    flat = idx.reshape(-1)
-    return lambda g: onp.stack([onp.bincount(flat, g[..., k].reshape(-1), len(a)) for k in range(3)],
-                               axis=-1).astype(g.dtype)
-
-
-defvjp(take_rows, take_rows_vjp)
-
-
-def one_way_chamfer(x, y, x_valid, y_valid):
-    """mean over valid x of min over valid y of |x - y|^2; x [K, N, 3], y [K, M, 3] -> [K]."""
-    idx = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), y_valid)
-    near = take_rows(np.reshape(y, (-1, 3)), idx)              # [K, N, 3] nearest points
-    return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
-
-
-def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14: Chamfer distance between point sets x [..., N, 3] and y [..., M, 3] -> [...].
-
-    The paper writes sums, d(S, S*) = sum_x min_y |x-y|^2 + sum_y min_x |x-y|^2.
-    NOTE: as the release does, we use means (mean_x min_y + mean_y min_x): the 0.01
-    thresholds of PA and CA (Eqs. 16-17) assume the mean form. Masks x_valid [..., N],
-    y_valid [..., M] (1 = real point) keep padded points out: never neighbours, never
-    counted. Every pair needs a valid point on both sides."""
-    lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
-    xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
-    xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
-    yv = onp.ones(yf.shape[:2]) if y_valid is None else onp.reshape(y_valid, (-1, M))
-    if onp.any((xv.sum(1) > 0) != (yv.sum(1) > 0)):
-        raise ValueError("chamfer: a pair has valid points on one side only")
-    xv, yv = xv.astype(getval(x).dtype), yv.astype(getval(y).dtype)
-    d = one_way_chamfer(xf, yf, xv, yv) + one_way_chamfer(yf, xf, yv, xv)
-    return np.reshape(d, lead)
-
-
-# ----------------------------------------------------------------------------
-# §3.1 Graph backbone: PointNet encoder, edge messages (Eq. 1), attention (Eqs. 2-3)
-# ----------------------------------------------------------------------------
+# ---- §3.1 PointNet encoder: v_i(0) ---------------------------------------------------
 def relu(x):
-    return x * (getval(x) > 0)                                 # its VJP: g times a fixed mask
+    """max(x, 0), written x * (x > 0) so that its gradient is g times that fixed mask."""
+    return x * (getval(x) > 0)
 
 
 def sigmoid(x):
@@ -313,33 +332,17 @@ def mlp(layers, x, last_relu=True):
     return x
 
 
-@primitive
-def max_pool(x):
-    """Max over the points axis: [..., N, C] -> [..., C]."""
-    return onp.max(x, axis=-2)
-
-
-def max_pool_vjp(ans, x):
-    """The gradient goes to the maximal point (the first one where several tie)."""
-    def vjp(g):
-        out = onp.zeros_like(x)
-        onp.put_along_axis(out, onp.argmax(x, axis=-2)[..., None, :], g[..., None, :], axis=-2)
-        return out
-    return vjp
-
-
-defvjp(max_pool, max_pool_vjp)
-
-
 def pointnet(params, part_pcs):
-    """v_i(0): shared per-point MLP, max-pool over points, linear. [B, P, N, 3] -> [B, P, F].
+    """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
 
+    max_pool is np.max(x, axis=-2) with a faster gradient (appendix F, tested equal).
     NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
     prediction never depends on its batch-mates or on padding."""
     per_point = mlp(params[:-1], part_pcs)                     # [B, P, N, 1024]
     return relu(linear(params[-1], max_pool(per_point)))       # [B, P, F]
 
 
+# ---- Eq. 1: edge messages e_ij -------------------------------------------------------
 def pair_mlp(layers, v, last_relu=True):
     """An MLP on every concatenated pair [v_i; v_j]: [B, P, D] -> [B, P, P, out].
 
@@ -355,19 +358,22 @@ def pair_mlp(layers, v, last_relu=True):
 
 
 def edge_messages(params, v):
-    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F]."""
+    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F].
+    NOTE: no BatchNorm in f_edge (the release has it), as in the PointNet."""
     return pair_mlp(params, v)
 
 
+# ---- Eqs. 2-3: relation weights w_ij and the attention-weighted message m_i ----------
 def pose_features(params, poses):
     """Eq. 3 (first half): f_i = f_feat(T_i), pose [B, P, 7] -> [B, P, 128]."""
     return mlp(params, poses)
 
 
 def relation_weights(params, feats):
-    """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])). feats [B, P, C] -> [B, P, P].
+    """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
 
-    At iteration 0 there are no poses yet and w(0) = 1 (see forward)."""
+    NOTE: the sigmoid is the release's (the paper names no squashing); the release feeds
+    [f_j; f_i]. At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
     return sigmoid(pair_mlp(params, feats, last_relu=False)[..., 0])
 
 
@@ -380,103 +386,66 @@ def aggregate_messages(e, w, valid):
     return np.einsum("bij,bijf->bif", wv, e) / (np.sum(wv, axis=2)[..., None] + 1e-6)
 
 
-# ----------------------------------------------------------------------------
-# §3.2 Progressive encoding: a bidirectional GRU over the parts (Eqs. 4-8)
-# ----------------------------------------------------------------------------
-def gru_gates(W_hh_T, b_hh, gx, h):
-    """One GRU step in raw numpy (the equations are in gru_cell's docstring): r, z, n,
-    W_hn h + b_hn and h'. gx = [W_ir x + b_ir; W_iz x + b_iz; W_in x + b_in] [..., B, 3H];
-    h [..., B, H]; W_hh transposed [..., H, 3H]; leading dims index stacked directions."""
-    x_r, x_z, x_n = onp.split(gx, 3, axis=-1)
-    h_r, h_z, h_n = onp.split(onp.matmul(h, W_hh_T) + b_hh[..., None, :], 3, axis=-1)
-    r, z = expit(x_r + h_r), expit(x_z + h_z)
-    n = onp.tanh(x_n + r * h_n)
-    return r, z, n, h_n, n + z * (h - n)                       # n + z (h - n) = (1 - z) n + z h
+def graph_message(params, v, pose, valid, t):
+    """Eqs. 1-3: the attention-weighted message m_i over all part pairs. -> [B, P, F].
+    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]."""
+    e = edge_messages(params["f_edge"], v)                     # [B, P, P, F]   Eq. 1
+    if t == 0:
+        w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
+    else:                                                      # Eq. 3
+        w = relation_weights(params["f_rel"], pose_features(params["f_feat"], pose))
+    return aggregate_messages(e, w, valid)                     # Eq. 2
 
 
-@primitive
-def gru_update(W_hh_T, b_hh, gx, h):
-    """The GRU recurrence as one autograd primitive -> h' [..., B, H]. Its hand-written
-    gradient (gru_update_vjp, checked by check_grads in the tests) replaces the 18 traced
-    operations of a step, which made the recurrence half of autograd's graph."""
-    return gru_gates(W_hh_T, b_hh, gx, h)[-1]
-
-
-def sum_to(x, ndim):
-    """Sum the leading axes that broadcasting added: x [..., *rest] -> ndim axes."""
-    return onp.sum(x, axis=tuple(range(x.ndim - ndim))) if x.ndim > ndim else x
-
-
-def gru_update_vjp(argnums, ans, args, kwargs):
-    """d(loss)/d(W_hh_T, b_hh, gx, h) of gru_update from the gradient g of h'."""
-    W, b, gx, h = args
-    r, z, n, h_n, _ = gru_gates(W, b, gx, h)
-
-    def vjp(g):
-        d_an = g * (1 - z) * (1 - n ** 2)                      # through n = tanh(a_n)
-        d_ar = d_an * h_n * r * (1 - r)                        # through r = s(a_r)
-        d_az = g * (h - n) * z * (1 - z)                       # through z = s(a_z)
-        d_gh = onp.concatenate([d_ar, d_az, d_an * r], axis=-1)   # d(h W_hh^T + b_hh)
-        grads = (sum_to(onp.matmul(onp.swapaxes(h, -1, -2), d_gh), W.ndim), sum_to(d_gh.sum(-2), b.ndim),
-                 onp.concatenate([d_ar, d_az, d_an], axis=-1), g * z + onp.matmul(d_gh, onp.swapaxes(W, -1, -2)))
-        return tuple(grads[k] for k in argnums)
-    return vjp
-
-
-defvjp_argnums(gru_update, gru_update_vjp)
-
-
-def gru_cell(p, x, h):
-    """One step of PyTorch's nn.GRU (the cell of Eqs. 5-8), with its weight layout.
-
-    p = {"W_ih": [3H, D], "W_hh": [3H, H], "b_ih": [3H], "b_hh": [3H]}, gate rows r, z, n:
-    r = s(W_ir x + b_ir + W_hr h + b_hr), z = s(W_iz x + b_iz + W_hz h + b_hz),
-    n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), h' = (1 - z) * n + z * h.
-    x [B, D], h [B, H] -> h' [B, H]."""
-    gx = np.matmul(x, p["W_ih"].T) + p["b_ih"]                 # [B, 3H], gates r, z, n
-    return gru_update(p["W_hh"].T, p["b_hh"], gx, h)
-
-
+# ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
-    """Eq. 4: h(0) = [z; 0], the same for both directions. z [B, Z] -> [B, H].
+    """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
 
     NOTE: the release puts the zeros first and the noise last; we follow the paper."""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
 
 
-def progressive_encoder(params, r, valid, h0):
-    """Eqs. 5-8: bidirectional GRU over the part sequence r_i = [v_i; m_i].
+def gru_cell(p, x, h):
+    """Eqs. 5-8: f_hidden = f_out, one step of a GRU cell (PyTorch's nn.GRU, its layout).
 
-    Eq. 5, Eq. 6: the forward GRU reads parts 1..n, a_i = GRU_fwd(r_i, a_{i-1}), a_0 = h(0).
-    Eq. 7, Eq. 8: the backward GRU reads n..1,  b_i = GRU_bwd(r_i, b_{i+1}), b_{n+1} = h(0).
-    Padding behaves as PyTorch's packed sequences: a padded slot never changes a valid
-    part's output, and each shape's backward pass starts at its own last valid part.
-    params has "gru_fwd" and "gru_bwd"; r [B, P, D], valid [B, P], h0 [B, H] (or [2, B, H],
-    one per direction) -> a [B, P, H], b [B, P, H] (0 at padded parts).
-
-    Both directions run in one loop, stacked on a leading axis of 2 (the backward one
-    reads the parts reversed), and their input projections are hoisted out of it. The
-    per-step pieces come from np.split, whose gradient is one concatenation."""
-    P = r.shape[1]
-    d = [params["gru_fwd"], params["gru_bwd"]]
-    stack = lambda k: np.stack([d[0][k], d[1][k]])             # [2, ...]
-    seqs = np.stack([r, r[:, ::-1]])                           # [2, B, P, D]
-    gx = np.einsum("kbpd,kgd->pkbg", seqs, stack("W_ih")) + stack("b_ih")[:, None, :]  # [P, 2, B, 3H]
-    steps = np.split(gx, P, axis=0)                            # P x [1, 2, B, 3H]
-    masks = onp.stack([valid, valid[:, ::-1]]).transpose(2, 0, 1)[:, None, :, :, None] > 0  # [P, 1, 2, B, 1]
-    W_hh_T, b_hh = np.swapaxes(stack("W_hh"), 1, 2), stack("b_hh")   # [2, H, 3H], [2, 3H]
-    h, outs = (np.stack([h0, h0]) if h0.ndim == 2 else h0)[None], []   # [1, 2, B, H]
-    for t in range(P):
-        h = np.where(masks[t], gru_update(W_hh_T, b_hh, steps[t], h), h)   # padding keeps h
-        outs.append(h)
-    out = np.concatenate(outs, axis=0) * masks[:, 0]           # [P, 2, B, H]
-    return np.swapaxes(out[:, 0], 0, 1), np.swapaxes(out[::-1, 1], 0, 1)
+    p = {"W_ih": [3H, D], "W_hh": [3H, H], "b_ih": [3H], "b_hh": [3H]}, gate rows r, z, n:
+        r  = sigmoid(W_ir x + b_ir + W_hr h + b_hr)
+        z  = sigmoid(W_iz x + b_iz + W_hz h + b_hz)
+        n  = tanh(W_in x + b_in + r * (W_hn h + b_hn))
+        h' = (1 - z) * n + z * h
+    x [B, D], h [B, H] -> h' [B, H]: the new state is also the output.
+    They run as gru_step, one primitive with a hand-written gradient (appendix F), whose
+    forward pass is gru_gates: the same four lines in plain numpy (tested equal)."""
+    return gru_step(p["W_ih"], p["b_ih"], p["W_hh"], p["b_hh"], x, h)
 
 
-# ----------------------------------------------------------------------------
-# Pose decoder (Eqs. 9-10) and the whole network
-# ----------------------------------------------------------------------------
+def progressive_encoder(params, r, valid, h1):
+    """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
+
+        forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eqs. 5, 7)
+        backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eqs. 6, 8)
+    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one
+    cell). A padded part leaves the state alone, as PyTorch's packed sequences do, so
+    each shape's backward walk starts at its own last part n.
+    params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h1 [B, H]
+    (or a pair (h_1, g_n), one per direction) -> a [B, P, H], b [B, P, H] (0 at padding)."""
+    h, g = h1 if isinstance(h1, tuple) else (h1, h1)
+    fwd, bwd = ({k: v for k, v in params[d].items()} for d in ("gru_fwd", "gru_bwd"))  # (untraced lookups)
+    keep = valid[..., None] > 0                                # [B, P, 1]
+    B, P, D = r.shape
+    ri = [np.reshape(x, (B, D)) for x in np.split(r, P, axis=1)]   # r_i [B, D] (split: a cheap gradient)
+    a, b = [], []
+    for i in range(P):                                         # forward: parts 1 .. n
+        h = np.where(keep[:, i], gru_cell(fwd, ri[i], h), h)
+        a.append(h)
+    for i in reversed(range(P)):                               # backward: parts n .. 1
+        g = np.where(keep[:, i], gru_cell(bwd, ri[i], g), g)
+        b.insert(0, g)
+    return np.stack(a, axis=1) * keep, np.stack(b, axis=1) * keep
+
+
+# ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
 def f_concat(params, a, b):
     """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]), one linear layer. [B, P, H] x 2 -> [B, P, F]."""
     return linear(params, np.concatenate([a, b], axis=-1))     # [B, P, 2H] -> [B, P, F]
@@ -486,15 +455,16 @@ def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
 
     v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise
-    [B, P, Z] only in the Table 2 variant (and B-DGL) that feeds noise to the decoder.
-    Translation = tanh(linear); quaternion = linear + (1, 0, 0, 0), normalised.
+    [B, P, Z] only for the variants that feed noise to the decoder (appendix C).
     NOTE: the instance one-hot input is the release's, not the paper's."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
 
 
 def pose_head(params, x):
-    """f_pose's layers on its input x [B, P, D] -> poses [B, P, 7]."""
+    """f_pose's layers on its input x [B, P, D] -> poses [B, P, 7].
+    NOTE: the paper does not give f_pose's layers; the tanh and the + (1, 0, 0, 0) are the
+    release's, which also initialises the quaternion layer's bias to zero (ours: like every bias)."""
     h = relu(linear(params["hidden"], x))
     trans = np.tanh(linear(params["trans"], h))                # [B, P, 3]
     unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
@@ -502,187 +472,58 @@ def pose_head(params, x):
     return np.concatenate([trans, quat], axis=-1)
 
 
-def graph_message(params, v, pose, valid, t):
-    """Eqs. 1-3: the attention-weighted message m_i over all part pairs. -> [B, P, F]."""
-    e = edge_messages(params["f_edge"], v)                     # [B, P, P, F]
-    if t == 0:
-        w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
-    else:
-        w = relation_weights(params["f_rel"], pose_features(params["f_feat"], pose))
-    return aggregate_messages(e, w, valid)
-
-
-def last_hidden(a, b, valid):
-    """The GRUs' final states, [2, B, H]: forward after each shape's last part, backward after part 1."""
-    last = valid - onp.concatenate([valid[:, 1:], onp.zeros_like(valid[:, :1])], axis=1)  # [B, P]
-    return np.stack([np.einsum("bp,bph->bh", last, a), b[:, 0]])
-
-
-def iteration(params, v, v0, pose, h0, batch, t, config, noise=None):
-    """One iteration t: Eqs. 1-3, then 4-8, then 9-10 -> (v(t+1), T(t+1), last hidden [2, B, H]).
-    The config's Table 2 switches (directions, graph, sequential_first) change it here."""
-    valid = batch["part_valids"]
-    m = graph_message(params, v, pose, valid, t) if config.graph and not config.sequential_first else 0 * v
-    r = np.concatenate([v, m], axis=-1)                        # [B, P, 2F], paper order
-    # NOTE: the release concatenates [m_i; v_i]; the paper's r_i = [v_i; m_i] is used here.
-    a, b = progressive_encoder(params, r, valid, h0)
-    a, b = a * (config.directions != "backward"), b * (config.directions != "forward")
-    v_new = f_concat(params["f_concat"], a, b)
-    if config.sequential_first:                                # NOTE: our reading of the variant:
-        v_new = graph_message(params, v_new, pose, valid, t)   # the message over the GRU's outputs
-    pose = pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"], noise)
-    return v_new, pose, last_hidden(a, b, valid)
+# ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
+def iteration(params, v, v0, pose, h1, batch, t):
+    """One iteration t of §3 (Eqs. 1-10): part features v(t) and poses T(t) -> v(t+1), T(t+1).
+    params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H] (Eq. 4)."""
+    m = graph_message(params, v, pose, batch["part_valids"], t)            # Eqs. 1-3
+    # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
+    r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
+    a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
+    v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
+    return v_new, pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])  # Eq. 10
 
 
 def forward(params, batch, config, z):
-    """RGL-NET: part points -> the poses after each of the n_iters iterations.
+    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
 
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts];
-    z [B, Z] noise (drawn once, reused by every iteration). Returns a list of [B, P, 7].
-    config.model picks a baseline instead (B-DGL, B-Global, B-LSTM)."""
-    if config.model != "rgl":
-        return BASELINES[config.model](params, batch, config, z)
-    return run_iterations(params, batch, config, z)[0]
-
-
-def run_iterations(params, batch, config, z):
-    """RGL-NET's iterations -> (poses after each, the last iteration's GRU states [2, B, H])."""
-    pcs = batch["part_pcs"]
-    v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    h0 = initial_hidden(z * (not config.noise_in_decoder), config.hidden_dim)   # [B, H]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1)) if config.noise_in_decoder else None  # [B, P, Z]
-    v, pose = v0, identity_pose(pcs.shape[:2], config.dtype)   # T(0) = identity
-    poses = []
-    for t in range(config.n_iters):
-        v, pose, h_last = iteration(params["iters"][t], v, v0, pose, h0, batch, t, config, noise)
-        h0 = h_last if config.hidden_from_previous else h0
-        poses.append(pose)
-    return poses, h_last
-
-
-# ----------------------------------------------------------------------------
-# Baselines of Table 1: B-DGL, B-Global, B-LSTM (B-Complement needs a retrieval database)
-# ----------------------------------------------------------------------------
-def init_dgl(rng, c):
-    """B-DGL: per iteration f_edge, a node update MLP([m; v]), f_feat, f_rel (and a second
-    relation MLP for the odd iterations), a pose decoder with per-part noise."""
-    F, dt = c.feat_dim, c.dtype
-    return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
-                       "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
-                       "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
-                       "f_rel": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
-                       "f_rel2": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
-                       "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
-                      for _ in range(5)]}
-
-
-def pool_equivalent(x, geo, valid):
-    """Max of x [B, P, C] over each part's class of equivalent parts (B-DGL's odd iterations)."""
-    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]
-    spread = np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None]   # [B, P, P, C]
-    return max_pool(spread)                                                # [B, P, C]
-
-
-def forward_dgl(params, batch, config, z):
-    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning"), as REFERENCE.md
-    describes the release: 5 iterations of messages (Eqs. 1-3) and a node update
-    v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
-    without gradient, are max-pooled over equivalent parts and f_rel2 is used.
-    z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
-    pcs, valid, geo = batch["part_pcs"], batch["part_valids"], batch["geo_part_ids"]
-    v0 = pointnet(params["pointnet"], pcs)
-    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
-    for t, it in enumerate(params["iters"]):
-        odd = t % 2 == 1
-        edges_from = pool_equivalent(getval(v), geo, valid) if odd else v
-        e = edge_messages(it["f_edge"], edges_from)
-        feats = pose_features(it["f_feat"], pose)
-        feats = pool_equivalent(feats, geo, valid) if odd else feats
-        w = relation_weights(it["f_rel2" if odd else "f_rel"], feats) if t else onp.ones(e.shape[:3])
-        m = aggregate_messages(e, w, valid)
-        v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
-        pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
+    z [B, Z] noise. Returns a list of n_iters arrays [B, P, 7]. A baseline or a Table 2
+    variant in the config runs its own forward pass instead (appendix C)."""
+    if config.model != "rgl" or is_variant(config):
+        return VARIANT_FORWARD[config.model](params, batch, config, z)
+    v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
+    h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
+    # NOTE: one z per shape, drawn once and reused by every iteration, as in the release.
+    v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []    # T(0) = identity
+    for t, p in enumerate(params["iters"]):                               # NOTE: own weights per iteration
+        v, pose = iteration(p, v, v0, pose, h1, batch, t)
         poses.append(pose)
     return poses
 
 
-def init_global(rng, c):
-    """B-Global: a second PointNet for the global feature and one pose regressor."""
-    F = c.feat_dim
-    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths + (F,), c.dtype),
-            "f_pose": init_pose_head(rng, 2 * F + c.max_parts + c.noise_dim, c)}
+# ======================================================================================
+# PART 2  TRAINING (§4.2)
+# ======================================================================================
 
-
-def forward_global(params, batch, config, z):
-    """B-Global: one PointNet feature of all the shape's parts' points together (the max over
-    points is the max over the parts' own maxima, padded parts left out), concatenated with
-    each part's feature, its instance one-hot and the noise, regresses each pose in one go."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    layers = params["pointnet_global"]
-    per_part = max_pool(mlp(layers[:-1], pcs))                 # [B, P, C]: each part's maximum
-    whole = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))   # [B, C]: over valid parts
-    g = relu(linear(layers[-1], whole))[:, None] * onp.ones((1, pcs.shape[1], 1))   # [B, P, F]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1))        # [B, P, Z]
-    return [pose_head(params["f_pose"], np.concatenate([v, g, batch["instance_onehot"], noise], -1))]
-
-
-def init_lstm(rng, c):
-    """B-LSTM: an encoder and a decoder LSTM (PyTorch nn.LSTM layout, gates i, f, g, o)."""
-    F, H = c.feat_dim, c.hidden_dim
-    return {"encoder": init_gru(rng, F, H, c.dtype, gates=4), "decoder": init_gru(rng, F + 7, H, c.dtype, gates=4),
-            "f_pose": init_pose_head(rng, H + F + c.max_parts, c)}
-
-
-def lstm_cell(p, x, h, cstate):
-    """PyTorch's nn.LSTM step: i, f, g, o = split(W_ih x + b_ih + W_hh h + b_hh);
-    c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c'). x [B, D], h, c [B, H] -> (h', c')."""
-    i, f, g, o = np.split(np.matmul(x, p["W_ih"].T) + p["b_ih"] + np.matmul(h, p["W_hh"].T) + p["b_hh"], 4, axis=-1)
-    c_new = sigmoid(f) * cstate + sigmoid(i) * np.tanh(g)
-    return sigmoid(o) * np.tanh(c_new), c_new
-
-
-def forward_lstm(params, batch, config, z):
-    """B-LSTM (PQ-NET style): an LSTM reads the part features in order into a shape code
-    (h(0) = [z; 0] as in Eq. 4); a second LSTM, started from that code, emits one pose per
-    part, reading the part's feature and the previous pose. Padding leaves the state alone."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    h = initial_hidden(z, config.hidden_dim)
-    c, P = 0 * h, pcs.shape[1]
-    for t in range(P):
-        h_new, c_new = lstm_cell(params["encoder"], v[:, t], h, c)
-        keep = valid[:, t, None] > 0
-        h, c = np.where(keep, h_new, h), np.where(keep, c_new, c)
-    pose, poses = identity_pose(pcs.shape[:1], config.dtype), []
-    for t in range(P):
-        h, c = lstm_cell(params["decoder"], np.concatenate([v[:, t], pose], -1), h, c)
-        pose = pose_head(params["f_pose"], np.concatenate([h, v[:, t], batch["instance_onehot"][:, t]], -1))
-        poses.append(pose)
-    return [np.stack(poses, axis=1)]
-
-
-BASELINES = {"dgl": forward_dgl, "global": forward_global, "lstm": forward_lstm}
-BASELINE_INITS = {"dgl": init_dgl, "global": init_global, "lstm": init_lstm}
-
-
-# ----------------------------------------------------------------------------
-# §4.2 Losses (Eqs. 11-13, 15), matching of equivalent parts. Each loss returns [B].
-# ----------------------------------------------------------------------------
+# ---- Losses (Eqs. 11-13, 15): each returns [B]; matching of equivalent parts ---------
 def translation_loss(pred, gt, valid):
-    """Eq. 11: L_t = mean over valid parts of |c_i - c*_i|^2. [B, P, 7] x 2, [B, P] -> [B]."""
+    """Eq. 12: L_t = |c_i - c*_i|^2 over valid parts. [B, P, 7] x 2, [B, P] -> [B].
+    NOTE: the mean over parts, as released; the paper sums over them."""
     return valid_mean(np.sum((pred[..., :3] - gt[..., :3]) ** 2, axis=-1), valid)
 
 
 def rotation_loss(pred, gt, part_pcs, valid):
-    """Eq. 12: L_r = mean over valid parts of chamfer(q_i(P_i), q*_i(P_i)). -> [B]."""
+    """Eq. 13: L_r = d_c(q_i(P_i), q*_i(P_i)) over valid parts. -> [B].
+    NOTE: the mean over parts, as released; the paper sums over them."""
     d = chamfer(quat_rotate(pred[..., 3:], part_pcs), quat_rotate(gt[..., 3:], part_pcs))
     return valid_mean(d, valid)
 
 
 def shape_loss(pred, gt, part_pcs, valid):
-    """Eq. 15: L_s = chamfer of the whole assembled prediction and the whole ground truth,
-    padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B]."""
+    """Eq. 15: L_s = d_c of the whole assembled prediction and the whole ground truth,
+    padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
+    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as neighbours."""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -692,7 +533,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the
     Hungarian algorithm on the Chamfer between placed parts (n_points points each).
-    No gradient flows through the assignment. Returns gt reordered to match: [B, P, 7]."""
+    No gradient flows through the assignment. Returns gt reordered to match: [B, P, 7].
+    NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
     groups = batch["groups"]
     if not groups:
         return gt
@@ -709,7 +551,8 @@ def match_equivalent_parts(pred, gt, batch, n_points):
 
 
 def assembly_losses(poses, batch, config):
-    """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B]."""
+    """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
+    NOTE: the sum over iterations is the release's; the paper does not say."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
     total = [0.0, 0.0, 0.0]
     for pred in poses:
@@ -728,11 +571,19 @@ def tile_batch(batch, n):
     return tiled
 
 
+def sample_noise(rng, config, n_samples, batch):
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype; B-DGL's is per part, [S, B, P, Z]."""
+    B, P = batch["part_pcs"].shape[:2]
+    size = (n_samples, B, P, config.part_noise_dim) if config.model == "dgl" else (n_samples, B, config.noise_dim)
+    return rng.normal(size=size).astype(config.dtype)
+
+
 def mon_loss(params, batch, config, z, log=None):
-    """Eq. 13: min-of-N loss. z [S, B, Z] holds S noise samples; per shape, the minimum
+    """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples; per shape, the minimum
     over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
 
-    NOTE: the paper's per-shape minimum; the release takes the minimum of batch means.
+    NOTE: the weights 1, 10, 1 are the release's (the paper gives none); the minimum is
+    per shape as in the paper, the release takes the minimum of batch means.
     All S samples run as one batch of S x B. If `log` is a dict, it receives the three
     loss terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
@@ -747,18 +598,156 @@ def mon_loss(params, batch, config, z, log=None):
     return np.mean(np.min(total, axis=0))
 
 
-# ----------------------------------------------------------------------------
-# §4.3 Metrics: shape Chamfer (SCD), part accuracy (Eq. 16), connectivity accuracy (Eq. 17)
-# Never differentiated. Each returns per-shape values (and counts, to pool them).
-# ----------------------------------------------------------------------------
+# ---- One training step, and the training loop ----------------------------------------
+def adam_init(flat):
+    """Adam's state for the flat parameter vector: zero moments, step 0."""
+    return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
+
+
+def adam_step(x, g, state, config):
+    """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
+    clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
+    NOTE: the clipping is ours (the release has none)."""
+    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
+    t = state["step"] + 1
+    m = 0.9 * state["m"] + 0.1 * g
+    v = 0.999 * state["v"] + 0.001 * g * g
+    lr = config.lr * config.lr_decay ** (state["step"] // config.decay_every)
+    x = x - lr * (m / (1 - 0.9 ** t)) / (onp.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+    return x, {"m": m, "v": v, "step": t}
+
+
+def train_step(flat, unflatten, opt, batch, z, config):
+    """One training step of §4.2 on one batch: the min-of-N loss (Eq. 11) for the noise z
+    [S, B, Z], its gradient, one Adam step. flat [D] = the parameters, unflatten(flat) the
+    nested dict. -> (flat, opt, loss, log of L_t / L_r / L_s). A NaN or inf in the loss or
+    the gradient raises FloatingPointError, with flat and opt left as they were.
+    The gradient is taken on the nested dict: through unflatten(flat), each parameter
+    array would cost the backward pass one np.add.at into the whole flat vector."""
+    log = {}
+    try:
+        loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
+    except FloatingPointError:                                 # NaN poses reach the k-d tree
+        loss, g = onp.nan, {}
+    g = flatten(g)[0]
+    if not (onp.isfinite(loss) and onp.isfinite(g).all()):
+        raise FloatingPointError(f"loss is {loss}")
+    flat, opt = adam_step(flat, g, opt, config)
+    return flat, opt, float(loss), log
+
+
+def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
+          on_step=None, log_every=10, val_every=100):
+    """The training loop: train_step on batches drawn from train_shapes; writes
+    out_dir/checkpoint.npz (and history). Each step draws its batch and noise from
+    default_rng([seed, step]), so a run that is interrupted (Ctrl-C) and resumed ends with
+    the same parameters as one that was not. on_step(step) is called after each step
+    (tests use it to simulate Ctrl-C). Returns (params, history)."""
+    out, run = pathlib.Path(out_dir), {"seed": seed, "order": order}
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.npz"
+    if resume:
+        params, opt, saved_run, saved, history = load_checkpoint(ckpt)
+        check_config(dataclasses.replace(saved, steps=config.steps), config, ckpt)
+        expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
+    else:
+        params, history = init_params(config, seed), {"train": [], "val": []}
+    flat, unflatten = flatten(params)
+    opt = opt if resume else adam_init(flat)
+    start, t0 = opt["step"], time.time()
+    try:
+        while opt["step"] < config.steps:
+            step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
+            pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
+            batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
+                               config.max_parts, config.dtype)
+            z = sample_noise(rng, config, config.mon, batch)
+            try:
+                flat, opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
+            except FloatingPointError as err:
+                save_checkpoint(ckpt, flat, opt, run, config, history)
+                raise FloatingPointError(f"{err} at step {step}; kept the last good checkpoint {ckpt}") from None
+            history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
+            if (step + 1) % log_every == 0 or step + 1 == config.steps:
+                rate = (step + 1 - start) / (time.time() - t0)
+                print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
+                      f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
+            if val_shapes and ((step + 1) % val_every == 0 or step + 1 == config.steps):
+                history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step + 1]))
+            if on_step:
+                on_step(step + 1)
+    except KeyboardInterrupt:
+        save_checkpoint(ckpt, flat, opt, run, config, history)
+        print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
+        raise
+    save_checkpoint(ckpt, flat, opt, run, config, history)
+    return unflatten(flat), history
+
+
+def validate(params, shapes, config, seed):
+    """A short validation line: the loss and PA / CA / SCD of one sample per val shape."""
+    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
+    loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
+    m = evaluate(params, shapes, config, samples=1, seed=seed)["single"]
+    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD {m['SCD']:.4f}")
+    return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
+
+
+# ======================================================================================
+# PART 3  EVALUATION (§4.3)
+# Never differentiated. Per-shape values, and counts where the release pools them.
+# ======================================================================================
+
+# ---- Eq. 16 part accuracy, Eq. 17 connectivity accuracy, SCD, Eq. 18 variability -----
+def placed_part_chamfer(pred, gt, part_pcs):
+    """Chamfer between each part placed by pred and by gt: [B, P, 7] x 2, [B, P, N, 3] -> [B, P]."""
+    return chamfer(transform(pred, part_pcs), transform(gt, part_pcs))
+
+
+def part_correct(pred, gt, part_pcs, valid, tau=0.01):
+    """Which parts Eq. 16 counts: 1 where chamfer(T_i(P_i), T*_i(P_i)) < tau, at valid parts. -> [B, P]."""
+    return (placed_part_chamfer(pred, gt, part_pcs) < tau) * valid
+
+
+def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
+    """Eq. 16: PA, the fraction of a shape's parts placed within tau (mean-form Chamfer). -> [B].
+    (The release pools part_correct over all parts of the split instead; see summarise.)"""
+    return valid_mean(part_correct(pred, gt, part_pcs, valid, tau), valid)
+
+
+def contact_counts(pred, contact_points, valid, tau=0.01, mirrors=None):
+    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged contact pair (i, j) is kept
+    when |T_i(c_ij) - T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part
+    i's frame); both orders count. mirrors [M, 3]: candidate sign flips of each contact
+    point, the minimum over the M x M pairs of candidates counts (none: the point itself)."""
+    mirrors = onp.ones((1, 3)) if mirrors is None else mirrors
+    pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]
+    B, P, _, M, _ = pts.shape
+    placed = transform(pred, pts.reshape(B, P, P * M, 3)).reshape(B, P, P, M, 3)  # T_i(c_ij)
+    other = onp.swapaxes(placed, 1, 2)                          # [b, i, j] = T_j(c_ji)
+    d = ((placed[:, :, :, :, None] - other[:, :, :, None, :]) ** 2).sum(-1)  # [B, P, P, M, M]
+    pairs = (contact_points[..., 0] > 0) * valid[:, :, None] * valid[:, None, :]
+    kept = (d.min(axis=(3, 4)) < tau) * pairs
+    return kept.sum((1, 2)), pairs.sum((1, 2))
+
+
+def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
+    """Eq. 17: CA, the fraction of a shape's contact pairs kept (0 without contacts). -> [B]."""
+    kept, pairs = contact_counts(pred, contact_points, valid, tau)
+    return kept / onp.maximum(pairs, 1)
+
+
 # The five mirror candidates the release's CA really tries (see REFERENCE.md, its helper
 # flips one point in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z).
 RELEASE_MIRRORS = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
 
 
-def placed_part_chamfer(pred, gt, part_pcs):
-    """Chamfer between each part placed by pred and by gt: [B, P, 7] x 2, [B, P, N, 3] -> [B, P]."""
-    return chamfer(transform(pred, part_pcs), transform(gt, part_pcs))
+def release_contact_counts(pred, contact_points, valid, tau=0.01):
+    """The release's CA counts (not the paper's Eq. 17): each contact point is replaced by
+    the five mirror candidates its test code really tries (its helper flips one point in
+    place call after call, REFERENCE.md): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
 
 
 def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
@@ -770,37 +759,95 @@ def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
     return scd * valid.sum(1) / max_parts if protocol == "release" else scd
 
 
-def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
-    """Eq. 16: part i is right when chamfer(T_i(P_i), T*_i(P_i)) < tau (mean-form Chamfer).
-
-    Returns (right [B], parts [B]): the per-shape PA of Eq. 16 is right / parts; the
-    release's PA pools them, sum(right) / sum(parts)."""
-    right = (placed_part_chamfer(pred, gt, part_pcs) < tau) * valid
-    return right.sum(1), valid.sum(1)
+def variability(values):
+    """Eq. 18: V_E = max minus min over the E samples, per shape: values [E, B] -> [B].
+    The paper applies it to the loss; the noise experiment (appendix D) also to PA."""
+    return values.max(0) - values.min(0)
 
 
-def connectivity_accuracy(pred, contact_points, valid, tau=0.01, protocol="paper"):
-    """Eq. 17: a flagged contact pair (i, j) is kept when |T_i(c_ij) - T_j(c_ji)|^2 < tau.
-
-    contact_points [B, P, P, 4] = (flag, c_ij in part i's frame); both orders count.
-    protocol "release": each contact point is replaced by the release's five mirror
-    candidates and the minimum over the 5 x 5 pairs is used. Returns (kept [B], pairs [B])."""
-    mirrors = RELEASE_MIRRORS if protocol == "release" else onp.ones((1, 3))
-    pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]
-    B, P, _, M, _ = pts.shape
-    placed = transform(pred, pts.reshape(B, P, P * M, 3)).reshape(B, P, P, M, 3)  # T_i(c_ij)
-    other = onp.swapaxes(placed, 1, 2)                          # [b, i, j] = T_j(c_ji)
-    d = ((placed[:, :, :, :, None] - other[:, :, :, None, :]) ** 2).sum(-1)  # [B, P, P, M, M]
-    pairs = (contact_points[..., 0] > 0) * valid[:, :, None] * valid[:, None, :]
-    kept = (d.min(axis=(3, 4)) < tau) * pairs
-    return kept.sum((1, 2)), pairs.sum((1, 2))
+# ---- Best of E samples per shape, and the mean-pose baseline -------------------------
+def predict_samples(params, batch, config, z):
+    """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
+    S, B = z.shape[:2]
+    poses = forward(params, tile_batch(batch, S), config, z.reshape((S * B,) + z.shape[2:]))[-1]
+    return poses.reshape((S, B) + poses.shape[1:])
 
 
-# ----------------------------------------------------------------------------
-# Data: the prepared PartNet layout, read safely and validated
+def sample_metrics(poses, batch, protocol, config):
+    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays.
+    As in the release's test code, equivalent parts are matched before SCD and PA (a leg
+    placed in another leg's place is right); CA uses the predictions alone."""
+    S = len(poses)
+    tiled = tile_batch(batch, S)
+    flat = poses.reshape((-1,) + poses.shape[2:])
+    pcs, valid = tiled["part_pcs"], tiled["part_valids"]
+    gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
+    scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
+    right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
+    counts = release_contact_counts if protocol == "release" else contact_counts
+    kept, pairs = counts(flat, tiled["contact_points"], valid)
+    return {k: v.reshape(S, -1) for k, v in
+            dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
+
+
+def summarise(m, protocol):
+    """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
+    pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
+    pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
+    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
+            "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
+            "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
+
+
+def best_of(m, protocol, batch_size):
+    """Best of the S samples per shape and per metric (min SCD, max PA, max CA). The
+    release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
+    best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
+            "pairs": m["pairs"][0], "kept": m["kept"].max(0)}
+    if protocol == "release":
+        S, B = m["kept"].shape
+        chunks = [slice(k, k + batch_size) for k in range(0, B, batch_size)]
+        best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
+    return best
+
+
+def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=16,
+             predict=None):
+    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
+    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample)."""
+    rng, parts = onp.random.default_rng(seed), []
+    for k in range(0, len(shapes), batch_size):
+        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
+        if predict is None:
+            poses = predict_samples(params, batch, config, sample_noise(rng, config, samples, batch))
+        else:
+            poses = predict(batch)[None]
+        parts.append(sample_metrics(poses, batch, protocol, config))
+    m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+    return {"best": summarise(best_of(m, protocol, batch_size), protocol),
+            "single": summarise({k: v[0] for k, v in m.items()}, protocol),
+            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "protocol": protocol}
+
+
+def mean_pose_baseline(train_shapes, batch):
+    """The trivial predictor: part k gets the mean training pose at stored position k
+    (mean translation; mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised;
+    identity beyond the longest training shape). -> [B, P, 7]."""
+    P = batch["part_pcs"].shape[1]
+    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
+    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
+    seen = ~onp.isnan(poses[..., 0])
+    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
+    mean[:, 3:] = quat_normalize(mean[:, 3:])
+    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
+
+
+# ======================================================================================
+# APPENDIX A  DATA FILES AND CHECKPOINTS (not in the paper)
+# The prepared PartNet layout, read safely and validated:
 #   <data_dir>/<Category>.<split>.npy, shape_data/<id>_level<L>.npy (a pickled dict),
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
-# ----------------------------------------------------------------------------
+# ======================================================================================
 class DataError(ValueError):
     """Bad input data; the message names the file, the field, what was expected and found."""
 
@@ -1004,6 +1051,7 @@ def subsample_points(part_pcs, n_points, seed):
     return onp.take_along_axis(part_pcs, idx[:, :, None], axis=1)
 
 
+# ---- Part orders (Table 4), missing parts (§4.6), batches ----------------------------
 # Part orders (paper Table 4) and missing parts (§4.6). These orders read the ground truth
 # (poses or contacts), as the paper's ablation does; "stored" is the file's order.
 ORDERS = ("stored", "top-down", "bottom-up", "volume", "group-connectivity",
@@ -1119,6 +1167,65 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     return batch
 
 
+# ---- Checkpoints, written atomically -------------------------------------------------
+def atomic_write(path, write):
+    """Call write(file) on a temporary file beside `path`, then rename it into place."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+
+
+def config_to_json(config):
+    return json.dumps(dataclasses.asdict(config))
+
+
+def config_from_json(text, source):
+    """Config from JSON; a field the code does not know is an error naming it."""
+    fields = json.loads(text)
+    known = {f.name for f in dataclasses.fields(Config)}
+    for k in fields:
+        expect(k in known, source, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
+    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+
+
+def check_config(saved, wanted, source):
+    """An error naming every Config field where a checkpoint's config differs from the run's."""
+    diff = [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(wanted, f.name)!r})"
+            for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(wanted, f.name)]
+    expect(not diff, source, "config", "the same config as this run", "; ".join(diff))
+
+
+def save_checkpoint(path, flat, opt, run, config, history):
+    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (which with
+    the step fix every random draw), config, history; written atomically."""
+    arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
+              "run": onp.array(json.dumps(run)), "config": onp.array(config_to_json(config)),
+              "history": onp.array(json.dumps(history))}
+    atomic_write(path, lambda f: onp.savez(f, **arrays))
+
+
+def load_checkpoint(path):
+    """-> (params, opt, run, config, history). Parameters are checked against the code's
+    init_params(config): a size that differs is an error naming the config."""
+    with onp.load(path, allow_pickle=False) as z:
+        config = config_from_json(str(z["config"]), path)
+        flat, unflatten = flatten(init_params(config))
+        expect(z["params"].shape == flat.shape, path, "params",
+               f"{flat.size} numbers for this config and code", f"{z['params'].size}")
+        opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
+        return unflatten(z["params"]), opt, json.loads(str(z["run"])), config, json.loads(str(z["history"]))
+
+
+# ======================================================================================
+# APPENDIX B  THE SYNTHETIC DATA GENERATOR (make-data; not in the paper)
+# Chairs, tables and lamps from primitives, written in the layout of appendix A. World frame y-up.
+# ======================================================================================
 # -- Synthetic PartNet-style data (make-data): chairs, tables and lamps from primitives,
 #    written in exactly the layout above. World frame y-up.
 N_PTS = 1000
@@ -1334,7 +1441,6 @@ MAKERS = {"Chair": make_chair, "Table": make_table, "Lamp": make_lamp}
 
 # -- shape record
 
-
 def min_area_angle(xy, centre, span, steps):
     """(angle in centre +- span minimising the bounding-rectangle area of 2-D points xy (n, 2),
     that area); only the convex hull of xy matters."""
@@ -1380,8 +1486,6 @@ def canonicalize_part(world_pts):
     q = Rotation.from_matrix(ax).as_quat()[[3, 0, 1, 2]]
     q = q if q[0] >= 0 else -q
     return local - mid, onp.concatenate([mean + ax @ mid, q])
-
-
 
 
 def part_sym(canon):
@@ -1450,7 +1554,6 @@ def shape_record(world_parts, part_ids):
 
 # -- dataset + baseline
 
-
 def split_ids(rng, ids):
     """Shuffle ids and split 70/10/20 (at least one val/test shape when there are >= 3)."""
     ids, n = rng.permutation(ids), len(ids)
@@ -1458,8 +1561,6 @@ def split_ids(rng, ids):
     n_va = max(1, int(round(0.1 * n))) if n >= 3 else 0
     return {"train": onp.sort(ids[:n - n_te - n_va]), "val": onp.sort(ids[n - n_te - n_va:n - n_te]),
             "test": onp.sort(ids[n - n_te:])}
-
-
 
 
 DEFAULT_COUNTS = {"Chair": 64, "Table": 20, "Lamp": 20}   # about 10 MB on disk in all
@@ -1490,331 +1591,160 @@ def write_dataset(out_dir, seed=0, counts=None):
             save_npy(out / f"{cat}.{name}.npy", split)
 
 
-def mean_pose_baseline(train_shapes, batch):
-    """The trivial predictor: part k gets the mean training pose at stored position k
-    (mean translation; mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised;
-    identity beyond the longest training shape). -> [B, P, 7]."""
-    P = batch["part_pcs"].shape[1]
-    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
-    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
-    seen = ~onp.isnan(poses[..., 0])
-    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
-    mean[:, 3:] = quat_normalize(mean[:, 3:])
-    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
+# ======================================================================================
+# APPENDIX C  TABLE 1 BASELINES AND THE TABLE 2 VARIANTS (not the paper's network)
+# B-Complement is not here: it needs a retrieval database.
+# ======================================================================================
+def is_variant(config):
+    """Whether a Table 2 switch is set (forward then runs table2_iterations)."""
+    return (config.directions != "both" or config.hidden_from_previous or config.noise_in_decoder
+            or not config.graph or config.sequential_first)
 
 
-# ----------------------------------------------------------------------------
-# Training: Adam on the flattened parameters, checkpoints, resume
-# ----------------------------------------------------------------------------
-def adam_init(flat):
-    """Adam's state for the flat parameter vector: zero moments, step 0."""
-    return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
+def table2_iterations(params, batch, config, z):
+    """forward with the Table 2 switches of the config (all off: forward itself, tested)
+    -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
+      directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
+      hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
+      noise_in_decoder: h_1 = 0 and z goes to f_pose (of every part);
+      graph=False: m_i = 0 (no graph learning);
+      sequential_first: the GRU runs before the graph, whose message is taken over the
+        GRU's outputs. NOTE: our reading of the paper's one-line description."""
+    pcs, valid = batch["part_pcs"], batch["part_valids"]
+    v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
+    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1)) if config.noise_in_decoder else None  # [B, P, Z]
+    h1 = initial_hidden(0 * z if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
+    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    for t, p in enumerate(params["iters"]):
+        graph_first = config.graph and not config.sequential_first
+        m = graph_message(p, v, pose, valid, t) if graph_first else 0 * v
+        a, b = progressive_encoder(p, np.concatenate([v, m], axis=-1), valid, h1)
+        a = 0 * a if config.directions == "backward" else a
+        b = 0 * b if config.directions == "forward" else b
+        v = f_concat(p["f_concat"], a, b)
+        if config.sequential_first:
+            v = graph_message(p, v, pose, valid, t)
+        pose = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"], noise)
+        h_last = last_hidden(a, b, valid)
+        h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
+        poses.append(pose)
+    return poses, h_last
 
 
-def adam_step(x, g, state, config):
-    """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
-    clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step."""
-    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
-    g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
-    t = state["step"] + 1
-    m = 0.9 * state["m"] + 0.1 * g
-    v = 0.999 * state["v"] + 0.001 * g * g
-    lr = config.lr * config.lr_decay ** (state["step"] // config.decay_every)
-    x = x - lr * (m / (1 - 0.9 ** t)) / (onp.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
-    return x, {"m": m, "v": v, "step": t}
+def last_hidden(a, b, valid):
+    """The GRUs' final states, [2, B, H]: forward after each shape's last part, backward after part 1."""
+    last = valid - onp.concatenate([valid[:, 1:], onp.zeros_like(valid[:, :1])], axis=1)  # [B, P]
+    return np.stack([np.einsum("bp,bph->bh", last, a), b[:, 0]])
 
 
-def atomic_write(path, write):
-    """Call write(file) on a temporary file beside `path`, then rename it into place."""
-    path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+def init_dgl(rng, c):
+    """B-DGL: per iteration f_edge, a node update MLP([m; v]), f_feat, f_rel (and a second
+    relation MLP for the odd iterations), a pose decoder with per-part noise."""
+    F, dt = c.feat_dim, c.dtype
+    return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
+                       "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
+                       "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
+                       "f_rel": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
+                       "f_rel2": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
+                       "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
+                      for _ in range(5)]}
 
 
-def write_json(path, obj):
-    atomic_write(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+def pool_equivalent(x, geo, valid):
+    """Max of x [B, P, C] over each part's class of equivalent parts (B-DGL's odd iterations)."""
+    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]
+    spread = np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None]   # [B, P, P, C]
+    return max_pool(spread)                                                # [B, P, C]
 
 
-def config_to_json(config):
-    return json.dumps(dataclasses.asdict(config))
+def forward_dgl(params, batch, config, z):
+    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning"), as REFERENCE.md
+    describes the release: 5 iterations of messages (Eqs. 1-3) and a node update
+    v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
+    without gradient, are max-pooled over equivalent parts and f_rel2 is used.
+    z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
+    pcs, valid, geo = batch["part_pcs"], batch["part_valids"], batch["geo_part_ids"]
+    v0 = pointnet(params["pointnet"], pcs)
+    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    for t, it in enumerate(params["iters"]):
+        odd = t % 2 == 1
+        edges_from = pool_equivalent(getval(v), geo, valid) if odd else v
+        e = edge_messages(it["f_edge"], edges_from)
+        feats = pose_features(it["f_feat"], pose)
+        feats = pool_equivalent(feats, geo, valid) if odd else feats
+        w = relation_weights(it["f_rel2" if odd else "f_rel"], feats) if t else onp.ones(e.shape[:3])
+        m = aggregate_messages(e, w, valid)
+        v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
+        pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
+        poses.append(pose)
+    return poses
 
 
-def config_from_json(text, source):
-    """Config from JSON; a field the code does not know is an error naming it."""
-    fields = json.loads(text)
-    known = {f.name for f in dataclasses.fields(Config)}
-    for k in fields:
-        expect(k in known, source, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+def init_global(rng, c):
+    """B-Global: a second PointNet for the global feature and one pose regressor."""
+    F = c.feat_dim
+    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths + (F,), c.dtype),
+            "f_pose": init_pose_head(rng, 2 * F + c.max_parts + c.noise_dim, c)}
 
 
-def check_config(saved, wanted, source):
-    """An error naming every Config field where a checkpoint's config differs from the run's."""
-    diff = [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(wanted, f.name)!r})"
-            for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(wanted, f.name)]
-    expect(not diff, source, "config", "the same config as this run", "; ".join(diff))
+def forward_global(params, batch, config, z):
+    """B-Global: one PointNet feature of all the shape's parts' points together (the max over
+    points is the max over the parts' own maxima, padded parts left out), concatenated with
+    each part's feature, its instance one-hot and the noise, regresses each pose in one go."""
+    pcs, valid = batch["part_pcs"], batch["part_valids"]
+    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
+    layers = params["pointnet_global"]
+    per_part = max_pool(mlp(layers[:-1], pcs))                 # [B, P, C]: each part's maximum
+    whole = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))   # [B, C]: over valid parts
+    g = relu(linear(layers[-1], whole))[:, None] * onp.ones((1, pcs.shape[1], 1))   # [B, P, F]
+    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1))        # [B, P, Z]
+    return [pose_head(params["f_pose"], np.concatenate([v, g, batch["instance_onehot"], noise], -1))]
 
 
-def save_checkpoint(path, flat, opt, run, config, history):
-    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (which with
-    the step fix every random draw), config, history; written atomically."""
-    arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
-              "run": onp.array(json.dumps(run)), "config": onp.array(config_to_json(config)),
-              "history": onp.array(json.dumps(history))}
-    atomic_write(path, lambda f: onp.savez(f, **arrays))
+def init_lstm(rng, c):
+    """B-LSTM: an encoder and a decoder LSTM (PyTorch nn.LSTM layout, gates i, f, g, o)."""
+    F, H = c.feat_dim, c.hidden_dim
+    return {"encoder": init_gru(rng, F, H, c.dtype, gates=4), "decoder": init_gru(rng, F + 7, H, c.dtype, gates=4),
+            "f_pose": init_pose_head(rng, H + F + c.max_parts, c)}
 
 
-def load_checkpoint(path):
-    """-> (params, opt, run, config, history). Parameters are checked against the code's
-    init_params(config): a size that differs is an error naming the config."""
-    with onp.load(path, allow_pickle=False) as z:
-        config = config_from_json(str(z["config"]), path)
-        flat, unflatten = flatten(init_params(config))
-        expect(z["params"].shape == flat.shape, path, "params",
-               f"{flat.size} numbers for this config and code", f"{z['params'].size}")
-        opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
-        return unflatten(z["params"]), opt, json.loads(str(z["run"])), config, json.loads(str(z["history"]))
+def lstm_cell(p, x, h, cstate):
+    """PyTorch's nn.LSTM step: i, f, g, o = split(W_ih x + b_ih + W_hh h + b_hh);
+    c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c'). x [B, D], h, c [B, H] -> (h', c')."""
+    i, f, g, o = np.split(np.matmul(x, p["W_ih"].T) + p["b_ih"] + np.matmul(h, p["W_hh"].T) + p["b_hh"], 4, axis=-1)
+    c_new = sigmoid(f) * cstate + sigmoid(i) * np.tanh(g)
+    return sigmoid(o) * np.tanh(c_new), c_new
 
 
-def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; B-DGL's is per part, [S, B, P, Z]."""
-    B, P = batch["part_pcs"].shape[:2]
-    size = (n_samples, B, P, config.part_noise_dim) if config.model == "dgl" else (n_samples, B, config.noise_dim)
-    return rng.normal(size=size).astype(config.dtype)
+def forward_lstm(params, batch, config, z):
+    """B-LSTM (PQ-NET style): an LSTM reads the part features in order into a shape code
+    (h_1 = [z; 0] as in Eq. 4); a second LSTM, started from that code, emits one pose per
+    part, reading the part's feature and the previous pose. Padding leaves the state alone."""
+    pcs, valid = batch["part_pcs"], batch["part_valids"]
+    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
+    h = initial_hidden(z, config.hidden_dim)
+    c, P = 0 * h, pcs.shape[1]
+    for t in range(P):
+        h_new, c_new = lstm_cell(params["encoder"], v[:, t], h, c)
+        keep = valid[:, t, None] > 0
+        h, c = np.where(keep, h_new, h), np.where(keep, c_new, c)
+    pose, poses = identity_pose(pcs.shape[:1], config.dtype), []
+    for t in range(P):
+        h, c = lstm_cell(params["decoder"], np.concatenate([v[:, t], pose], -1), h, c)
+        pose = pose_head(params["f_pose"], np.concatenate([h, v[:, t], batch["instance_onehot"][:, t]], -1))
+        poses.append(pose)
+    return [np.stack(poses, axis=1)]
 
 
-def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-          on_step=None, log_every=10, val_every=100):
-    """Train with the min-of-N loss; write out_dir/checkpoint.npz (and history).
-    Each step draws its batch and noise from default_rng([seed, step]), so a run that is
-    interrupted (Ctrl-C) and resumed ends with the same parameters as one that was not.
-    on_step(step) is called after each step (tests use it to simulate Ctrl-C).
-    Returns (params, history)."""
-    out, run = pathlib.Path(out_dir), {"seed": seed, "order": order}
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.npz"
-    if resume:
-        params, opt, saved_run, saved, history = load_checkpoint(ckpt)
-        check_config(dataclasses.replace(saved, steps=config.steps), config, ckpt)
-        expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
-    else:
-        params, history = init_params(config, seed), {"train": [], "val": []}
-    flat, unflatten = flatten(params)
-    opt = opt if resume else adam_init(flat)
-    grad_fn = value_and_grad(lambda p, batch, z, log: mon_loss(p, batch, config, z, log))
-
-    def objective(x, batch, z, log):
-        """Differentiated on the nested dict: through unflatten(x), every parameter array
-        would cost the backward pass one np.add.at into the whole flat vector."""
-        loss, g = grad_fn(unflatten(x), batch, z, log)
-        return loss, flatten(g)[0]
-
-    start, t0 = opt["step"], time.time()
-    try:
-        while opt["step"] < config.steps:
-            step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
-            pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
-            batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
-                               config.max_parts, config.dtype)
-            log, z = {}, sample_noise(rng, config, config.mon, batch)
-            try:
-                loss, g = objective(flat, batch, z, log)
-            except FloatingPointError:                         # NaN poses reach the k-d tree
-                loss, g = onp.nan, flat
-            if not (onp.isfinite(loss) and onp.isfinite(g).all()):
-                save_checkpoint(ckpt, flat, opt, run, config, history)
-                raise FloatingPointError(f"loss is {loss} at step {step}; kept the last good "
-                                         f"checkpoint {ckpt}")
-            flat, opt = adam_step(flat, g, opt, config)
-            history["train"].append([step + 1, float(loss), log["L_t"], log["L_r"], log["L_s"]])
-            if (step + 1) % log_every == 0 or step + 1 == config.steps:
-                rate = (step + 1 - start) / (time.time() - t0)
-                print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                      f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
-            if val_shapes and ((step + 1) % val_every == 0 or step + 1 == config.steps):
-                history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step + 1]))
-            if on_step:
-                on_step(step + 1)
-    except KeyboardInterrupt:
-        save_checkpoint(ckpt, flat, opt, run, config, history)
-        print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
-        raise
-    save_checkpoint(ckpt, flat, opt, run, config, history)
-    return unflatten(flat), history
+VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,
+                   "global": forward_global, "lstm": forward_lstm}
+BASELINE_INITS = {"dgl": init_dgl, "global": init_global, "lstm": init_lstm}
 
 
-def validate(params, shapes, config, seed):
-    """A short validation line: the loss and PA / CA / SCD of one sample per val shape."""
-    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
-    loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
-    m = evaluate(params, shapes, config, samples=1, seed=seed)["single"]
-    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD {m['SCD']:.4f}")
-    return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
-
-
-# ----------------------------------------------------------------------------
-# Evaluation (§4.3): E samples per shape, best of E per metric and single sample
-# ----------------------------------------------------------------------------
-def predict_samples(params, batch, config, z):
-    """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
-    S, B = z.shape[:2]
-    poses = forward(params, tile_batch(batch, S), config, z.reshape((S * B,) + z.shape[2:]))[-1]
-    return poses.reshape((S, B) + poses.shape[1:])
-
-
-def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays.
-    As in the release's test code, equivalent parts are matched before SCD and PA (a leg
-    placed in another leg's place is right); CA uses the predictions alone."""
-    S = len(poses)
-    tiled = tile_batch(batch, S)
-    flat = poses.reshape((-1,) + poses.shape[2:])
-    pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
-    scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
-    right, parts = part_accuracy(flat, gt, pcs, valid)
-    kept, pairs = connectivity_accuracy(flat, tiled["contact_points"], valid, protocol=protocol)
-    return {k: v.reshape(S, -1) for k, v in
-            dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
-
-
-def summarise(m, protocol):
-    """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
-    pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
-    pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
-            "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
-            "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
-
-
-def best_of(m, protocol, batch_size):
-    """Best of the S samples per shape and per metric (min SCD, max PA, max CA). The
-    release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
-    best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
-            "pairs": m["pairs"][0], "kept": m["kept"].max(0)}
-    if protocol == "release":
-        S, B = m["kept"].shape
-        chunks = [slice(k, k + batch_size) for k in range(0, B, batch_size)]
-        best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
-    return best
-
-
-def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=16,
-             predict=None):
-    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
-    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample)."""
-    rng, parts = onp.random.default_rng(seed), []
-    for k in range(0, len(shapes), batch_size):
-        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        if predict is None:
-            poses = predict_samples(params, batch, config, sample_noise(rng, config, samples, batch))
-        else:
-            poses = predict(batch)[None]
-        parts.append(sample_metrics(poses, batch, protocol, config))
-    m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
-    return {"best": summarise(best_of(m, protocol, batch_size), protocol),
-            "single": summarise({k: v[0] for k, v in m.items()}, protocol),
-            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "protocol": protocol}
-
-
-def results_table(rows, key="best"):
-    """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
-    lines = ["| model | SCD | PA (%) | PA pooled (%) | CA (%) |", "|---|---|---|---|---|"]
-    for name, r in rows:
-        m = r[key]
-        lines.append(f"| {name} | {m['SCD']:.4f} | {m['PA_per_shape']:.1f} | {m['PA_pooled']:.1f} | {m['CA']:.1f} |")
-    return "\n".join(lines)
-
-
-# ----------------------------------------------------------------------------
-# Figures (matplotlib, written atomically)
-# ----------------------------------------------------------------------------
-def pyplot():
-    """matplotlib.pyplot on the file-only Agg backend, imported when a figure is made."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def save_figure(fig, path):
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
-    pyplot().close(fig)
-
-
-def scatter_parts(ax, parts, title):
-    """3-D scatter of parts [P, N, 3] (y-up data drawn z-up), one colour per part, equal axes."""
-    for k, pts in enumerate(parts):
-        ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], s=1, color=f"C{k % 10}")
-    allp = onp.concatenate(parts)
-    mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
-    ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[2] - half, mid[2] + half)
-    ax.set_zlim(mid[1] - half, mid[1] + half)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=8)
-
-
-def laid_out(part_pcs):
-    """The input parts in their canonical frames, spread on a grid (x across, y down): [P, N, 3]."""
-    P, cell = len(part_pcs), (part_pcs.max(1) - part_pcs.min(1)).max() * 1.2
-    cols = int(onp.ceil(onp.sqrt(P)))
-    at = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell
-    return part_pcs + at[:, None, :]
-
-
-def plot_grid(path, rows):
-    """One row per shape, one panel per (title, parts [P, N, 3]) in it."""
-    plt = pyplot()
-    fig = plt.figure(figsize=(2.4 * len(rows[0]), 2.4 * len(rows)))
-    for r, row in enumerate(rows):
-        for c, (title, parts) in enumerate(row):
-            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"),
-                          parts, title)
-    save_figure(fig, path)
-
-
-def assembly_rows(params, shapes, config, seed=0, steps=False):
-    """Panels per shape: input parts, prediction (after each iteration if steps), ground truth."""
-    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
-    z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    poses = forward(params, batch, config, z)
-    rows = []
-    for b, s in enumerate(shapes):
-        P, pcs = len(s["part_pcs"]), batch["part_pcs"][b, :len(s["part_pcs"])]
-        shown = [(f"iteration {t + 1}", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])]
-        rows.append([(f"shape {s['shape_id']}: input parts", laid_out(pcs))]
-                    + [(t, transform(p[b, :P], pcs)) for t, p in shown]
-                    + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
-    return rows
-
-
-def plot_losses(path, history):
-    """loss.png: training loss (and its running mean) and validation loss against step."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    tr = onp.array(history["train"])
-    ax.plot(tr[:, 0], tr[:, 1], lw=0.5, alpha=0.4, label="train (per step)")
-    k = max(1, len(tr) // 20)
-    ax.plot(tr[k - 1:, 0], onp.convolve(tr[:, 1], onp.ones(k) / k, "valid"), label=f"train (mean of {k})")
-    if history["val"]:
-        va = onp.array(history["val"])
-        ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
-    ax.set_xlabel("step")
-    ax.set_ylabel("min-of-N loss")
-    ax.set_yscale("log")
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, path)
-
-
-# ----------------------------------------------------------------------------
-# Experiments (paper §4.4-4.6) in miniature: Tables 1-4, noise (Eq. 18), missing parts,
-# sub-parts, shape recovery, qualitative. Each cell = one (setting, category, seed) run.
-# ----------------------------------------------------------------------------
+# ======================================================================================
+# APPENDIX D  EXPERIMENTS: Tables 1-4, noise (Eq. 18), missing parts, sub-parts, recovery
+# Each cell = one (setting, category, seed) training run.
+# ======================================================================================
 PAPER = {  # the paper's numbers (REFERENCE.md): (SCD, PA, CA)
     "table1": {("B-Global", "Chair"): (0.0146, 15.70, 9.90), ("B-Global", "Table"): (0.0112, 15.37, 33.84),
                ("B-Global", "Lamp"): (0.0079, 22.61, 18.60), ("B-LSTM", "Chair"): (0.0131, 21.77, 6.80),
@@ -1943,12 +1873,6 @@ def verdict(res, seeds, a, rivals, cats, metric="PA"):
             f"the gap's spread across seeds" + (f"; it is below {below}" if below else ""))
 
 
-def variability(pa):
-    """Eq. 18 (our reading: REFERENCE.md does not give the formula): V_E = mean over shapes of
-    the best minus the worst PA among the E samples. pa [E, B] per-sample per-shape PA -> float."""
-    return float(onp.mean(pa.max(0) - pa.min(0)))
-
-
 def per_sample_pa(params, shapes, config, samples, seed, drop=0.0):
     """PA of each of `samples` noise samples on each shape (parts dropped first): [E, B]."""
     shapes = [drop_smallest_parts(s, drop) for s in shapes]
@@ -2001,7 +1925,7 @@ def tree_decoder(params, code):
 def shape_code(params, batch, config):
     """The frozen assembly network's last GRU states as a shape code: [B, 2H]."""
     z = sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    h = run_iterations(params, batch, config, z)[1]            # [2, B, H]
+    h = table2_iterations(params, batch, config, z)[1]         # [2, B, H]
     return onp.concatenate([h[0], h[1]], axis=1)
 
 
@@ -2052,7 +1976,7 @@ def exp_noise(ex):
             pa = per_sample_pa(params, test, config, 10, seed)
             b_s.append(100 * pa.max(0).mean())
             w_s.append(100 * pa.min(0).mean())
-            v_s.append(100 * variability(pa))
+            v_s.append(100 * variability(pa).mean())
         best.append(b_s)
         worst.append(w_s)
         rows.append(f"| {d} | {mean_std(b_s)} | {mean_std(w_s)} | {mean_std(v_s)} |")
@@ -2187,9 +2111,9 @@ def run_experiments(only, seeds, steps, root, data_dir, workers=2, base=None):
     return root / "REPORT.md"
 
 
-# ----------------------------------------------------------------------------
-# Benchmarks (bench): where the time goes, measured on this machine
-# ----------------------------------------------------------------------------
+# ======================================================================================
+# APPENDIX E  BENCH: where the time goes, measured on this machine (not in the paper)
+# ======================================================================================
 def timed(fn, repeats):
     """(median, min, max) seconds of fn() over `repeats` runs, after one warm-up run."""
     fn()
@@ -2199,12 +2123,6 @@ def timed(fn, repeats):
         fn()
         times.append(time.perf_counter() - t)
     return float(onp.median(times)), min(times), max(times)
-
-
-def brute_chamfer(x, y):
-    """Chamfer from all pairwise squared distances (the dense reference): [K, N, 3], [K, M, 3] -> [K]."""
-    d = np.sum((x[:, :, None, :] - y[:, None, :, :]) ** 2, axis=-1)   # [K, N, M]
-    return np.mean(np.min(d, axis=2), axis=1) + np.mean(np.min(d, axis=1), axis=1)
 
 
 def loop_chamfer(x, y):
@@ -2217,8 +2135,8 @@ def bench_chamfer(rows, repeats):
     for N in (128, 1000, 4000, 16000):
         x, y = rng.normal(size=(2, 1, N, 3)) * 0.3
         if N <= 4000:       # the dense [N, N, 3] differences and their gradient need 16000^2 x 48 B = 12 GB
-            assert abs(float(chamfer(x, y)[0] - brute_chamfer(x, y)[0])) < 1e-9
-        for name, f in (("k-d tree", chamfer), ("brute force", brute_chamfer)):
+            assert abs(float(chamfer(x, y)[0] - chamfer_reference(x, y)[0])) < 1e-9
+        for name, f in (("k-d tree", chamfer), ("brute force", chamfer_reference)):
             if name == "brute force" and N > 4000:
                 rows.append((f"chamfer N={N} {name}", "skipped: the dense differences need 12 GB"))
                 continue
@@ -2290,9 +2208,176 @@ def bench_table(rows):
     return "\n".join(lines)
 
 
-# ----------------------------------------------------------------------------
-# Command line
-# ----------------------------------------------------------------------------
+# ======================================================================================
+# APPENDIX F  SPEED-UPS: primitives with hand-written gradients (not in the paper)
+# Each computes what the plain function that calls it reads as; the tests check the
+# gradients (check_grads) and the equality.
+# ======================================================================================
+@primitive
+def take_rows(a, idx):
+    """a[idx] for a [M, 3] and integer idx of any shape -> [*idx.shape, 3]."""
+    return a[idx]
+
+
+def take_rows_vjp(ans, a, idx):
+    """Scatter-add the gradient back to the rows (bincount: faster than np.add.at)."""
+    flat = idx.reshape(-1)
+    return lambda g: onp.stack([onp.bincount(flat, g[..., k].reshape(-1), len(a)) for k in range(3)],
+                               axis=-1).astype(g.dtype)
+
+
+defvjp(take_rows, take_rows_vjp)
+
+
+@primitive
+def max_pool(x):
+    """np.max(x, axis=-2), the max over the points axis: [..., N, C] -> [..., C]."""
+    return onp.max(x, axis=-2)
+
+
+def max_pool_vjp(ans, x):
+    """The gradient goes to the maximal point (the first one where several tie), where
+    autograd's own np.max would build [..., N, C] masks of the ties."""
+    def vjp(g):
+        out = onp.zeros_like(x)
+        onp.put_along_axis(out, onp.argmax(x, axis=-2)[..., None, :], g[..., None, :], axis=-2)
+        return out
+    return vjp
+
+
+defvjp(max_pool, max_pool_vjp)
+
+
+def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
+    """gru_cell's four equations in plain numpy -> r, z, n, W_hn h + b_hn and h'.
+    x [B, D], h [B, H]; W_ih [3H, D], W_hh [3H, H] (gate rows r, z, n)."""
+    x_r, x_z, x_n = onp.split(onp.matmul(x, W_ih.T) + b_ih, 3, axis=-1)
+    h_r, h_z, h_n = onp.split(onp.matmul(h, W_hh.T) + b_hh, 3, axis=-1)
+    r, z = expit(x_r + h_r), expit(x_z + h_z)
+    n = onp.tanh(x_n + r * h_n)
+    return r, z, n, h_n, n + z * (h - n)                       # n + z (h - n) = (1 - z) n + z h
+
+
+@primitive
+def gru_step(W_ih, b_ih, W_hh, b_hh, x, h):
+    """gru_cell as one autograd primitive -> h' [B, H]. Its hand-written gradient
+    (gru_step_vjp, checked by check_grads in the tests) replaces the ~20 traced operations
+    of a step, which made the recurrence half of autograd's graph."""
+    return gru_gates(W_ih, b_ih, W_hh, b_hh, x, h)[-1]
+
+
+def gru_step_vjp(argnums, ans, args, kwargs):
+    """d(loss)/d(W_ih, b_ih, W_hh, b_hh, x, h) of gru_step from the gradient g of h'."""
+    W_ih, b_ih, W_hh, b_hh, x, h = args
+    r, z, n, h_n, _ = gru_gates(*args)
+
+    def vjp(g):
+        d_an = g * (1 - z) * (1 - n ** 2)                      # through n = tanh(a_n)
+        d_ar = d_an * h_n * r * (1 - r)                        # through r = s(a_r)
+        d_az = g * (h - n) * z * (1 - z)                       # through z = s(a_z)
+        d_gx = onp.concatenate([d_ar, d_az, d_an], axis=-1)    # d(W_ih x + b_ih)
+        d_gh = onp.concatenate([d_ar, d_az, d_an * r], axis=-1)   # d(W_hh h + b_hh)
+        grads = (onp.matmul(d_gx.T, x), d_gx.sum(0), onp.matmul(d_gh.T, h), d_gh.sum(0),
+                 onp.matmul(d_gx, W_ih), g * z + onp.matmul(d_gh, W_hh))
+        return tuple(grads[k] for k in argnums)
+    return vjp
+
+
+defvjp_argnums(gru_step, gru_step_vjp)
+
+
+# ======================================================================================
+# APPENDIX G  FIGURES AND THE COMMAND LINE (not in the paper)
+# ======================================================================================
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend, imported when a figure is made."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def save_figure(fig, path):
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    pyplot().close(fig)
+
+
+def scatter_parts(ax, parts, title):
+    """3-D scatter of parts [P, N, 3] (y-up data drawn z-up), one colour per part, equal axes."""
+    for k, pts in enumerate(parts):
+        ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], s=1, color=f"C{k % 10}")
+    allp = onp.concatenate(parts)
+    mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[2] - half, mid[2] + half)
+    ax.set_zlim(mid[1] - half, mid[1] + half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=8)
+
+
+def laid_out(part_pcs):
+    """The input parts in their canonical frames, spread on a grid (x across, y down): [P, N, 3]."""
+    P, cell = len(part_pcs), (part_pcs.max(1) - part_pcs.min(1)).max() * 1.2
+    cols = int(onp.ceil(onp.sqrt(P)))
+    at = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell
+    return part_pcs + at[:, None, :]
+
+
+def plot_grid(path, rows):
+    """One row per shape, one panel per (title, parts [P, N, 3]) in it."""
+    plt = pyplot()
+    fig = plt.figure(figsize=(2.4 * len(rows[0]), 2.4 * len(rows)))
+    for r, row in enumerate(rows):
+        for c, (title, parts) in enumerate(row):
+            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"),
+                          parts, title)
+    save_figure(fig, path)
+
+
+def assembly_rows(params, shapes, config, seed=0, steps=False):
+    """Panels per shape: input parts, prediction (after each iteration if steps), ground truth."""
+    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
+    z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
+    poses = forward(params, batch, config, z)
+    rows = []
+    for b, s in enumerate(shapes):
+        P, pcs = len(s["part_pcs"]), batch["part_pcs"][b, :len(s["part_pcs"])]
+        shown = [(f"iteration {t + 1}", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])]
+        rows.append([(f"shape {s['shape_id']}: input parts", laid_out(pcs))]
+                    + [(t, transform(p[b, :P], pcs)) for t, p in shown]
+                    + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
+    return rows
+
+
+def plot_losses(path, history):
+    """loss.png: training loss (and its running mean) and validation loss against step."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    tr = onp.array(history["train"])
+    ax.plot(tr[:, 0], tr[:, 1], lw=0.5, alpha=0.4, label="train (per step)")
+    k = max(1, len(tr) // 20)
+    ax.plot(tr[k - 1:, 0], onp.convolve(tr[:, 1], onp.ones(k) / k, "valid"), label=f"train (mean of {k})")
+    if history["val"]:
+        va = onp.array(history["val"])
+        ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
+    ax.set_xlabel("step")
+    ax.set_ylabel("min-of-N loss")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def results_table(rows, key="best"):
+    """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
+    lines = ["| model | SCD | PA (%) | PA pooled (%) | CA (%) |", "|---|---|---|---|---|"]
+    for name, r in rows:
+        m = r[key]
+        lines.append(f"| {name} | {m['SCD']:.4f} | {m['PA_per_shape']:.1f} | {m['PA_pooled']:.1f} | {m['CA']:.1f} |")
+    return "\n".join(lines)
+
+
 DATA_SAMPLE = pathlib.Path(__file__).resolve().parent / "data_sample"
 
 
@@ -2437,14 +2522,14 @@ def parser():
     t.add_argument("--tiny", action="store_true", help="the small CPU preset Config.tiny()")
     t.add_argument("--steps", type=int, help="training steps (tiny default %d)" % Config.tiny().steps)
     t.add_argument("--batch-size", type=int, help="shapes per step")
-    t.add_argument("--noise-dim", type=int, help="width Z of the noise in h(0) (Eq. 4); 0 = no noise")
-    t.add_argument("--mon", type=int, help="N noise samples of the min-of-N loss (Eq. 13); 1 = no MoN")
+    t.add_argument("--noise-dim", type=int, help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
+    t.add_argument("--mon", type=int, help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
     t.add_argument("--order", default="stored", choices=ORDERS, help="part order the GRU walks")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
                    help="Table 2: bidirectional GRU, or top-to-bottom / bottom-to-top only")
-    t.add_argument("--hidden-from-previous", action="store_true", help="Table 2: h(0) from the previous iteration")
-    t.add_argument("--noise-in-decoder", action="store_true", help="Table 2: noise in f_pose, not in h(0)")
+    t.add_argument("--hidden-from-previous", action="store_true", help="Table 2: h_1 from the previous iteration")
+    t.add_argument("--noise-in-decoder", action="store_true", help="Table 2: noise in f_pose, not in h_1")
     t.add_argument("--no-graph", action="store_true", help="Table 2: without graph learning (m_i = 0)")
     t.add_argument("--sequential-first", action="store_true", help="Table 2: the GRU before the graph message")
     t.add_argument("--no-lt", action="store_true", help="Table 3: without the translation loss L_t")

@@ -253,13 +253,21 @@ def test_params_are_one_nested_dict_of_float_arrays():
 
 
 # ---------------------------------------------------------------- README equation table
-def test_readme_equation_table_names_real_functions():
-    rows = re.findall(r"^\|\s*Eqs?\. ([\d\-]+)\s*\|[^|]*\|\s*`(\w+)`", (HERE / "README.md").read_text(), re.M)
-    assert len(rows) >= 10
-    for eq, name in rows:
-        doc = getattr(R, name).__doc__
-        first = eq.split("-")[0]
-        assert re.search(rf"Eqs?\. [\d\-, ]*\b{first}\b", doc), (name, eq)
+PRINTED = {1: "edge", 2: "message", 3: "relation", 4: "hidden", 5: "forward", 6: "backward", 7: "a_i",
+           8: "b_i", 9: "f_concat", 10: "pose decoder", 11: "min-of-N", 12: "translation", 13: "rotation",
+           14: "Chamfer", 15: "shape", 16: "part accuracy", 17: "connectivity", 18: "variability"}
+
+
+def test_readme_equation_table_follows_the_printed_numbers():
+    rows = re.findall(r"^\|\s*Eqs?\. ([\d\-]+)\s*\|([^|]*)\|\s*`(\w+)`", (HERE / "README.md").read_text(), re.M)
+    covered = set()
+    for eq, what, name in rows:
+        lo, hi = (int(k) for k in (eq.split("-") * 2)[:2])
+        covered |= set(range(lo, hi + 1))
+        assert re.match(rf"Eqs?\. {eq}\b", getattr(R, name).__doc__), (name, eq)
+        if lo == hi:
+            assert PRINTED[lo].lower() in what.lower(), (eq, what)
+    assert covered == set(PRINTED)
 
 
 # ---------------------------------------------------------------- data: layout, safety, validation
@@ -308,9 +316,9 @@ def test_ground_truth_scores_full_marks(data_dir):
     shapes = R.load_split(data_dir, "Chair", "train")
     b = R.make_batch(shapes)
     gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    right, parts = R.part_accuracy(gt, gt, pcs, valid)
-    kept, pairs = R.connectivity_accuracy(gt, b["contact_points"], valid)
-    assert onp.all(right == parts) and onp.all(kept == pairs) and pairs.min() > 0
+    kept, pairs = R.contact_counts(gt, b["contact_points"], valid)
+    assert onp.all(R.part_accuracy(gt, gt, pcs, valid) == 1) and onp.all(kept == pairs) and pairs.min() > 0
+    assert onp.all(R.connectivity_accuracy(gt, b["contact_points"], valid) == 1)
     assert onp.all(R.shape_chamfer(gt, gt, pcs, valid) == 0)
 
 
@@ -572,12 +580,14 @@ def test_metrics_on_a_hand_built_two_part_shape():
     pcs, gt, contacts, valid = two_parts()
     pred = gt.copy()
     pred[0, 1, 0] += 0.2                     # part 1 moved by 0.2: Chamfer 2 x 0.04 = 0.08 > 0.01
-    right, parts = R.part_accuracy(pred, gt, pcs, valid)
-    assert (right[0], parts[0]) == (1, 2)
-    kept, pairs = R.connectivity_accuracy(pred, contacts, valid)
+    assert list(R.part_correct(pred, gt, pcs, valid)[0]) == [1, 0]
+    assert R.part_accuracy(pred, gt, pcs, valid)[0] == 0.5
+    kept, pairs = R.contact_counts(pred, contacts, valid)
     assert (kept[0], pairs[0]) == (0, 2)     # |0.2|^2 = 0.04 > 0.01, both orders
+    assert R.connectivity_accuracy(pred, contacts, valid)[0] == 0
     pred[0, 1, 0] = 1.05                     # 0.05^2 = 0.0025 < 0.01: kept
-    assert R.connectivity_accuracy(pred, contacts, valid)[0][0] == 2
+    assert R.contact_counts(pred, contacts, valid)[0][0] == 2
+    assert R.connectivity_accuracy(pred, contacts, valid)[0] == 1
     scd = R.shape_chamfer(pred, gt, pcs, valid)
     want = chamfer_loop(R.transform(pred, pcs).reshape(-1, 3), R.transform(gt, pcs).reshape(-1, 3))
     onp.testing.assert_allclose(scd, [want], atol=1e-12)
@@ -590,8 +600,8 @@ def test_release_protocol_differs_where_it_should():
     onp.testing.assert_allclose(scd_r, scd_p * 2 / 20)
     flipped = gt.copy()                       # part 1 turned 180 degrees about z: its contact
     flipped[0, 1, 3:] = [0, 0, 0, 1]          # point lands at x = 1.5; a mirror candidate fixes it
-    assert R.connectivity_accuracy(flipped, contacts, valid, protocol="paper")[0][0] == 0
-    assert R.connectivity_accuracy(flipped, contacts, valid, protocol="release")[0][0] == 2
+    assert R.contact_counts(flipped, contacts, valid)[0][0] == 0
+    assert R.release_contact_counts(flipped, contacts, valid)[0][0] == 2
     m = {"scd": onp.array([[1.0, 2], [3, 0.5]]), "right": onp.array([[1, 0], [0, 1]]),
          "parts": onp.ones((2, 2)), "kept": onp.array([[2, 0], [0, 1]]), "pairs": onp.full((2, 2), 2)}
     assert list(R.best_of(m, "paper", 16)["kept"]) == [2, 1]       # per shape
@@ -729,9 +739,9 @@ def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
 
 
 # ---------------------------------------------------------------- experiments (Eq. 18 and the runner)
-def test_variability_is_mean_best_minus_worst():
+def test_variability_is_best_minus_worst_per_shape():
     pa = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
-    assert abs(R.variability(pa) - (1.0 + 0.0 + 0.4) / 3) < 1e-12
+    onp.testing.assert_allclose(R.variability(pa), [1.0, 0.0, 0.4], atol=1e-12)
 
 
 def test_experiment_runner_writes_every_section(data_dir, tmp_path):
@@ -758,7 +768,7 @@ def test_float32_end_to_end():
 def test_bench_references_agree_with_the_tree_chamfer():
     rng = onp.random.default_rng(18)
     x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))
-    onp.testing.assert_allclose(R.brute_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
+    onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]

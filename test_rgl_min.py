@@ -668,6 +668,8 @@ def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     assert abs(got - loss) < 1e-12 and opt["step"] == 1 and set(log) >= {"L_t", "L_r", "L_s"}
     onp.testing.assert_allclose(new, want, atol=1e-12)
     onp.testing.assert_allclose(opt["m"], want_opt["m"], atol=1e-12)
+    with pytest.raises(FloatingPointError):                           # NaN poses: no step
+        R.train_step(flat, unflatten, R.adam_init(flat), {**b, "part_poses": b["part_poses"] * onp.nan}, z, config)
 
 
 # ---------------------------------------------------------------- Eq. 16: part accuracy

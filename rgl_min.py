@@ -738,15 +738,14 @@ def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
     return kept / onp.maximum(pairs, 1)
 
 
-# The five mirror candidates the release's CA really tries (see REFERENCE.md, its helper
-# flips one point in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z).
 RELEASE_MIRRORS = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
 
 
 def release_contact_counts(pred, contact_points, valid, tau=0.01):
     """The release's CA counts (not the paper's Eq. 17): each contact point is replaced by
-    the five mirror candidates its test code really tries (its helper flips one point in
-    place call after call, REFERENCE.md): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    the five mirror candidates B-DGL's test code really tries (it means to mirror across each
+    axis, but its helper flips one point in place call after call): (x,y,z), (-x,y,z),
+    (-x,-y,z), (-x,-y,-z), (x,y,-z); the minimum over the 5 x 5 pairs counts."""
     return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
 
 
@@ -1658,8 +1657,8 @@ def pool_equivalent(x, geo, valid):
 
 
 def forward_dgl(params, batch, config, z):
-    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning"), as REFERENCE.md
-    describes the release: 5 iterations of messages (Eqs. 1-3) and a node update
+    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020), as
+    described for its release: 5 iterations of messages (Eqs. 1-3) and a node update
     v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
     without gradient, are max-pooled over equivalent parts and f_rel2 is used.
     z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
@@ -1745,7 +1744,7 @@ BASELINE_INITS = {"dgl": init_dgl, "global": init_global, "lstm": init_lstm}
 # APPENDIX D  EXPERIMENTS: Tables 1-4, noise (Eq. 18), missing parts, sub-parts, recovery
 # Each cell = one (setting, category, seed) training run.
 # ======================================================================================
-PAPER = {  # the paper's numbers (REFERENCE.md): (SCD, PA, CA)
+PAPER = {  # the paper's numbers, Tables 1-4: (SCD, PA, CA)
     "table1": {("B-Global", "Chair"): (0.0146, 15.70, 9.90), ("B-Global", "Table"): (0.0112, 15.37, 33.84),
                ("B-Global", "Lamp"): (0.0079, 22.61, 18.60), ("B-LSTM", "Chair"): (0.0131, 21.77, 6.80),
                ("B-LSTM", "Table"): (0.0125, 28.64, 22.56), ("B-LSTM", "Lamp"): (0.0077, 20.78, 14.05),

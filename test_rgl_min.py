@@ -724,7 +724,8 @@ def test_connectivity_accuracy_by_hand():
     onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid), [1, 0])
 
 
-RELEASE_CANDIDATES = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])  # REFERENCE.md
+# The sign flips the release's CA code really tries for a contact point (x, y, z).
+RELEASE_CANDIDATES = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
 
 
 def contact_loop(pred, contacts, valid, tau, candidates):

@@ -121,6 +121,8 @@ class Config:
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
+        if self.model != "rgl" and is_variant(self):
+            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
     @classmethod
     def tiny(cls, **changes):
@@ -251,14 +253,17 @@ def valid_mean(values, mask, axis=-1):
 
 
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
-    """Eq. 14 as written, from all pairwise squared distances: x [..., N, 3], y [..., M, 3] -> [...].
+    """Eq. 14: the Chamfer distance d_c as written, from all pairwise squared distances.
+    x [..., N, 3], y [..., M, 3] -> [...].
 
     d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2 in the paper.
     NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
     Masks x_valid [..., N], y_valid [..., M] (1 = real point) keep padded points out.
-    The plain version: `chamfer` below computes the same with a k-d tree (tested equal)."""
+    Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
+    if onp.any((xv.sum(-1) > 0) != (yv.sum(-1) > 0)):
+        raise ValueError("chamfer: a pair has valid points on one side only")
     d = np.sum((x[..., :, None, :] - y[..., None, :, :]) ** 2, axis=-1)    # [..., N, M]
     x_to_y = np.min(d + 1e30 * (1 - yv[..., None, :]), axis=-1)           # [..., N]: padded y never nearest
     y_to_x = np.min(d + 1e30 * (1 - xv[..., :, None]), axis=-2)           # [..., M]
@@ -430,7 +435,7 @@ def progressive_encoder(params, r, valid, h1):
     each shape's backward walk starts at its own last part n.
     params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h1 [B, H]
     (or a pair (h_1, g_n), one per direction) -> a [B, P, H], b [B, P, H] (0 at padding)."""
-    h, g = h1 if isinstance(h1, tuple) else (h1, h1)
+    h, g = h1 if isinstance(h1, (tuple, list)) else (h1, h1)
     fwd, bwd = ({k: v for k, v in params[d].items()} for d in ("gru_fwd", "gru_bwd"))  # (untraced lookups)
     keep = valid[..., None] > 0                                # [B, P, 1]
     B, P, D = r.shape

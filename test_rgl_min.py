@@ -180,6 +180,8 @@ def differs(a, b, by=1e-6):
 def test_config_rejects_noise_wider_than_the_hidden_state():
     with pytest.raises(ValueError, match="noise_dim 128 must be between 0 and hidden_dim 64"):
         R.Config.tiny(noise_dim=128)
+    with pytest.raises(ValueError, match="variants of RGL-NET, not of model 'dgl'"):
+        R.Config.tiny(model="dgl", graph=False)
 
 
 def test_params_are_one_nested_dict_of_float_arrays():
@@ -585,6 +587,10 @@ def test_chamfer_reference_equals_the_tree_chamfer_with_masks():
                                 chamfer_loop(x[1, 2][xv[1, 2] > 0], y[1, 2][yv[1, 2] > 0]), atol=1e-12)
     assert differs(R.chamfer_reference(x, y, xv, yv), R.chamfer_reference(x, y))
     rev_check(lambda x, y: R.chamfer_reference(x, y, xv, yv), x, y)
+    yv[1, 2] = 0                                                      # no valid y in one pair
+    for f in (R.chamfer, R.chamfer_reference):
+        with pytest.raises(ValueError, match="valid points on one side only"):
+            f(x, y, xv, yv)
 
 
 def test_chamfer_zero_symmetric_and_masked():

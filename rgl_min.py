@@ -2393,6 +2393,178 @@ def write_ply(path, parts):
     atomic_write(path, lambda f: f.write("\n".join(head + rows + [""]).encode()))
 
 
+# ---- explain: one shape through the equations; the relation weights of Eq. 3 ---------
+CLASS_NAMES = {"Chair": CHAIR_IDS, "Table": TABLE_IDS, "Lamp": LAMP_IDS}   # appendix B's ids
+
+
+def class_names(category, part_ids):
+    """Each part's semantic class name as appendix B's generator names them ("class k" otherwise)."""
+    names = {v: k for k, v in CLASS_NAMES.get(category, {}).items()}
+    return [names.get(int(k), f"class {int(k)}") for k in part_ids]
+
+
+def walk(params, batch, config, z):
+    """forward() one equation at a time (RGL-NET as in the paper), keeping what each makes:
+    (v(0), h_1, one dict per iteration t of its inputs v, T and its e, f, w, m, r, a, b, v_new, T_new)."""
+    valid, v0 = batch["part_valids"], pointnet(params["pointnet"], batch["part_pcs"])
+    h1, v, pose, its = initial_hidden(z, config.hidden_dim), v0, identity_pose(v0.shape[:2], config.dtype), []
+    for t, p in enumerate(params["iters"]):
+        s = {"v": v, "T": pose, "e": edge_messages(p["f_edge"], v)}                      # Eq. 1
+        s["f"] = pose_features(p["f_feat"], pose) if t else None
+        s["w"] = relation_weights(p["f_rel"], s["f"]) if t else onp.ones(s["e"].shape[:3])  # Eq. 3
+        s["m"] = aggregate_messages(s["e"], s["w"], valid)                               # Eq. 2
+        s["r"] = np.concatenate([v, s["m"]], axis=-1)
+        s["a"], s["b"] = progressive_encoder(p, s["r"], valid, h1)                       # Eqs. 5-8
+        v = s["v_new"] = f_concat(p["f_concat"], s["a"], s["b"])                         # Eq. 9
+        pose = s["T_new"] = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"])  # Eq. 10
+        its.append(s)
+    return v0, h1, its
+
+
+def sym(name, dims, x):
+    """'name [B, P, F] = [1, 9, 64]': the paper's symbols, then the array's real shape."""
+    return f"{name} [{dims}] = [{', '.join(str(n) for n in onp.shape(x))}]"
+
+
+def head(eq, formula, function):
+    return f"{eq:<9}{formula:<66}{function}"
+
+
+def listing(label, items, width=100):
+    """label then the items, wrapped to width with an indent."""
+    import textwrap
+    text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
+    return [s.replace("~", " ") for s in textwrap.wrap(text, width, initial_indent="    ", subsequent_indent="      ")]
+
+
+def explain_model(params, batch, config, z, names):
+    """explain's lines for §3.1 and Eqs. 1-10 on one shape."""
+    v0, h1, its = walk(params, batch, config, z)
+    first, valid, n = its[0], batch["part_valids"], len(names)
+    bump = onp.zeros(first["r"].shape)
+    bump[:, n - 1] = 1.0
+    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
+    moved = lambda x, y: " ".join(f"{d:.2f}" for d in onp.abs(x - y).max(-1)[0])
+    noise = onp.flatnonzero(h1[0])
+    w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
+    c = lambda pose: "(" + ", ".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
+    return [head("§3.1", "v_i(0) = PointNet(P_i)", "pointnet"),
+            "    " + sym("P_i", "B, P, N, 3", batch["part_pcs"]) + " -> " + sym("v_i(0)", "B, P, F", v0),
+            head("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages"),
+            "    " + sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"]),
+            head("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages"),
+            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; at t = 0 (w = 1) the plain mean over j",
+            head("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights"),
+            "    " + sym("T_i(t)", "B, P, 7", its[-1]["T"]) + " -> " + sym("f_i", "B, P, C", its[-1]["f"])
+            + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]) + "; t = 0: w = 1",
+            ] + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
+            head("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden"),
+            "    " + sym("z", "B, Z", z) + " -> " + sym("h_1", "B, H", h1) + ": entries "
+            + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)"),
+            head("Eqs. 5-8", "a_i = h_{i+1} = GRU(r_i, h_i), b_i = g_{i-1} = GRU(r_i, g_i)",
+                 "progressive_encoder, gru_cell"),
+            "    " + sym("r_i = [v_i; m_i]", "B, P, 2F", first["r"]) + " -> " + sym("a_i, b_i", "B, P, H", first["a"]),
+            f"    r_P changed (part {n} only): max |a_i change| = {moved(a2, first['a'])}",
+            f"    {'':21}max |b_i change| = {moved(b2, first['b'])}",
+            head("Eq. 9", "v_i(t+1) = f_concat([a_i; b_i])", "f_concat"),
+            "    " + sym("[a_i; b_i]", "B, P, 2H", np.concatenate([first["a"], first["b"]], -1))
+            + " -> " + sym("v_i(t+1)", "B, P, F", first["v_new"]),
+            head("Eq. 10", "T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t))", "pose_decoder"),
+            "    " + sym("T_i(t+1) = [c_i; q_i]", "B, P, 7", first["T_new"])
+            + f"; |q_i| = 1 to {onp.abs(onp.linalg.norm(its[-1]['T_new'][0, :n, 3:], axis=-1) - 1).max():.0e}",
+            f"    part 1 ({names[0]}): c_1 " + " -> ".join(c(s["T_new"]) for s in its)
+            + f"; truth c*_1 {c(batch['part_poses'])}"], [s["T_new"] for s in its]
+
+
+def contact_pairs(pred, batch):
+    """Eq. 17 pair by pair on shape 0: the flagged contact pairs (i, j), i < j, and which are kept."""
+    cp, valid = batch["contact_points"][:1], batch["part_valids"][:1]
+    pairs = onp.argwhere(onp.triu(cp[0, ..., 0] > 0))
+    only = onp.zeros((len(pairs),) + cp.shape[1:3])                        # [K, P, P]: one pair each
+    only[onp.arange(len(pairs)), pairs[:, 0], pairs[:, 1]] = 1
+    only = (only + onp.swapaxes(only, 1, 2))[..., None] * [1, 1, 1, 1] * cp
+    kept, _ = contact_counts(onp.repeat(pred[:1], len(pairs), 0), only, onp.repeat(valid, len(pairs), 0))
+    return pairs, kept > 0
+
+
+def explain_losses(params, batch, config, zs, poses, names):
+    """explain's lines for Eqs. 11-18 on one shape, from the poses T(1..3) of the first noise sample."""
+    pcs, valid, gt, n = batch["part_pcs"], batch["part_valids"], batch["part_poses"], len(names)
+    each = onp.array([[float(x[0]) for x in assembly_losses([T], batch, config)] for T in poses])  # [iters, 3]
+    weights = (config.w_trans, config.w_rot, config.w_shape)
+    target = match_equivalent_parts(poses[-1], gt, batch, config.match_points)
+    d = placed_part_chamfer(poses[-1], target, pcs)[0]
+    pairs, kept = contact_pairs(poses[-1], batch)
+    pair = lambda ij: f"{ij[0] + 1}-{ij[1] + 1} {names[ij[0]]}-{names[ij[1]]}"
+    samples = [float(mon_loss(params, batch, config, z[None])) for z in
+               sample_noise(onp.random.default_rng(1), config, 10, batch)]
+    loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
+        + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
+    return [head("Eq. 11", "L_mon = min over the paper's N (our S) noise samples of the sum below", "mon_loss"),
+            "    " + sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs)):.4f}"
+            f"; this sample: {each.sum(0) @ weights:.4f}",
+            head("Eq. 12", "L_t = mean_i |c_i - c*_i|^2 (equivalent parts matched first)", "translation_loss"),
+            "    " + loss(0),
+            head("Eq. 13", "L_r = mean_i d_c(q_i(P_i), q*_i(P_i))", "rotation_loss"), "    " + loss(1),
+            head("Eq. 14", "d_c(X, Y) = mean_x min_y |x - y|^2 + mean_y min_x |x - y|^2", "chamfer"),
+            "    " + sym("X = T_1(P_1), Y = T*_1(P_1)", "N, 3", pcs[0, 0]) + f": d_c = {d[0]:.4f} (part 1, {names[0]})",
+            head("Eq. 15", "L_s = d_c(the whole prediction, the whole truth)", "shape_loss"),
+            "    " + sym("S*", "B, P*N, 3", transform(target, pcs).reshape(1, -1, 3)) + "; " + loss(2),
+            head("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy"),
+            ] + listing("counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if d[i] < 0.01]) \
+        + listing("not counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if d[i] >= 0.01]) + [
+            f"    PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}",
+            head("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01",
+                 "connectivity_accuracy"),
+            ] + listing("kept: ", [pair(ij) for ij, k in zip(pairs, kept) if k]) \
+        + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k]) + [
+            f"    CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
+            f" of {len(pairs)} pairs (each counted in both orders)",
+            head("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability"),
+            f"    E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
+            f"{variability(onp.array(samples)[:, None])[0]:.4f}"]
+
+
+def chosen_shape(args, config):
+    """The shape --shape names (default: the first test shape), its points subsampled as in
+    training, and the split it is in. A DataError names the flag if there is no such shape."""
+    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
+    sid = int(ids["test"][0]) if args.shape is None else args.shape
+    split = [s for s, v in ids.items() if sid in v]
+    every = onp.concatenate(list(ids.values()))
+    if not split:
+        raise DataError(f"--shape: expected one of the {len(every)} {args.category} shape ids in "
+                        f"{args.data_dir} ({every.min()} to {every.max()}), found {sid}")
+    shape, _ = load_shape(args.data_dir, sid)
+    expect(len(shape["part_ids"]) <= config.max_parts, f"--shape {sid}", "part_pcs",
+           f"at most max_parts = {config.max_parts} parts", len(shape["part_ids"]))
+    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)
+    return shape, split[0]
+
+
+def cmd_explain(args):
+    if args.ckpt:
+        params, _, _, config, _ = load_checkpoint(args.ckpt)
+        expect(config.model == "rgl" and not is_variant(config), args.ckpt, "config",
+               "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
+        who = f"trained weights from {args.ckpt}"
+    else:
+        config, who = Config.tiny(), f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
+        params = init_params(config, args.seed)
+    shape, split = chosen_shape(args, config)
+    batch, names = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype), \
+        class_names(args.category, shape["part_ids"])
+    zs = sample_noise(onp.random.default_rng(args.seed), config, config.mon, batch)
+    C, n = config.feat_widths[-1], len(names)
+    model, poses = explain_model(params, batch, config, zs[0], names)
+    print("\n".join([f"explain: {args.category} shape {shape['shape_id']} ({split} split), {n} parts; {who}",
+                     f"sizes: B=1 P={n} N={config.n_points} F={config.feat_dim} H={config.hidden_dim} "
+                     f"Z={config.noise_dim} C={C} S={config.mon}; code's t = 0..{config.n_iters - 1} is the paper's 1..{config.n_iters}"]
+                    + listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
+                    + model + explain_losses(params, batch, config, zs, poses, names)))
+    return 0
+
+
 def run_config(args):
     """Config.tiny() or the paper's Config, with the command line's overrides."""
     base = Config.tiny() if args.tiny else Config()
@@ -2548,6 +2720,9 @@ def parser():
     g.add_argument("--ckpt", required=True)
     g.add_argument("--shape", type=int, required=True, help="shape id")
     g.add_argument("--out", help="PNG path (default beside the checkpoint)")
+    w = sub.add_parser("explain", parents=[data], help="one shape through Eqs. 1-18, printed in the paper's order")
+    w.add_argument("--ckpt", help="a checkpoint (default: untrained Config.tiny() weights)")
+    w.add_argument("--shape", type=int, help="shape id (default: the first test shape)")
     m = sub.add_parser("make-data", help="write the synthetic PartNet-style data set")
     m.add_argument("--out", required=True)
     m.add_argument("--seed", type=int, default=0)
@@ -2574,7 +2749,7 @@ def parser():
 
 def main(argv=None):
     args = parser().parse_args(argv)
-    run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "make-data": cmd_make_data,
+    run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         return run(args)

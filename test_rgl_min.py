@@ -772,3 +772,49 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+
+
+# ---- issue 14: teach with it
+def check_explained(out, data_dir, config):
+    """explain names §3.1 and Eqs. 1-18 in order, and every shape it prints is the real one."""
+    lines = out.splitlines()
+    numbers = []
+    for a, b in re.findall(r"^Eqs?\. (\d+)(?:-(\d+))?", out, re.M):
+        numbers += range(int(a), int(b or a) + 1)
+    assert numbers == list(range(1, 19)) and len(lines) <= 80
+    shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
+    want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
+            "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
+    assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
+    shown = re.findall(r"\[([A-Z0-9*, ]+)\] = \[([\d, ]+)\]", out)
+    assert len(shown) == 19
+    for dims, real in shown:
+        assert [eval(re.sub(r"(\d)([A-Z])", r"\1*\2", d), dict(want)) for d in dims.split(", ")] \
+            == [int(n) for n in real.split(", ")], (dims, real)
+
+
+def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data, tmp_path, capsys):
+    assert R.main(["explain", "--data-dir", str(data_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "UNTRAINED" in out
+    check_explained(out, data_dir, R.Config.tiny())
+    config = dataclasses.replace(MICRO_TRAIN, steps=3)
+    R.train(config, micro_data, [], tmp_path, log_every=100)
+    capsys.readouterr()
+    assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
+                   "--shape", str(micro_data[0]["shape_id"])]) == 0
+    out = capsys.readouterr().out
+    assert "trained weights from" in out and "(train split)" in out
+    check_explained(out, data_dir, config)
+    assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--shape: expected one of the" in err and "found 999" in err
+
+
+def test_walk_is_forward(small_batch):
+    config = R.Config.tiny()
+    params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
+    batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
+    _, _, its = R.walk(params, batch, config, z)
+    for s, want in zip(its, R.forward(params, batch, config, z)):
+        onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)

@@ -2298,22 +2298,24 @@ def pyplot():
 
 
 def save_figure(fig, path):
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90, bbox_inches="tight"))
     pyplot().close(fig)
 
 
-def scatter_parts(ax, parts, title):
-    """3-D scatter of parts [P, N, 3] (y-up data drawn z-up), one colour per part, equal axes."""
+def scatter_parts(ax, title, parts, ids=None):
+    """3-D scatter of parts [P, N, 3], equal axes, y up, seen from the front (+z) and the right:
+    one colour per semantic class id in ids [P] (per part without). Drawn (x, -z, y): a rotation."""
     for k, pts in enumerate(parts):
-        ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], s=1, color=f"C{k % 10}")
-    allp = onp.concatenate(parts)
+        ax.scatter(pts[:, 0], -pts[:, 2], pts[:, 1], s=0.4, color=f"C{(k if ids is None else ids[k]) % 10}")
+    allp = onp.concatenate(parts)[:, [0, 2, 1]] * [1, -1, 1]           # drawn (x, -z, y)
     mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
     ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[2] - half, mid[2] + half)
-    ax.set_zlim(mid[1] - half, mid[1] + half)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1), zoom=1.25)
+    ax.view_init(elev=20, azim=-60)
     ax.set_axis_off()
-    ax.set_title(title, fontsize=8)
+    ax.set_title(title, fontsize=11)
 
 
 def laid_out(part_pcs):
@@ -2324,29 +2326,35 @@ def laid_out(part_pcs):
     return part_pcs + at[:, None, :]
 
 
-def plot_grid(path, rows):
-    """One row per shape, one panel per (title, parts [P, N, 3]) in it."""
-    plt = pyplot()
-    fig = plt.figure(figsize=(2.4 * len(rows[0]), 2.4 * len(rows)))
+def plot_grid(path, rows, category=None):
+    """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
+    a category, a legend of its class names."""
+    plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
+    fig = plt.figure(figsize=(3.2 * len(rows[0]), 3.2 * len(rows) + 0.4 * bool(category)))
     for r, row in enumerate(rows):
-        for c, (title, parts) in enumerate(row):
-            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"),
-                          parts, title)
+        for c, panel in enumerate(row):
+            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"), *panel)
+    fig.subplots_adjust(0, 0.1 / len(rows) * bool(category), 1, 0.95, 0, 0)
+    if category and ids:
+        fig.legend([plt.Line2D([], [], ls="", marker="o", color=f"C{k % 10}") for k in ids],
+                   class_names(category, ids), loc="lower center", ncol=len(ids), frameon=False)
     save_figure(fig, path)
 
 
-def assembly_rows(params, shapes, config, seed=0, steps=False):
-    """Panels per shape: input parts, prediction (after each iteration if steps), ground truth."""
+def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
+    """Panels per shape: input parts (with steps: T(0)), prediction (with steps: T(t) after each
+    iteration t), ground truth; drawn: the same shapes with all their points, to draw."""
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
     poses = forward(params, batch, config, z)
+    start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
+    shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
-    for b, s in enumerate(shapes):
-        P, pcs = len(s["part_pcs"]), batch["part_pcs"][b, :len(s["part_pcs"])]
-        shown = [(f"iteration {t + 1}", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])]
-        rows.append([(f"shape {s['shape_id']}: input parts", laid_out(pcs))]
-                    + [(t, transform(p[b, :P], pcs)) for t, p in shown]
-                    + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
+    for b, s in enumerate(drawn or shapes):
+        P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
+        panels = (([] if steps else [("input parts", laid_out(pcs))]) + [(t, transform(p[b, :P], pcs)) for t, p in shown]
+                  + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
+        rows.append([(f"shape {s['shape_id']}: " * (k == 0) + t, x, ids) for k, (t, x) in enumerate(panels)])
     return rows
 
 
@@ -2525,6 +2533,48 @@ def explain_losses(params, batch, config, zs, poses, names):
             f"{variability(onp.array(samples)[:, None])[0]:.4f}"]
 
 
+def iteration_weights(params, batch, config, z):
+    """w_ij of Eq. 3 at t = 1 .. n_iters - 1 from the poses T(t) of forward(): a list of [B, P, P]."""
+    poses = forward(params, batch, config, z)
+    return [relation_weights(p["f_rel"], pose_features(p["f_feat"], T)) for p, T in zip(params["iters"][1:], poses)]
+
+
+def plot_weights(path, params, shape, config, category, seed=0):
+    """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
+    batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
+    ws = iteration_weights(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch)[0])
+    labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
+    fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
+    for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
+        im = ax.imshow(w[0], vmin=0, vmax=1, cmap="viridis")
+        ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
+        ax.set_yticks(range(len(labels)), labels, fontsize=8)
+        ax.set(xlabel="part j", ylabel="part i")
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1); {w.min():.3f} to {w.max():.3f}", fontsize=9)
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
+    save_figure(fig, path)
+
+
+def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
+    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on
+    each other and less influenced by the position of the chair back"), measured: the mean
+    w_ij (t = 1, 2 together; one noise sample) over the part pairs i != j of `shapes`, pooled,
+    between parts of the same semantic class, of different classes and, for chairs, leg-leg
+    and leg-back (appendix B's ids). -> {name: mean}."""
+    sums, rng = {}, onp.random.default_rng(seed)
+    for k in range(0, len(shapes), batch_size):
+        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
+        w = onp.stack(iteration_weights(params, batch, config, sample_noise(rng, config, 1, batch)[0]))
+        ids, valid = batch["part_ids"], batch["part_valids"]
+        pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
+        cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
+        masks = {"same class": ids[:, :, None] == ids[:, None, :], "different classes": ids[:, :, None] != ids[:, None, :]}
+        if category == "Chair":
+            masks.update({"leg-leg": cls(CHAIR_IDS["leg"], CHAIR_IDS["leg"]), "leg-back": cls(CHAIR_IDS["leg"], CHAIR_IDS["back"])})
+        for name, m in masks.items():
+            sums[name] = sums.get(name, 0) + onp.array([(w * m * pair).sum(), len(w) * (m * pair).sum()])
+    return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
+
 def chosen_shape(args, config):
     """The shape --shape names (default: the first test shape), its points subsampled as in
     training, and the split it is in. A DataError names the flag if there is no such shape."""
@@ -2605,15 +2655,21 @@ def cmd_train(args):
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
-          f"(protocol: paper); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
+          f"(protocol: paper; its CA is low: a Chamfer loss cannot tell a part from the part turned "
+          f"180 degrees, see the README); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
     print(results_table(rows))
     release = evaluate(params, test_s, config, 10, "release", seed=args.seed)["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
-    write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release,
-                                      "wall_seconds": wall, "peak_mb": peak})
+    weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
+               (("trained", params), ("untrained", init_params(config, args.seed)))} if config.model == "rgl" and config.graph else {}
+    for n, w in weights.items():
+        print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: " + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
+    write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
+                                      weights, "wall_seconds": wall, "peak_mb": peak})
     plot_losses(out / "loss.png", history)
-    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed))
+    drawn = [load_shape(args.data_dir, s["shape_id"])[0] for s in test_s[:4]]
+    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category)
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     return 0
 
@@ -2633,9 +2689,13 @@ def cmd_eval(args):
 def cmd_plot(args):
     params, _, _, config, _ = load_checkpoint(args.ckpt)
     shape, _ = load_shape(args.data_dir, args.shape)
+    drawn = [dict(shape)]
     shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed)
-    out = args.out or pathlib.Path(args.ckpt).with_name(f"progress_{args.shape}.png")
-    plot_grid(out, assembly_rows(params, [shape], config, args.seed, steps=True))
+    out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
+    if args.weights:
+        plot_weights(out, params, shape, config, args.category, args.seed)
+    else:
+        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, drawn), args.category)
     print(f"wrote {out}")
     return 0
 
@@ -2719,6 +2779,7 @@ def parser():
     g = sub.add_parser("plot", parents=[data], help="progressive assembly of one shape, as a PNG")
     g.add_argument("--ckpt", required=True)
     g.add_argument("--shape", type=int, required=True, help="shape id")
+    g.add_argument("--weights", action="store_true", help="the relation weights w_ij (Eq. 3) as heat maps")
     g.add_argument("--out", help="PNG path (default beside the checkpoint)")
     w = sub.add_parser("explain", parents=[data], help="one shape through Eqs. 1-18, printed in the paper's order")
     w.add_argument("--ckpt", help="a checkpoint (default: untrained Config.tiny() weights)")

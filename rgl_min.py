@@ -2435,7 +2435,7 @@ def sym(name, dims, x):
 
 
 def head(eq, formula, function):
-    return f"{eq:<9}{formula:<66}{function}"
+    return f"{eq:<9}{formula:<62} {function}"
 
 
 def listing(label, items, width=100):
@@ -2452,20 +2452,20 @@ def explain_model(params, batch, config, z, names):
     bump = onp.zeros(first["r"].shape)
     bump[:, n - 1] = 1.0
     a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
-    moved = lambda x, y: " ".join(f"{d:.2f}" for d in onp.abs(x - y).max(-1)[0])
+    moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
     noise = onp.flatnonzero(h1[0])
     w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
-    c = lambda pose: "(" + ", ".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
+    c = lambda pose: "(" + ",".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
     return [head("§3.1", "v_i(0) = PointNet(P_i)", "pointnet"),
             "    " + sym("P_i", "B, P, N, 3", batch["part_pcs"]) + " -> " + sym("v_i(0)", "B, P, F", v0),
             head("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages"),
             "    " + sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"]),
             head("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages"),
-            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; at t = 0 (w = 1) the plain mean over j",
+            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; t = 0: w = 1",
             head("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights"),
             "    " + sym("T_i(t)", "B, P, 7", its[-1]["T"]) + " -> " + sym("f_i", "B, P, C", its[-1]["f"])
-            + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]) + "; t = 0: w = 1",
-            ] + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
+            + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]),
+            ] + listing(f"w_1j (w(0) = 1) at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
             head("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden"),
             "    " + sym("z", "B, Z", z) + " -> " + sym("h_1", "B, H", h1) + ": entries "
             + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)"),
@@ -2533,16 +2533,10 @@ def explain_losses(params, batch, config, zs, poses, names):
             f"{variability(onp.array(samples)[:, None])[0]:.4f}"]
 
 
-def iteration_weights(params, batch, config, z):
-    """w_ij of Eq. 3 at t = 1 .. n_iters - 1 from the poses T(t) of forward(): a list of [B, P, P]."""
-    poses = forward(params, batch, config, z)
-    return [relation_weights(p["f_rel"], pose_features(p["f_feat"], T)) for p, T in zip(params["iters"][1:], poses)]
-
-
 def plot_weights(path, params, shape, config, category, seed=0):
     """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
     batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
-    ws = iteration_weights(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch)[0])
+    ws = [s["w"] for s in walk(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch)[0])[2][1:]]
     labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
@@ -2564,7 +2558,7 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        w = onp.stack(iteration_weights(params, batch, config, sample_noise(rng, config, 1, batch)[0]))
+        w = onp.stack([s["w"] for s in walk(params, batch, config, sample_noise(rng, config, 1, batch)[0])[2][1:]])
         ids, valid = batch["part_ids"], batch["part_valids"]
         pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
         cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
@@ -2575,16 +2569,15 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
             sums[name] = sums.get(name, 0) + onp.array([(w * m * pair).sum(), len(w) * (m * pair).sum()])
     return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
 
+
 def chosen_shape(args, config):
     """The shape --shape names (default: the first test shape), its points subsampled as in
     training, and the split it is in. A DataError names the flag if there is no such shape."""
     ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
     sid = int(ids["test"][0]) if args.shape is None else args.shape
-    split = [s for s, v in ids.items() if sid in v]
-    every = onp.concatenate(list(ids.values()))
-    if not split:
-        raise DataError(f"--shape: expected one of the {len(every)} {args.category} shape ids in "
-                        f"{args.data_dir} ({every.min()} to {every.max()}), found {sid}")
+    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
+    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
+           f"({every.min()} to {every.max()})", sid)
     shape, _ = load_shape(args.data_dir, sid)
     expect(len(shape["part_ids"]) <= config.max_parts, f"--shape {sid}", "part_pcs",
            f"at most max_parts = {config.max_parts} parts", len(shape["part_ids"]))
@@ -2662,7 +2655,7 @@ def cmd_train(args):
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
     weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
-               (("trained", params), ("untrained", init_params(config, args.seed)))} if config.model == "rgl" and config.graph else {}
+               (("trained", params), ("untrained", init_params(config, args.seed)))} if config.model == "rgl" and not is_variant(config) else {}
     for n, w in weights.items():
         print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: " + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":

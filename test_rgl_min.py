@@ -806,6 +806,14 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     out = capsys.readouterr().out
     assert "trained weights from" in out and "(train split)" in out
     check_explained(out, data_dir, config)
+    for flags in ([], ["--weights"]):
+        assert R.main(["plot", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir), "--shape",
+                       str(micro_data[0]["shape_id"]), "--out", str(tmp_path / "p.png")] + flags) == 0
+        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
+    rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
+    assert [t for t, _, _ in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
+                                          "ground truth"] and rows[0][-1][1].shape == shape["part_pcs"].shape
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
@@ -818,3 +826,24 @@ def test_walk_is_forward(small_batch):
     _, _, its = R.walk(params, batch, config, z)
     for s, want in zip(its, R.forward(params, batch, config, z)):
         onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
+
+
+def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
+    config = R.Config.tiny()
+    shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
+    got = R.relation_weight_means(params, shapes, config, "Chair", seed=5, batch_size=2)
+    sums, rng = {}, onp.random.default_rng(5)
+    for k in range(0, len(shapes), 2):
+        batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
+        its = R.walk(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[2]
+        for b, s in enumerate(shapes[k:k + 2]):
+            names = R.class_names("Chair", s["part_ids"])
+            for i in range(len(names)):
+                for j in set(range(len(names))) - {i}:
+                    kinds = ["same class" if names[i] == names[j] else "different classes"]
+                    kinds += {("leg", "leg"): ["leg-leg"], ("leg", "back"): ["leg-back"]}.get((names[i], names[j]), [])
+                    for kind in kinds:
+                        sums.setdefault(kind, []).extend(float(it["w"][b, i, j]) for it in its[1:])
+    assert got.keys() == sums.keys()
+    for kind, values in sums.items():
+        assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)

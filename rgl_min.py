@@ -24,7 +24,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
     APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
     APPENDIX E  bench (not in the paper)
     APPENDIX F  speed-ups: primitives with hand-written gradients (not in the paper)
-    APPENDIX G  figures and the command line (not in the paper)
+    APPENDIX G  figures, explain (one shape through the equations) and the command line
 
 Sizes (docstrings give shapes with them):
     B  shapes in a batch          P  parts per shape (padded to the batch's max)
@@ -42,6 +42,7 @@ Paper symbol -> code:
 
 Commands:
     python rgl_min.py train --tiny        # train on data_sample/ Chair in under a minute
+    python rgl_min.py explain             # one shape through Eqs. 1-18 (--ckpt for trained weights)
     python -m pytest -q                   # the tests
 """
 import argparse
@@ -2287,7 +2288,7 @@ defvjp_argnums(gru_step, gru_step_vjp)
 
 
 # ======================================================================================
-# APPENDIX G  FIGURES AND THE COMMAND LINE (not in the paper)
+# APPENDIX G  FIGURES, EXPLAIN AND THE COMMAND LINE (not in the paper)
 # ======================================================================================
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend, imported when a figure is made."""

@@ -782,6 +782,11 @@ def check_explained(out, data_dir, config):
     for a, b in re.findall(r"^Eqs?\. (\d+)(?:-(\d+))?", out, re.M):
         numbers += range(int(a), int(b or a) + 1)
     assert numbers == list(range(1, 19)) and len(lines) <= 80
+    blocks = re.findall(r"^(§3\.1|Eqs?\. [\d-]+)\s.*?(\w+(?:, \w+)*)$", out, re.M)
+    assert len(blocks) == 16
+    for eq, functions in blocks:
+        for name in functions.split(", "):      # each block names the function whose docstring has its number
+            assert eq in getattr(R, name).__doc__.split("\n")[0], (eq, name)
     shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
     want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
             "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}

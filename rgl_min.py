@@ -2353,8 +2353,8 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     rows = []
     for b, s in enumerate(drawn or shapes):
         P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
-        panels = (([] if steps else [("input parts", laid_out(pcs))]) + [(t, transform(p[b, :P], pcs)) for t, p in shown]
-                  + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
+        panels = (([] if steps else [("input parts", laid_out(pcs))])
+                  + [(t, transform(p[b, :P], pcs)) for t, p in shown + [("ground truth", batch["part_poses"])]])
         rows.append([(f"shape {s['shape_id']}: " * (k == 0) + t, x, ids) for k, (t, x) in enumerate(panels)])
     return rows
 
@@ -2443,7 +2443,7 @@ def listing(label, items, width=100):
     """label then the items, wrapped to width with an indent."""
     import textwrap
     text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
-    return [s.replace("~", " ") for s in textwrap.wrap(text, width, initial_indent="    ", subsequent_indent="      ")]
+    return [s.replace("~", " ") for s in textwrap.wrap(text, width, initial_indent=" " * 4, subsequent_indent=" " * 6)]
 
 
 def explain_model(params, batch, config, z, names):
@@ -2462,11 +2462,11 @@ def explain_model(params, batch, config, z, names):
             head("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages"),
             "    " + sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"]),
             head("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages"),
-            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; t = 0: w = 1",
+            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1",
             head("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights"),
             "    " + sym("T_i(t)", "B, P, 7", its[-1]["T"]) + " -> " + sym("f_i", "B, P, C", its[-1]["f"])
             + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]),
-            ] + listing(f"w_1j (w(0) = 1) at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
+            ] + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
             head("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden"),
             "    " + sym("z", "B, Z", z) + " -> " + sym("h_1", "B, H", h1) + ": entries "
             + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)"),
@@ -2502,7 +2502,7 @@ def explain_losses(params, batch, config, zs, poses, names):
     each = onp.array([[float(x[0]) for x in assembly_losses([T], batch, config)] for T in poses])  # [iters, 3]
     weights = (config.w_trans, config.w_rot, config.w_shape)
     target = match_equivalent_parts(poses[-1], gt, batch, config.match_points)
-    d = placed_part_chamfer(poses[-1], target, pcs)[0]
+    d, ok = placed_part_chamfer(poses[-1], target, pcs)[0], part_correct(poses[-1], target, pcs, valid)[0]
     pairs, kept = contact_pairs(poses[-1], batch)
     pair = lambda ij: f"{ij[0] + 1}-{ij[1] + 1} {names[ij[0]]}-{names[ij[1]]}"
     samples = [float(mon_loss(params, batch, config, z[None])) for z in
@@ -2520,8 +2520,8 @@ def explain_losses(params, batch, config, zs, poses, names):
             head("Eq. 15", "L_s = d_c(the whole prediction, the whole truth)", "shape_loss"),
             "    " + sym("S*", "B, P*N, 3", transform(target, pcs).reshape(1, -1, 3)) + "; " + loss(2),
             head("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy"),
-            ] + listing("counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if d[i] < 0.01]) \
-        + listing("not counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if d[i] >= 0.01]) + [
+            ] + listing("counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if ok[i]]) \
+        + listing("not counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if not ok[i]]) + [
             f"    PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}",
             head("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01",
                  "connectivity_accuracy"),
@@ -2537,7 +2537,8 @@ def explain_losses(params, batch, config, zs, poses, names):
 def plot_weights(path, params, shape, config, category, seed=0):
     """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
     batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
-    ws = [s["w"] for s in walk(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch)[0])[2][1:]]
+    z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
+    ws = [s["w"] for s in walk(params, batch, config, z)[2][1:]]                # t = 1, 2
     labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
@@ -2545,7 +2546,7 @@ def plot_weights(path, params, shape, config, category, seed=0):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
-        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1); {w.min():.3f} to {w.max():.3f}", fontsize=9)
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}")
     fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
     save_figure(fig, path)
 
@@ -2563,9 +2564,10 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
         ids, valid = batch["part_ids"], batch["part_valids"]
         pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
         cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
-        masks = {"same class": ids[:, :, None] == ids[:, None, :], "different classes": ids[:, :, None] != ids[:, None, :]}
+        same, leg, back = ids[:, :, None] == ids[:, None, :], CHAIR_IDS["leg"], CHAIR_IDS["back"]
+        masks = {"same class": same, "different classes": ~same}
         if category == "Chair":
-            masks.update({"leg-leg": cls(CHAIR_IDS["leg"], CHAIR_IDS["leg"]), "leg-back": cls(CHAIR_IDS["leg"], CHAIR_IDS["back"])})
+            masks.update({"leg-leg": cls(leg, leg), "leg-back": cls(leg, back)})
         for name, m in masks.items():
             sums[name] = sums.get(name, 0) + onp.array([(w * m * pair).sum(), len(w) * (m * pair).sum()])
     return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
@@ -2593,7 +2595,8 @@ def cmd_explain(args):
                "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
         who = f"trained weights from {args.ckpt}"
     else:
-        config, who = Config.tiny(), f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
+        config, who = Config.tiny(), (f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), "
+                                      "pass --ckpt for trained ones")
         params = init_params(config, args.seed)
     shape, split = chosen_shape(args, config)
     batch, names = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype), \
@@ -2603,7 +2606,8 @@ def cmd_explain(args):
     model, poses = explain_model(params, batch, config, zs[0], names)
     print("\n".join([f"explain: {args.category} shape {shape['shape_id']} ({split} split), {n} parts; {who}",
                      f"sizes: B=1 P={n} N={config.n_points} F={config.feat_dim} H={config.hidden_dim} "
-                     f"Z={config.noise_dim} C={C} S={config.mon}; code's t = 0..{config.n_iters - 1} is the paper's 1..{config.n_iters}"]
+                     f"Z={config.noise_dim} C={C} S={config.mon}; code's t = 0..{config.n_iters - 1} "
+                     f"is the paper's 1..{config.n_iters}"]
                     + listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
                     + model + explain_losses(params, batch, config, zs, poses, names)))
     return 0
@@ -2655,10 +2659,12 @@ def cmd_train(args):
     release = evaluate(params, test_s, config, 10, "release", seed=args.seed)["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
+    plain = config.model == "rgl" and not is_variant(config)          # the w_ij of Eq. 3 as in the paper
     weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
-               (("trained", params), ("untrained", init_params(config, args.seed)))} if config.model == "rgl" and not is_variant(config) else {}
+               (("trained", params), ("untrained", init_params(config, args.seed))) if plain}
     for n, w in weights.items():
-        print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: " + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
+        print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: "
+              + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
                                       weights, "wall_seconds": wall, "peak_mb": peak})
     plot_losses(out / "loss.png", history)

@@ -2590,6 +2590,7 @@ def chosen_shape(args, config):
 
 def cmd_explain(args):
     if args.ckpt:
+        expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
         params, _, _, config, _ = load_checkpoint(args.ckpt)
         expect(config.model == "rgl" and not is_variant(config), args.ckpt, "config",
                "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
@@ -2776,7 +2777,7 @@ def parser():
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
-    g = sub.add_parser("plot", parents=[data], help="progressive assembly of one shape, as a PNG")
+    g = sub.add_parser("plot", parents=[data], help="one shape's assembly from T(0) to T(3) (or its w_ij), as a PNG")
     g.add_argument("--ckpt", required=True)
     g.add_argument("--shape", type=int, required=True, help="shape id")
     g.add_argument("--weights", action="store_true", help="the relation weights w_ij (Eq. 3) as heat maps")

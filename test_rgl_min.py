@@ -822,6 +822,8 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
+    assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
+    assert capsys.readouterr().err.startswith("error: --ckpt")
 
 
 def test_walk_is_forward(small_batch):

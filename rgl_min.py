@@ -2303,12 +2303,14 @@ def save_figure(fig, path):
     pyplot().close(fig)
 
 
-def scatter_parts(ax, title, parts, ids=None):
+def scatter_parts(ax, title, parts, ids=None, frame=None):
     """3-D scatter of parts [P, N, 3], equal axes, y up, seen from the front (+z) and the right:
-    one colour per semantic class id in ids [P] (per part without). Drawn (x, -z, y): a rotation."""
+    one colour per semantic class id in ids [P] (per part without). Drawn (x, -z, y): a rotation.
+    The axes also span the points `frame` (the ground truth: one scale for a row)."""
     for k, pts in enumerate(parts):
         ax.scatter(pts[:, 0], -pts[:, 2], pts[:, 1], s=0.4, color=f"C{(k if ids is None else ids[k]) % 10}")
-    allp = onp.concatenate(parts)[:, [0, 2, 1]] * [1, -1, 1]           # drawn (x, -z, y)
+    allp = onp.concatenate(list(parts) + ([] if frame is None else [onp.reshape(frame, (-1, 3))]))
+    allp = allp[:, [0, 2, 1]] * [1, -1, 1]                             # drawn (x, -z, y)
     mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
@@ -2353,9 +2355,10 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     rows = []
     for b, s in enumerate(drawn or shapes):
         P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
-        panels = (([] if steps else [("input parts", laid_out(pcs))])
-                  + [(t, transform(p[b, :P], pcs)) for t, p in shown + [("ground truth", batch["part_poses"])]])
-        rows.append([(f"shape {s['shape_id']}: " * (k == 0) + t, x, ids) for k, (t, x) in enumerate(panels)])
+        truth = transform(batch["part_poses"][b, :P], pcs)
+        panels = (([] if steps else [("input parts", laid_out(pcs), ids)])
+                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown] + [("ground truth", truth, ids)])
+        rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
 
 

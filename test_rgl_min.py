@@ -817,7 +817,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
         assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
     rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
-    assert [t for t, _, _ in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
+    assert [panel[0] for panel in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
                                           "ground truth"] and rows[0][-1][1].shape == shape["part_pcs"].shape
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err

@@ -2494,7 +2494,7 @@ def contact_pairs(pred, batch):
     pairs = onp.argwhere(onp.triu(cp[0, ..., 0] > 0))
     only = onp.zeros((len(pairs),) + cp.shape[1:3])                        # [K, P, P]: one pair each
     only[onp.arange(len(pairs)), pairs[:, 0], pairs[:, 1]] = 1
-    only = (only + onp.swapaxes(only, 1, 2))[..., None] * [1, 1, 1, 1] * cp
+    only = (only + onp.swapaxes(only, 1, 2))[..., None] * cp           # [K, P, P, 4]
     kept, _ = contact_counts(onp.repeat(pred[:1], len(pairs), 0), only, onp.repeat(valid, len(pairs), 0))
     return pairs, kept > 0
 

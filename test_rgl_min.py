@@ -854,3 +854,13 @@ def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
     assert got.keys() == sums.keys()
     for kind, values in sums.items():
         assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)
+
+
+def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
+    b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
+    moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]
+    for pred in (b["part_poses"], moved):
+        pairs, kept = R.contact_pairs(pred, b)
+        assert [2 * kept.sum(), 2 * len(pairs)] == [int(x[0]) for x in R.contact_counts(pred, b["contact_points"],
+                                                                                         b["part_valids"])]
+    assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all

@@ -2559,7 +2559,7 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
     each other and less influenced by the position of the chair back"), measured: the mean
     w_ij (t = 1, 2 together; one noise sample) over the part pairs i != j of `shapes`, pooled,
     between parts of the same semantic class, of different classes and, for chairs, leg-leg
-    and leg-back (appendix B's ids). -> {name: mean}."""
+    and leg-back (i a leg, j a leg or a back part; appendix B's ids). -> {name: mean}."""
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)

@@ -24,7 +24,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
     APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
     APPENDIX E  bench (not in the paper)
     APPENDIX F  speed-ups: primitives with hand-written gradients (not in the paper)
-    APPENDIX G  figures and the command line (not in the paper)
+    APPENDIX G  figures, explain (one shape through the equations) and the command line
 
 Sizes (docstrings give shapes with them):
     B  shapes in a batch          P  parts per shape (padded to the batch's max)
@@ -42,6 +42,7 @@ Paper symbol -> code:
 
 Commands:
     python rgl_min.py train --tiny        # train on data_sample/ Chair in under a minute
+    python rgl_min.py explain             # one shape through Eqs. 1-18 (--ckpt for trained weights)
     python -m pytest -q                   # the tests
 """
 import argparse
@@ -2291,7 +2292,7 @@ defvjp_argnums(gru_step, gru_step_vjp)
 
 
 # ======================================================================================
-# APPENDIX G  FIGURES AND THE COMMAND LINE (not in the paper)
+# APPENDIX G  FIGURES, EXPLAIN AND THE COMMAND LINE (not in the paper)
 # ======================================================================================
 def pyplot():
     """matplotlib.pyplot on the file-only Agg backend, imported when a figure is made."""
@@ -2302,22 +2303,26 @@ def pyplot():
 
 
 def save_figure(fig, path):
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90))
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90, bbox_inches="tight"))
     pyplot().close(fig)
 
 
-def scatter_parts(ax, parts, title):
-    """3-D scatter of parts [P, N, 3] (y-up data drawn z-up), one colour per part, equal axes."""
+def scatter_parts(ax, title, parts, ids=None, frame=None):
+    """3-D scatter of parts [P, N, 3], equal axes, y up, seen from the front (+z) and the right:
+    one colour per semantic class id in ids [P] (per part without). Drawn (x, -z, y): a rotation.
+    The axes also span the points `frame` (the ground truth: one scale for a row)."""
     for k, pts in enumerate(parts):
-        ax.scatter(pts[:, 0], pts[:, 2], pts[:, 1], s=1, color=f"C{k % 10}")
-    allp = onp.concatenate(parts)
+        ax.scatter(pts[:, 0], -pts[:, 2], pts[:, 1], s=0.4, color=f"C{(k if ids is None else ids[k]) % 10}")
+    allp = onp.concatenate(list(parts) + ([] if frame is None else [onp.reshape(frame, (-1, 3))]))
+    allp = allp[:, [0, 2, 1]] * [1, -1, 1]                             # drawn (x, -z, y)
     mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
     ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[2] - half, mid[2] + half)
-    ax.set_zlim(mid[1] - half, mid[1] + half)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set_box_aspect((1, 1, 1), zoom=1.25)
+    ax.view_init(elev=20, azim=-60)
     ax.set_axis_off()
-    ax.set_title(title, fontsize=8)
+    ax.set_title(title, fontsize=11)
 
 
 def laid_out(part_pcs):
@@ -2328,29 +2333,36 @@ def laid_out(part_pcs):
     return part_pcs + at[:, None, :]
 
 
-def plot_grid(path, rows):
-    """One row per shape, one panel per (title, parts [P, N, 3]) in it."""
-    plt = pyplot()
-    fig = plt.figure(figsize=(2.4 * len(rows[0]), 2.4 * len(rows)))
+def plot_grid(path, rows, category=None):
+    """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
+    a category, a legend of its class names."""
+    plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
+    fig = plt.figure(figsize=(3.2 * len(rows[0]), 3.2 * len(rows) + 0.4 * bool(category)))
     for r, row in enumerate(rows):
-        for c, (title, parts) in enumerate(row):
-            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"),
-                          parts, title)
+        for c, panel in enumerate(row):
+            scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"), *panel)
+    fig.subplots_adjust(0, 0.1 / len(rows) * bool(category), 1, 0.95, 0, 0)
+    if category and ids:
+        fig.legend([plt.Line2D([], [], ls="", marker="o", color=f"C{k % 10}") for k in ids],
+                   class_names(category, ids), loc="lower center", ncol=len(ids), frameon=False)
     save_figure(fig, path)
 
 
-def assembly_rows(params, shapes, config, seed=0, steps=False):
-    """Panels per shape: input parts, prediction (after each iteration if steps), ground truth."""
+def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
+    """Panels per shape: input parts (with steps: T(0)), prediction (with steps: T(t) after each
+    iteration t), ground truth; drawn: the same shapes with all their points, to draw."""
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
     poses = forward(params, batch, config, z)
+    start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
+    shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
-    for b, s in enumerate(shapes):
-        P, pcs = len(s["part_pcs"]), batch["part_pcs"][b, :len(s["part_pcs"])]
-        shown = [(f"iteration {t + 1}", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])]
-        rows.append([(f"shape {s['shape_id']}: input parts", laid_out(pcs))]
-                    + [(t, transform(p[b, :P], pcs)) for t, p in shown]
-                    + [("ground truth", transform(batch["part_poses"][b, :P], pcs))])
+    for b, s in enumerate(drawn or shapes):
+        P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
+        truth = transform(batch["part_poses"][b, :P], pcs)
+        panels = (([] if steps else [("input parts", laid_out(pcs), ids)])
+                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown] + [("ground truth", truth, ids)])
+        rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
 
 
@@ -2397,6 +2409,218 @@ def write_ply(path, parts):
     atomic_write(path, lambda f: f.write("\n".join(head + rows + [""]).encode()))
 
 
+# ---- explain: one shape through the equations; the relation weights of Eq. 3 ---------
+CLASS_NAMES = {"Chair": CHAIR_IDS, "Table": TABLE_IDS, "Lamp": LAMP_IDS}   # appendix B's ids
+
+
+def class_names(category, part_ids):
+    """Each part's semantic class name as appendix B's generator names them ("class k" otherwise)."""
+    names = {v: k for k, v in CLASS_NAMES.get(category, {}).items()}
+    return [names.get(int(k), f"class {int(k)}") for k in part_ids]
+
+
+def walk(params, batch, config, z):
+    """forward() one equation at a time (RGL-NET as in the paper), keeping what each makes:
+    (v(0), h_1, one dict per iteration t of its inputs v, T and its e, f, w, m, r, a, b, v_new, T_new)."""
+    valid, v0 = batch["part_valids"], pointnet(params["pointnet"], batch["part_pcs"])
+    h1, v, pose, its = initial_hidden(z, config.hidden_dim), v0, identity_pose(v0.shape[:2], config.dtype), []
+    for t, p in enumerate(params["iters"]):
+        s = {"v": v, "T": pose, "e": edge_messages(p["f_edge"], v)}                      # Eq. 1
+        s["f"] = pose_features(p["f_feat"], pose) if t else None
+        s["w"] = relation_weights(p["f_rel"], s["f"]) if t else onp.ones(s["e"].shape[:3])  # Eq. 3
+        s["m"] = aggregate_messages(s["e"], s["w"], valid)                               # Eq. 2
+        s["r"] = np.concatenate([v, s["m"]], axis=-1)
+        s["a"], s["b"] = progressive_encoder(p, s["r"], valid, h1)                       # Eqs. 5-8
+        v = s["v_new"] = f_concat(p["f_concat"], s["a"], s["b"])                         # Eq. 9
+        pose = s["T_new"] = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"])  # Eq. 10
+        its.append(s)
+    return v0, h1, its
+
+
+def sym(name, dims, x):
+    """'name [B, P, F] = [1, 9, 64]': the paper's symbols, then the array's real shape."""
+    return f"{name} [{dims}] = [{', '.join(str(n) for n in onp.shape(x))}]"
+
+
+def head(eq, formula, function):
+    return f"{eq:<9}{formula:<62} {function}"
+
+
+def listing(label, items, width=100):
+    """label then the items, wrapped to width with an indent."""
+    import textwrap
+    text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
+    return [s.replace("~", " ") for s in textwrap.wrap(text, width, initial_indent=" " * 4, subsequent_indent=" " * 6)]
+
+
+def explain_model(params, batch, config, z, names):
+    """explain's lines for §3.1 and Eqs. 1-10 on one shape."""
+    v0, h1, its = walk(params, batch, config, z)
+    first, valid, n = its[0], batch["part_valids"], len(names)
+    bump = onp.zeros(first["r"].shape)
+    bump[:, n - 1] = 1.0
+    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
+    moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
+    noise = onp.flatnonzero(h1[0])
+    w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
+    c = lambda pose: "(" + ",".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
+    return [head("§3.1", "v_i(0) = PointNet(P_i)", "pointnet"),
+            "    " + sym("P_i", "B, P, N, 3", batch["part_pcs"]) + " -> " + sym("v_i(0)", "B, P, F", v0),
+            head("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages"),
+            "    " + sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"]),
+            head("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages"),
+            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1",
+            head("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights"),
+            "    " + sym("T_i(t)", "B, P, 7", its[-1]["T"]) + " -> " + sym("f_i", "B, P, C", its[-1]["f"])
+            + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]),
+            ] + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
+            head("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden"),
+            "    " + sym("z", "B, Z", z) + " -> " + sym("h_1", "B, H", h1) + ": entries "
+            + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)"),
+            head("Eqs. 5-8", "a_i = h_{i+1} = GRU(r_i, h_i), b_i = g_{i-1} = GRU(r_i, g_i)",
+                 "progressive_encoder, gru_cell"),
+            "    " + sym("r_i = [v_i; m_i]", "B, P, 2F", first["r"]) + " -> " + sym("a_i, b_i", "B, P, H", first["a"]),
+            f"    r_P changed (part {n} only): max |a_i change| = {moved(a2, first['a'])}",
+            f"    {'':21}max |b_i change| = {moved(b2, first['b'])}",
+            head("Eq. 9", "v_i(t+1) = f_concat([a_i; b_i])", "f_concat"),
+            "    " + sym("[a_i; b_i]", "B, P, 2H", np.concatenate([first["a"], first["b"]], -1))
+            + " -> " + sym("v_i(t+1)", "B, P, F", first["v_new"]),
+            head("Eq. 10", "T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t))", "pose_decoder"),
+            "    " + sym("T_i(t+1) = [c_i; q_i]", "B, P, 7", first["T_new"])
+            + f"; |q_i| = 1 to {onp.abs(onp.linalg.norm(its[-1]['T_new'][0, :n, 3:], axis=-1) - 1).max():.0e}",
+            f"    part 1 ({names[0]}): c_1 " + " -> ".join(c(s["T_new"]) for s in its)
+            + f"; truth c*_1 {c(batch['part_poses'])}"], [s["T_new"] for s in its]
+
+
+def contact_pairs(pred, batch):
+    """Connectivity (Eq. 17) pair by pair on shape 0: the flagged contact pairs (i, j), i < j, and which are kept."""
+    cp, valid = batch["contact_points"][:1], batch["part_valids"][:1]
+    pairs = onp.argwhere(onp.triu(cp[0, ..., 0] > 0))
+    only = onp.zeros((len(pairs),) + cp.shape[1:3])                        # [K, P, P]: one pair each
+    only[onp.arange(len(pairs)), pairs[:, 0], pairs[:, 1]] = 1
+    only = (only + onp.swapaxes(only, 1, 2))[..., None] * cp           # [K, P, P, 4]
+    kept, _ = contact_counts(onp.repeat(pred[:1], len(pairs), 0), only, onp.repeat(valid, len(pairs), 0))
+    return pairs, kept > 0
+
+
+def explain_losses(params, batch, config, zs, poses, names):
+    """explain's lines for Eqs. 11-18 on one shape, from the poses T(1..3) of the first noise sample."""
+    pcs, valid, gt, n = batch["part_pcs"], batch["part_valids"], batch["part_poses"], len(names)
+    each = onp.array([[float(x[0]) for x in assembly_losses([T], batch, config)] for T in poses])  # [iters, 3]
+    weights = (config.w_trans, config.w_rot, config.w_shape)
+    target = match_equivalent_parts(poses[-1], gt, batch, config.match_points)
+    d, ok = placed_part_chamfer(poses[-1], target, pcs)[0], part_correct(poses[-1], target, pcs, valid)[0]
+    pairs, kept = contact_pairs(poses[-1], batch)
+    pair = lambda ij: f"{ij[0] + 1}-{ij[1] + 1} {names[ij[0]]}-{names[ij[1]]}"
+    samples = [float(mon_loss(params, batch, config, z[None])) for z in
+               sample_noise(onp.random.default_rng(1), config, 10, batch)]
+    loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
+        + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
+    return [head("Eq. 11", "L_mon = min over the paper's N (our S) noise samples of the sum below", "mon_loss"),
+            "    " + sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs)):.4f}"
+            f"; this sample: {each.sum(0) @ weights:.4f}",
+            head("Eq. 12", "L_t = mean_i |c_i - c*_i|^2 (equivalent parts matched first)", "translation_loss"),
+            "    " + loss(0),
+            head("Eq. 13", "L_r = mean_i d_c(q_i(P_i), q*_i(P_i))", "rotation_loss"), "    " + loss(1),
+            head("Eq. 14", "d_c(X, Y) = mean_x min_y |x - y|^2 + mean_y min_x |x - y|^2", "chamfer"),
+            "    " + sym("X = T_1(P_1), Y = T*_1(P_1)", "N, 3", pcs[0, 0]) + f": d_c = {d[0]:.4f} (part 1, {names[0]})",
+            head("Eq. 15", "L_s = d_c(the whole prediction, the whole truth)", "shape_loss"),
+            "    " + sym("S*", "B, P*N, 3", transform(target, pcs).reshape(1, -1, 3)) + "; " + loss(2),
+            head("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy"),
+            ] + listing("counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if ok[i]]) \
+        + listing("not counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if not ok[i]]) + [
+            f"    PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}",
+            head("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01",
+                 "connectivity_accuracy"),
+            ] + listing("kept: ", [pair(ij) for ij, k in zip(pairs, kept) if k]) \
+        + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k]) + [
+            f"    CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
+            f" of {len(pairs)} pairs (each counted in both orders)",
+            head("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability"),
+            f"    E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
+            f"{variability(onp.array(samples)[:, None])[0]:.4f}"]
+
+
+def plot_weights(path, params, shape, config, category, seed=0):
+    """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
+    batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
+    z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
+    ws = [s["w"] for s in walk(params, batch, config, z)[2][1:]]                # t = 1, 2
+    labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
+    fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
+    for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
+        im = ax.imshow(w[0], vmin=0, vmax=1, cmap="viridis")
+        ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
+        ax.set_yticks(range(len(labels)), labels, fontsize=8)
+        ax.set(xlabel="part j", ylabel="part i")
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
+    save_figure(fig, path)
+
+
+def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
+    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on
+    each other and less influenced by the position of the chair back"), measured: the mean
+    w_ij (t = 1, 2 together; one noise sample) over the part pairs i != j of `shapes`, pooled,
+    between parts of the same semantic class, of different classes and, for chairs, leg-leg
+    and leg-back (i a leg, j a leg or a back part; appendix B's ids). -> {name: mean}."""
+    sums, rng = {}, onp.random.default_rng(seed)
+    for k in range(0, len(shapes), batch_size):
+        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
+        w = onp.stack([s["w"] for s in walk(params, batch, config, sample_noise(rng, config, 1, batch)[0])[2][1:]])
+        ids, valid = batch["part_ids"], batch["part_valids"]
+        pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
+        cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
+        same, leg, back = ids[:, :, None] == ids[:, None, :], CHAIR_IDS["leg"], CHAIR_IDS["back"]
+        masks = {"same class": same, "different classes": ~same}
+        if category == "Chair":
+            masks.update({"leg-leg": cls(leg, leg), "leg-back": cls(leg, back)})
+        for name, m in masks.items():
+            sums[name] = sums.get(name, 0) + onp.array([(w * m * pair).sum(), len(w) * (m * pair).sum()])
+    return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
+
+
+def chosen_shape(args, config):
+    """The shape --shape names (default: the first test shape), its points subsampled as in
+    training, and the split it is in. A DataError names the flag if there is no such shape."""
+    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
+    sid = int(ids["test"][0]) if args.shape is None else args.shape
+    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
+    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
+           f"({every.min()} to {every.max()})", sid)
+    shape, _ = load_shape(args.data_dir, sid)
+    expect(len(shape["part_ids"]) <= config.max_parts, f"--shape {sid}", "part_pcs",
+           f"at most max_parts = {config.max_parts} parts", len(shape["part_ids"]))
+    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)
+    return shape, split[0]
+
+
+def cmd_explain(args):
+    if args.ckpt:
+        expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
+        params, _, _, config, _ = load_checkpoint(args.ckpt)
+        expect(config.model == "rgl" and not is_variant(config), args.ckpt, "config",
+               "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
+        who = f"trained weights from {args.ckpt}"
+    else:
+        config, who = Config.tiny(), (f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), "
+                                      "pass --ckpt for trained ones")
+        params = init_params(config, args.seed)
+    shape, split = chosen_shape(args, config)
+    batch, names = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype), \
+        class_names(args.category, shape["part_ids"])
+    zs = sample_noise(onp.random.default_rng(args.seed), config, config.mon, batch)
+    C, n = config.feat_widths[-1], len(names)
+    model, poses = explain_model(params, batch, config, zs[0], names)
+    print("\n".join([f"explain: {args.category} shape {shape['shape_id']} ({split} split), {n} parts; {who}",
+                     f"sizes: B=1 P={n} N={config.n_points} F={config.feat_dim} H={config.hidden_dim} "
+                     f"Z={config.noise_dim} C={C} S={config.mon}; code's t = 0..{config.n_iters - 1} "
+                     f"is the paper's 1..{config.n_iters}"]
+                    + listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
+                    + model + explain_losses(params, batch, config, zs, poses, names)))
+    return 0
+
+
 def run_config(args):
     """Config.tiny() or the paper's Config, with the command line's overrides."""
     base = Config.tiny() if args.tiny else Config()
@@ -2437,15 +2661,23 @@ def cmd_train(args):
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
-          f"(protocol: paper); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
+          f"(protocol: paper; its CA is low: a Chamfer loss cannot tell a part from the part turned "
+          f"180 degrees, see the README); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
     print(results_table(rows))
     release = evaluate(params, test_s, config, 10, "release", seed=args.seed)["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
-    write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release,
-                                      "wall_seconds": wall, "peak_mb": peak})
+    plain = config.model == "rgl" and not is_variant(config)          # the w_ij of Eq. 3 as in the paper
+    weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
+               (("trained", params), ("untrained", init_params(config, args.seed))) if plain}
+    for n, w in weights.items():
+        print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: "
+              + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
+    write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
+                                      weights, "wall_seconds": wall, "peak_mb": peak})
     plot_losses(out / "loss.png", history)
-    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed))
+    drawn = [load_shape(args.data_dir, s["shape_id"])[0] for s in test_s[:4]]
+    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category)
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     return 0
 
@@ -2465,9 +2697,13 @@ def cmd_eval(args):
 def cmd_plot(args):
     params, _, _, config, _ = load_checkpoint(args.ckpt)
     shape, _ = load_shape(args.data_dir, args.shape)
+    drawn = [dict(shape)]
     shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed)
-    out = args.out or pathlib.Path(args.ckpt).with_name(f"progress_{args.shape}.png")
-    plot_grid(out, assembly_rows(params, [shape], config, args.seed, steps=True))
+    out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
+    if args.weights:
+        plot_weights(out, params, shape, config, args.category, args.seed)
+    else:
+        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, drawn), args.category)
     print(f"wrote {out}")
     return 0
 
@@ -2548,10 +2784,14 @@ def parser():
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
-    g = sub.add_parser("plot", parents=[data], help="progressive assembly of one shape, as a PNG")
+    g = sub.add_parser("plot", parents=[data], help="one shape's assembly from T(0) to T(3) (or its w_ij), as a PNG")
     g.add_argument("--ckpt", required=True)
     g.add_argument("--shape", type=int, required=True, help="shape id")
+    g.add_argument("--weights", action="store_true", help="the relation weights w_ij (Eq. 3) as heat maps")
     g.add_argument("--out", help="PNG path (default beside the checkpoint)")
+    w = sub.add_parser("explain", parents=[data], help="one shape through Eqs. 1-18, printed in the paper's order")
+    w.add_argument("--ckpt", help="a checkpoint (default: untrained Config.tiny() weights)")
+    w.add_argument("--shape", type=int, help="shape id (default: the first test shape)")
     m = sub.add_parser("make-data", help="write the synthetic PartNet-style data set")
     m.add_argument("--out", required=True)
     m.add_argument("--seed", type=int, default=0)
@@ -2578,7 +2818,7 @@ def parser():
 
 def main(argv=None):
     args = parser().parse_args(argv)
-    run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "make-data": cmd_make_data,
+    run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         return run(args)

@@ -1450,3 +1450,95 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)          # runs (its timings cannot be checked)
+
+
+# ---- issue 14: teach with it
+def check_explained(out, data_dir, config):
+    """explain names §3.1 and Eqs. 1-18 in order, and every shape it prints is the real one."""
+    lines = out.splitlines()
+    numbers = []
+    for a, b in re.findall(r"^Eqs?\. (\d+)(?:-(\d+))?", out, re.M):
+        numbers += range(int(a), int(b or a) + 1)
+    assert numbers == list(range(1, 19)) and len(lines) <= 80
+    blocks = re.findall(r"^(§3\.1|Eqs?\. [\d-]+)\s.*?(\w+(?:, \w+)*)$", out, re.M)
+    assert len(blocks) == 16
+    for eq, functions in blocks:
+        for name in functions.split(", "):      # each block names the function whose docstring has its number
+            assert eq in getattr(R, name).__doc__.split("\n")[0], (eq, name)
+    shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
+    want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
+            "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
+    assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
+    shown = re.findall(r"\[([A-Z0-9*, ]+)\] = \[([\d, ]+)\]", out)
+    assert len(shown) == 19
+    for dims, real in shown:
+        assert [eval(re.sub(r"(\d)([A-Z])", r"\1*\2", d), dict(want)) for d in dims.split(", ")] \
+            == [int(n) for n in real.split(", ")], (dims, real)
+
+
+def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data, tmp_path, capsys):
+    assert R.main(["explain", "--data-dir", str(data_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "UNTRAINED" in out
+    check_explained(out, data_dir, R.Config.tiny())
+    config = dataclasses.replace(MICRO_TRAIN, steps=3)
+    R.train(config, micro_data, [], tmp_path, log_every=100)
+    capsys.readouterr()
+    assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
+                   "--shape", str(micro_data[0]["shape_id"])]) == 0
+    out = capsys.readouterr().out
+    assert "trained weights from" in out and "(train split)" in out
+    check_explained(out, data_dir, config)
+    for flags in ([], ["--weights"]):
+        assert R.main(["plot", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir), "--shape",
+                       str(micro_data[0]["shape_id"]), "--out", str(tmp_path / "p.png")] + flags) == 0
+        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
+    rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
+    assert [panel[0] for panel in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
+                                          "ground truth"] and rows[0][-1][1].shape == shape["part_pcs"].shape
+    assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
+    assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
+    assert capsys.readouterr().err.startswith("error: --ckpt")
+
+
+def test_walk_is_forward(small_batch):
+    config = R.Config.tiny()
+    params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
+    batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
+    _, _, its = R.walk(params, batch, config, z)
+    for s, want in zip(its, R.forward(params, batch, config, z)):
+        onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
+
+
+def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
+    config = R.Config.tiny()
+    shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
+    got = R.relation_weight_means(params, shapes, config, "Chair", seed=5, batch_size=2)
+    sums, rng = {}, onp.random.default_rng(5)
+    for k in range(0, len(shapes), 2):
+        batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
+        its = R.walk(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[2]
+        for b, s in enumerate(shapes[k:k + 2]):
+            names = R.class_names("Chair", s["part_ids"])
+            for i in range(len(names)):
+                for j in set(range(len(names))) - {i}:
+                    kinds = ["same class" if names[i] == names[j] else "different classes"]
+                    kinds += {("leg", "leg"): ["leg-leg"], ("leg", "back"): ["leg-back"]}.get((names[i], names[j]), [])
+                    for kind in kinds:
+                        sums.setdefault(kind, []).extend(float(it["w"][b, i, j]) for it in its[1:])
+    assert got.keys() == sums.keys()
+    for kind, values in sums.items():
+        assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)
+
+
+def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
+    b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
+    moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]
+    for pred in (b["part_poses"], moved):
+        pairs, kept = R.contact_pairs(pred, b)
+        assert [2 * kept.sum(), 2 * len(pairs)] == [int(x[0]) for x in R.contact_counts(pred, b["contact_points"],
+                                                                                         b["part_valids"])]
+    assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all

@@ -46,10 +46,12 @@ Commands:
 """
 import argparse
 import concurrent.futures
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
+import math
 import multiprocessing
 import os
 import pathlib
@@ -58,6 +60,7 @@ import typing
 import resource
 import sys
 import time
+import zipfile
 
 import autograd.numpy as np
 import numpy as onp
@@ -849,7 +852,30 @@ def mean_pose_baseline(train_shapes, batch):
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
 class DataError(ValueError):
-    """Bad input data; the message names the file, the field, what was expected and found."""
+    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
+
+
+UNREADABLE = (pickle.UnpicklingError, EOFError, ValueError, TypeError, OverflowError, KeyError,
+              AttributeError, IndexError, OSError, MemoryError, zipfile.BadZipFile)
+
+
+@contextlib.contextmanager
+def reading(path, what):
+    """Inside the block, a failure to read `path` as `what` is one DataError naming it."""
+    try:
+        yield
+    except DataError:
+        raise
+    except UNREADABLE as err:
+        raise DataError(f"{path}: not a readable {what} ({type(err).__name__}: {err})") from None
+
+
+def existing_file(path):
+    """pathlib.Path(path), or a DataError when it is missing or a directory."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {'expected a file, found a directory' if path.is_dir() else 'file not found'}")
+    return path
 
 
 NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
@@ -860,13 +886,32 @@ class SafeUnpickler(pickle._Unpickler):
     Anything else is refused before it runs: no global but numpy's array, dtype and scalar
     reconstruction (each wrapped so it only builds plain numeric arrays), and no dtype or
     array state with fields, sub-arrays or object data (numpy's known pickle exploits).
-    It is the pure-Python unpickler, so that its BUILD step can be checked too."""
+    It is the pure-Python unpickler, so that its BUILD step can be checked too. What it
+    builds is bounded: dict keys are strings (hashing a deeply nested tuple overflows the C
+    stack), no sets, and load() refuses deep nesting and shared-reference bombs."""
     dispatch = dict(pickle._Unpickler.dispatch)
     NDARRAY = ("numpy.ndarray",)                               # a token, not callable
+    MAX_DEPTH = 32                                             # a shape file nests 5 deep at most
 
     def __init__(self, file, path):
         super().__init__(file)
-        self.path = path
+        self.path, self.budget = path, os.fstat(file.fileno()).st_size
+
+    def load(self):
+        """The object, refused if it nests deeper than MAX_DEPTH or holds more elements than
+        the file has bytes, each shared reference counted in full (as np.asarray copies it):
+        every element costs a pickle at least one byte, so only shared references exceed it."""
+        obj = super().load()
+        todo, budget = [(obj, 0)], self.budget
+        while todo:
+            x, depth = todo.pop()
+            budget -= 1 + (x.size if isinstance(x, onp.ndarray) else 0)
+            if depth > self.MAX_DEPTH or budget < 0:
+                self.refuse(f"containers nested deeper than {self.MAX_DEPTH}" if depth > self.MAX_DEPTH else
+                            f"more elements than the file's {self.budget} bytes (shared references)")
+            todo.extend((y, depth + 1) for y in (x.values() if isinstance(x, dict) else x if isinstance(
+                x, (list, tuple)) else x.ravel() if isinstance(x, onp.ndarray) and x.dtype.hasobject else ()))
+        return obj
 
     def refuse(self, what):
         raise DataError(f"{self.path}: refused to unpickle {what}: only numeric numpy arrays, "
@@ -882,8 +927,8 @@ class SafeUnpickler(pickle._Unpickler):
         return allowed[module, name]
 
     def reconstruct(self, cls, shape, typecode):
-        if cls is not self.NDARRAY:
-            self.refuse(f"an array of class {cls!r}")
+        if cls is not self.NDARRAY or shape != (0,):                # as ndarray.__reduce__ writes it
+            self.refuse(f"an array of class {cls!r} and shape {shape!r}")
         return onp._core.multiarray._reconstruct(onp.ndarray, shape, typecode)
 
     def dtype(self, spec, align=False, copy=False):
@@ -904,33 +949,43 @@ class SafeUnpickler(pickle._Unpickler):
         if isinstance(obj, onp.ndarray) and not (
                 isinstance(state, tuple) and len(state) == 5 and isinstance(state[2], onp.dtype)
                 and (state[2].kind in NUMERIC and isinstance(state[4], bytes)
-                     or state[2].kind == "O" and state[1] == () and isinstance(state[4], list))):
+                     or state[2].kind == "O" and state[1] == () and isinstance(state[4], list)
+                     and len(state[4]) == 1)):
             self.refuse("an array state other than numeric data (or one object at the top)")
         super().load_build()
     dispatch[pickle.BUILD[0]] = load_build
+
+    def string_keys(op, keys):
+        """The opcode op, once the dict keys it is about to hash (keys(stack)) are strings."""
+        def load(self):
+            if not all(isinstance(k, str) for k in keys(self.stack)):
+                self.refuse("a dict key that is not a string")
+            op(self)
+        return load
+    dispatch[pickle.SETITEM[0]] = string_keys(dispatch[pickle.SETITEM[0]], lambda stack: stack[-2:-1])
+    dispatch[pickle.SETITEMS[0]] = string_keys(dispatch[pickle.SETITEMS[0]], lambda stack: stack[::2])
+    dispatch[pickle.DICT[0]] = string_keys(dispatch[pickle.DICT[0]], lambda stack: stack[::2])
+    for op in (pickle.EMPTY_SET, pickle.FROZENSET, pickle.ADDITEMS):
+        dispatch[op[0]] = lambda self: self.refuse("a set")
+    del string_keys, op
 
 
 def read_npy(path):
     """np.load without allow_pickle: plain arrays as they are; object arrays (the pickled
     shape dicts) through SafeUnpickler. Returns the array, or the 0-d object's item.
     A file that is not a readable .npy is a DataError naming it."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: file not found")
-    try:
-        with open(path, "rb") as f:
-            version = onp.lib.format.read_magic(f)
-            _, _, dtype = (onp.lib.format.read_array_header_1_0 if version == (1, 0)
+    path = existing_file(path)
+    with reading(path, ".npy file"), open(path, "rb") as f:
+        version = onp.lib.format.read_magic(f)
+        shape, _, dtype = (onp.lib.format.read_array_header_1_0 if version == (1, 0)
                            else onp.lib.format.read_array_header_2_0)(f)
-            if not dtype.hasobject:
-                f.seek(0)
-                return onp.load(f, allow_pickle=False)
-            obj = SafeUnpickler(f, path).load()
-    except DataError:
-        raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, OverflowError, KeyError,
-            AttributeError, IndexError) as err:
-        raise DataError(f"{path}: not a readable .npy file ({type(err).__name__}: {err})") from None
+        if not dtype.hasobject:
+            data = path.stat().st_size - f.tell()
+            expect(math.prod(shape) * dtype.itemsize <= data, path, "<header>",
+                   f"an array of at most the file's {data} bytes", f"shape {shape} of {dtype}")
+            f.seek(0)
+            return onp.load(f, allow_pickle=False)
+        obj = SafeUnpickler(f, path).load()
     return obj.item() if isinstance(obj, onp.ndarray) and obj.shape == () else obj
 
 

@@ -370,10 +370,11 @@ class Reduce:
 
 
 def crafted_npy(path, payload):
-    """A .npy object-array file whose pickle is exactly `payload` (never unpickled here)."""
+    """A .npy object-array file whose pickle is exactly `payload` (never unpickled here),
+    or the bytes `payload`."""
     head = io.BytesIO()
     onp.lib.format.write_array_header_1_0(head, {"descr": "|O", "fortran_order": False, "shape": ()})
-    path.write_bytes(head.getvalue() + pickle.dumps(payload, protocol=4))
+    path.write_bytes(head.getvalue() + (payload if isinstance(payload, bytes) else pickle.dumps(payload, protocol=4)))
     return path
 
 
@@ -772,3 +773,57 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+
+
+# ---- issue 12: nothing crashes, nothing is lost
+import resource
+import subprocess
+import sys
+
+ROOT = pathlib.Path(R.__file__).resolve().parent
+
+
+class Built:
+    """Pickles as fn(*args), then BUILD with state: how a crafted file sets an array's state."""
+    def __init__(self, fn, args, state):
+        self.reduced = (fn, args, state)
+
+    def __reduce__(self):
+        return self.reduced
+
+
+def python(code, timeout=60, **kw):
+    """Run code in a fresh interpreter (1 BLAS thread, at most 3 GB): a crash or a memory
+    blow-up fails the test instead of killing pytest."""
+    limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=limit, env=env, **kw)
+
+
+NESTED = b"\x85" * 200000                          # TUPLE1 200,000 times: a tuple 200,000 deep
+LEVELS = b"".join(b"](" + bytes([104, k]) * 30 + b"e\x940" for k in range(5))   # [L_k] * 30, memoised
+CRASH_FILES = [          # (the pickle after the .npy header, the refusal it must get)
+    (Built(onp._core.multiarray._reconstruct, (onp.ndarray, (0,), b"b"), (1, (), onp.dtype("O"), False, [])),
+     "an array state other than numeric data"),                        # numpy reads item 0 unchecked
+    (b"\x80\x04})" + NESTED + b"K\x01s.", "a dict key that is not a string"),   # recursive hashing
+    (b"\x80\x04}\x8c\x01a)" + NESTED + b"s.", "containers nested deeper than 32"),
+    (b"\x80\x04}\x8c\x08part_pcs](" + b"K\x00" * 30 + b"e\x940" + LEVELS + b"h\x05s.",
+     "more elements than the file's"),                        # 30^6 ints once copied
+    (b"\x80\x04}\x8c\x01a]\x94h\x00as.", "containers nested deeper than 32"),     # a list holding itself
+    (b"\x80\x04}\x8c\x01aK\x01K\x02K\x03s.", "a dict key that is not a string"),   # mixed key types
+]
+
+
+def test_crash_and_bomb_files_are_refused_quickly_and_skipped(data_dir, tmp_path):
+    bad = broken_copy(data_dir, tmp_path, lambda raw, con: con)         # shape 0 is good
+    for sid, (payload, _) in enumerate(CRASH_FILES, 1):
+        crafted_npy(bad / "shape_data" / f"{sid}_level3.npy", payload)
+    onp.save(bad / "Chair.train.npy", onp.arange(len(CRASH_FILES) + 1))
+    run = python(f"import rgl_min as R, time; t = time.time(); "
+                 f"print(len(R.load_split({str(bad)!r}, 'Chair', 'train', skip_bad=True)), time.time() - t)")
+    assert run.returncode == 0, run.stderr[-2000:]
+    *skipped, last = run.stdout.splitlines()
+    assert last.split()[0] == "1" and float(last.split()[1]) < 10
+    for sid, (_, message) in enumerate(CRASH_FILES, 1):
+        assert any(f"{sid}_level3.npy: refused to unpickle {message}" in line for line in skipped), sid

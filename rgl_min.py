@@ -58,6 +58,7 @@ import pathlib
 import pickle
 import typing
 import resource
+import signal
 import sys
 import time
 import zipfile
@@ -625,7 +626,7 @@ def train_step(flat, unflatten, opt, batch, z, config):
     """One training step of §4.2 on one batch: the min-of-N loss (Eq. 11) for the noise z
     [S, B, Z], its gradient, one Adam step. flat [D] = the parameters, unflatten(flat) the
     nested dict. -> (flat, opt, loss, log of L_t / L_r / L_s). A NaN or inf in the loss or
-    the gradient raises FloatingPointError, with flat and opt left as they were.
+    the gradient raises FloatingPointError naming which, with flat and opt left as they were.
     The gradient is taken on the nested dict: through unflatten(flat), each parameter
     array would cost the backward pass one np.add.at into the whole flat vector."""
     log = {}
@@ -635,56 +636,59 @@ def train_step(flat, unflatten, opt, batch, z, config):
         loss, g = onp.nan, {}
     g = flatten(g)[0]
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
-        raise FloatingPointError(f"loss is {loss}")
+        raise FloatingPointError(f"the {'gradient' if onp.isfinite(loss) else 'loss'} went non-finite (loss {loss:.4g})")
     flat, opt = adam_step(flat, g, opt, config)
     return flat, opt, float(loss), log
 
 
 def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-          on_step=None, log_every=10, val_every=100):
+          on_step=None, log_every=10, val_every=100, save_every=None):
     """The training loop: train_step on batches drawn from train_shapes; writes
-    out_dir/checkpoint.npz (and history). Each step draws its batch and noise from
-    default_rng([seed, step]), so a run that is interrupted (Ctrl-C) and resumed ends with
-    the same parameters as one that was not. on_step(step) is called after each step
-    (tests use it to simulate Ctrl-C). Returns (params, history)."""
-    out, run = pathlib.Path(out_dir), {"seed": seed, "order": order}
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = out / "checkpoint.npz"
-    if resume:
-        params, opt, saved_run, saved, history = load_checkpoint(ckpt)
-        check_config(dataclasses.replace(saved, steps=config.steps), config, ckpt)
-        expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
-    else:
-        params, history = init_params(config, seed), {"train": [], "val": []}
-    flat, unflatten = flatten(params)
-    opt = opt if resume else adam_init(flat)
-    start, t0 = opt["step"], time.time()
-    try:
-        while opt["step"] < config.steps:
-            step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
-            pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
-            batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
-                               config.max_parts, config.dtype)
-            z = sample_noise(rng, config, config.mon, batch)
-            try:
-                flat, opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
-            except FloatingPointError as err:
-                save_checkpoint(ckpt, flat, opt, run, config, history)
-                raise FloatingPointError(f"{err} at step {step}; kept the last good checkpoint {ckpt}") from None
-            history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
-            if (step + 1) % log_every == 0 or step + 1 == config.steps:
-                rate = (step + 1 - start) / (time.time() - t0)
-                print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                      f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
-            if val_shapes and ((step + 1) % val_every == 0 or step + 1 == config.steps):
-                history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step + 1]))
-            if on_step:
-                on_step(step + 1)
-    except KeyboardInterrupt:
-        save_checkpoint(ckpt, flat, opt, run, config, history)
-        print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
-        raise
-    save_checkpoint(ckpt, flat, opt, run, config, history)
+    out_dir/checkpoint.npz (and history) every save_every steps (default a tenth of the run)
+    and at the end. Each step draws its batch and noise from default_rng([seed, step]), so a
+    run that is interrupted (Ctrl-C or SIGTERM) and resumed ends with the same parameters as
+    one that was not; the validation after step s runs before step s + 1, so an interrupted
+    one is redone. on_step(step) is called after each step (tests use it to simulate
+    Ctrl-C). Returns (params, history)."""
+    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
+    ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
+    save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history)
+    start, t0, previous = opt["step"], time.time(), (flat, opt)
+    with on_stop_signals(stop_training):
+        try:
+            while True:
+                step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
+                if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
+                        row[0] != step for row in history["val"]):
+                    history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step]))
+                if step >= config.steps:
+                    break
+                pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
+                batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
+                                   config.max_parts, config.dtype)
+                z = sample_noise(rng, config, config.mon, batch)
+                try:
+                    new = train_step(flat, unflatten, opt, batch, z, config)
+                except FloatingPointError as err:     # the update before this step led here: undo it
+                    (flat, opt), history = previous, history_until(history, previous[1]["step"])
+                    save()
+                    raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
+                                             f"step {opt['step']}, before the update that led to it") from None
+                previous, (flat, opt, loss, log) = (flat, opt), new
+                history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
+                if (step + 1) % log_every == 0 or step + 1 == config.steps:
+                    rate = (step + 1 - start) / (time.time() - t0)
+                    print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
+                          f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
+                if (step + 1) % save_every == 0:
+                    save()
+                if on_step:
+                    on_step(step + 1)
+        except KeyboardInterrupt:
+            save()
+            print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
+            raise
+    save()
     return unflatten(flat), history
 
 
@@ -1005,7 +1009,8 @@ def as_array(raw, path, field, trailing, dtype="float64"):
     expect(fits, path, field, f"shape (P, {', '.join('N' if t is None else str(t) for t in trailing)})",
            f"shape {a.shape}")
     expect(a.dtype.kind in NUMERIC, path, field, "numbers", f"dtype {a.dtype}")
-    expect(onp.all(onp.isfinite(a)), path, field, "finite values", "NaN or inf")
+    expect(onp.all(onp.abs(a) <= onp.finfo(onp.float32).max), path, field, "finite values (in float32 too)",
+           "NaN or inf (as float32)")
     return a.astype(dtype)
 
 
@@ -1061,27 +1066,27 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
     as the release does; n_points subsamples each part's points (seeded). A bad shape
     stops the load with a DataError, or with skip_bad is reported and left out."""
     root, path = pathlib.Path(data_dir), index_path(data_dir, category, split)
-    ids = read_npy(path)
+    ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
            f"shape {ids.shape}, dtype {ids.dtype}")
     shapes, too_big, bad, renormed = [], 0, 0, 0
     for sid in ids:
         try:
             rec, fixed = load_shape(root, sid, level)
+            if len(rec["part_pcs"]) > max_parts:
+                too_big += 1
+                continue
+            if n_points:
+                expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
+                       f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
+                rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
         except DataError as err:
             if not skip_bad:
                 raise
             print(f"skipping bad shape: {err}")
             bad += 1
             continue
-        if len(rec["part_pcs"]) > max_parts:
-            too_big += 1
-            continue
         renormed += fixed
-        if n_points:
-            expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
-                   f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
-            rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
         shapes.append(rec)
     print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
           f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
@@ -1224,12 +1229,19 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
 
 # ---- Checkpoints, written atomically -------------------------------------------------
 def atomic_write(path, write):
-    """Call write(file) on a temporary file beside `path`, then rename it into place."""
+    """Call write(file) on a temporary file beside `path`, then rename it into place. On any
+    failure the temporary file is removed; an OSError becomes a DataError naming `path`."""
     path = pathlib.Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except OSError as err:
+        raise DataError(f"{path}: cannot write it ({err.strerror or err})") from None
+    finally:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
 
 
 def write_json(path, obj):
@@ -1258,23 +1270,87 @@ def check_config(saved, wanted, source):
 
 def save_checkpoint(path, flat, opt, run, config, history):
     """checkpoint.npz: parameters, Adam state, step, the run's seed and order (which with
-    the step fix every random draw), config, history; written atomically."""
+    the step fix every random draw) and BLAS thread count, config, history; written
+    atomically, and SIGINT / SIGTERM wait until it is written."""
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
-              "run": onp.array(json.dumps(run)), "config": onp.array(config_to_json(config)),
-              "history": onp.array(json.dumps(history))}
-    atomic_write(path, lambda f: onp.savez(f, **arrays))
+              "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
+              "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
+    caught = []
+    with on_stop_signals(lambda signum, frame: caught.append(signum)):
+        atomic_write(path, lambda f: onp.savez(f, **arrays))
+    for signum in caught[:1]:
+        signal.raise_signal(signum)                            # now as it would have acted
 
 
 def load_checkpoint(path):
     """-> (params, opt, run, config, history). Parameters are checked against the code's
     init_params(config): a size that differs is an error naming the config."""
-    with onp.load(path, allow_pickle=False) as z:
+    path = existing_file(path)
+    with reading(path, "checkpoint"), onp.load(path, allow_pickle=False) as z:
         config = config_from_json(str(z["config"]), path)
         flat, unflatten = flatten(init_params(config))
         expect(z["params"].shape == flat.shape, path, "params",
                f"{flat.size} numbers for this config and code", f"{z['params'].size}")
         opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
         return unflatten(z["params"]), opt, json.loads(str(z["run"])), config, json.loads(str(z["history"]))
+
+
+def start_run(out_dir, config, run, resume):
+    """out_dir's state to train from: (checkpoint path, flat, unflatten, Adam state, history),
+    its checkpoint's if resume (checked against this run), else fresh. Writes config.json
+    once the checks have passed."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.npz"
+    if resume:
+        params, opt, saved_run, saved, history = load_checkpoint(ckpt)
+        check_config(dataclasses.replace(saved, steps=config.steps), config, ckpt)
+        threads, now = saved_run.pop("blas_threads", None), blas_threads()
+        expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
+        if threads and threads[0] != now[0]:
+            print(f"warning: {ckpt} was written with {threads[0]} BLAS threads ({threads[1]}), this run has "
+                  f"{now[0]} ({now[1]}): it will not end bit-identical to an uninterrupted run")
+    else:
+        params, opt, history = init_params(config, run["seed"]), None, {"train": [], "val": []}
+    write_json(out / "config.json", dataclasses.asdict(config))
+    flat, unflatten = flatten(params)
+    return ckpt, flat, unflatten, opt or adam_init(flat), history
+
+
+def history_until(history, step):
+    """The history rows of steps up to `step` (the training rows and the validations)."""
+    return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
+
+
+def blas_threads():
+    """[count, where from] of the BLAS threads: OPENBLAS_NUM_THREADS or OMP_NUM_THREADS if
+    set, else os.cpu_count() (OpenBLAS's default). Results differ with the count."""
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        if os.environ.get(name, "").isdigit():
+            return [int(os.environ[name]), name]
+    return [os.cpu_count(), "os.cpu_count()"]
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def on_stop_signals(handler):
+    """Inside the block SIGINT and SIGTERM call handler(signum, frame); then the old handlers."""
+    old = [signal.signal(s, handler) for s in STOP_SIGNALS]
+    try:
+        yield
+    finally:
+        for s, h in zip(STOP_SIGNALS, old):
+            signal.signal(s, h)
+
+
+def stop_training(signum, frame):
+    """SIGINT or SIGTERM while training: stop as Ctrl-C does (KeyboardInterrupt), and ignore
+    any further one, so that the checkpoint train then writes cannot be cut short."""
+    for s in STOP_SIGNALS:
+        signal.signal(s, signal.SIG_IGN)
+    raise KeyboardInterrupt
 
 
 # ======================================================================================
@@ -2459,12 +2535,19 @@ def run_config(args):
                                       ("sequential_first", args.sequential_first or None),
                                       ("w_trans", 0.0 if args.no_lt else None), ("w_rot", 0.0 if args.no_lr else None),
                                       ("w_shape", 0.0 if args.no_ls else None)] if v is not None})
-    return dataclasses.replace(base, **changes)
+    try:
+        return dataclasses.replace(base, **changes)
+    except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
+        raise DataError(f"command line: {err}") from None
 
 
 def load_splits(args, config, splits):
-    return [load_split(args.data_dir, args.category, s, max_parts=config.max_parts,
-                       n_points=config.n_points, seed=args.seed, skip_bad=args.skip_bad) for s in splits]
+    """The splits' shapes; a split with none left is an error naming its index file."""
+    shapes = [load_split(args.data_dir, args.category, s, max_parts=config.max_parts,
+                         n_points=config.n_points, seed=args.seed, skip_bad=args.skip_bad) for s in splits]
+    for split, loaded in zip(splits, shapes):
+        expect(loaded, index_path(args.data_dir, args.category, split), "<index>", "at least one usable shape", "none")
+    return shapes
 
 
 def compare(params, train_shapes, test_shapes, config, seed, samples=10):
@@ -2478,13 +2561,11 @@ def compare(params, train_shapes, test_shapes, config, seed, samples=10):
 def cmd_train(args):
     config, t0 = run_config(args), time.time()
     out = pathlib.Path(args.out or f"runs/{args.category.lower()}{'_tiny' if args.tiny else ''}")
+    if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
+        raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", dataclasses.asdict(config))
-    try:
-        params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume)
-    except KeyboardInterrupt:
-        return 130
+    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume,
+                            save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
@@ -2498,6 +2579,11 @@ def cmd_train(args):
     plot_losses(out / "loss.png", history)
     plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed))
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
+    losses, tenth = [row[1] for row in history["train"]], max(1, len(history["train"]) // 10)
+    if onp.mean(losses[-tenth:]) > onp.mean(losses[:tenth]):
+        print(f"warning: the loss rose (mean {onp.mean(losses[:tenth]):.3g} over the first {tenth} steps, "
+              f"{onp.mean(losses[-tenth:]):.3g} over the last {tenth}); PA {rows[0][1]['best']['PA']:.1f}%: "
+              "the run diverged", file=sys.stderr)
     return 0
 
 
@@ -2525,10 +2611,9 @@ def cmd_plot(args):
 
 def cmd_make_data(args):
     t0 = time.time()
-    counts = dict((k, int(v)) for k, v in (c.split("=") for c in args.counts.split(","))) if args.counts else None
-    write_dataset(args.out, args.seed, counts)
+    write_dataset(args.out, args.seed, args.counts)
     config = Config.tiny(n_points=1000)
-    for cat in (counts or DEFAULT_COUNTS):
+    for cat in (args.counts or DEFAULT_COUNTS):
         splits = {s: load_split(args.out, cat, s) for s in ("train", "val", "test")}
         n = [len(s["part_pcs"]) for v in splits.values() for s in v]
         pa = evaluate(None, splits["test"], config, predict=lambda b: mean_pose_baseline(splits["train"], b))
@@ -2565,20 +2650,38 @@ def cmd_experiments(args):
     return 0
 
 
+def at_least(low):
+    """An argparse type: an integer >= low (else argparse's one-line error naming the flag)."""
+    def integer(text):
+        if not (text.lstrip("-").isdigit() and int(text) >= low):
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, found {text!r}")
+        return int(text)
+    return integer
+
+
+def category_counts(text):
+    """The argparse type of --counts: "Chair=64,Table=20" -> {"Chair": 64, "Table": 20}."""
+    pairs = [c.partition("=") for c in text.split(",")]
+    if not all(k in MAKERS and n.isdigit() and int(n) >= 3 for k, _, n in pairs):
+        raise argparse.ArgumentTypeError(f"expected Category=count,... (categories {', '.join(MAKERS)}, "
+                                         f"counts >= 3 for a train, val and test shape), found {text!r}")
+    return {k: int(n) for k, _, n in pairs}
+
+
 def parser():
     p = argparse.ArgumentParser(prog="rgl_min.py", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--data-dir", default=str(DATA_SAMPLE), help="prepared PartNet layout (default: data_sample/)")
     data.add_argument("--category", default="Chair", help="Chair, Table, Lamp ... (default Chair)")
-    data.add_argument("--seed", type=int, default=0, help="seed of weights, batches, noise, point subsampling")
+    data.add_argument("--seed", type=at_least(0), default=0, help="seed of weights, batches, noise, point subsampling")
     data.add_argument("--skip-bad", action="store_true", help="report bad shapes and go on instead of stopping")
     t = sub.add_parser("train", parents=[data], help="train RGL-NET, then evaluate on the test split")
     t.add_argument("--tiny", action="store_true", help="the small CPU preset Config.tiny()")
-    t.add_argument("--steps", type=int, help="training steps (tiny default %d)" % Config.tiny().steps)
-    t.add_argument("--batch-size", type=int, help="shapes per step")
-    t.add_argument("--noise-dim", type=int, help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
-    t.add_argument("--mon", type=int, help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
+    t.add_argument("--steps", type=at_least(1), help="training steps (tiny default %d)" % Config.tiny().steps)
+    t.add_argument("--batch-size", type=at_least(1), help="shapes per step")
+    t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
+    t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
     t.add_argument("--order", default="stored", choices=ORDERS, help="part order the GRU walks")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
@@ -2591,11 +2694,14 @@ def parser():
     t.add_argument("--no-lr", action="store_true", help="Table 3: without the rotation loss L_r")
     t.add_argument("--no-ls", action="store_true", help="Table 3: without the shape loss L_s")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
-    t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
+    again = t.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
+    again.add_argument("--overwrite", action="store_true", help="replace the run in <out> (else refused)")
+    t.add_argument("--save-every", type=at_least(1), help="checkpoint every N steps (default a tenth of the run)")
     e = sub.add_parser("eval", parents=[data], help="SCD / PA / CA of a checkpoint")
     e.add_argument("--ckpt", required=True, help="runs/<name>/checkpoint.npz")
     e.add_argument("--split", default="test", help="train, val or test")
-    e.add_argument("--samples", type=int, default=10, help="noise samples per shape (best of them is kept)")
+    e.add_argument("--samples", type=at_least(1), default=10, help="noise samples per shape (best of them is kept)")
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
@@ -2605,19 +2711,19 @@ def parser():
     g.add_argument("--out", help="PNG path (default beside the checkpoint)")
     m = sub.add_parser("make-data", help="write the synthetic PartNet-style data set")
     m.add_argument("--out", required=True)
-    m.add_argument("--seed", type=int, default=0)
-    m.add_argument("--counts", help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
+    m.add_argument("--seed", type=at_least(0), default=0)
+    m.add_argument("--counts", type=category_counts, help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
     r = sub.add_parser("experiments", help="the paper's tables and figures in miniature -> REPORT.md")
     r.add_argument("--tiny", action="store_true", help="Config.tiny() runs (the only size offered)")
     r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)}")
-    r.add_argument("--seeds", type=int, default=3, help="seeds per setting (mean ± std are reported)")
-    r.add_argument("--steps", type=int, default=150, help="training steps per run, equal for every setting")
-    r.add_argument("--workers", type=int, default=2, help="training processes at once")
+    r.add_argument("--seeds", type=at_least(1), default=3, help="seeds per setting (mean ± std are reported)")
+    r.add_argument("--steps", type=at_least(1), default=150, help="training steps per run, equal for every setting")
+    r.add_argument("--workers", type=at_least(1), default=2, help="training processes at once")
     r.add_argument("--data-dir", default=str(DATA_SAMPLE))
     r.add_argument("--out", default="runs/experiments")
     bp = sub.add_parser("bench", help="time the Chamfer distance and training steps on this machine")
     bp.add_argument("--json", help="also write the table as JSON")
-    bp.add_argument("--repeats", type=int, default=3, help="runs per figure (median, min and max are shown)")
+    bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
     bp.add_argument("--no-paper", action="store_true", help="skip the paper-size step (several GB)")
     x = sub.add_parser("export", help="one shape's assembled parts as a coloured PLY")
     x.add_argument("--data-dir", default=str(DATA_SAMPLE))
@@ -2632,10 +2738,17 @@ def main(argv=None):
     run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "make-data": cmd_make_data,
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
-        return run(args)
-    except DataError as err:
+        with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
+            return run(args)
+    except (DataError, FloatingPointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:                                     # a folder that cannot be made ...
+        print(f"error: {err.filename}: {err.strerror}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: no file is left half-written; train --resume continues a run", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

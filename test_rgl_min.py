@@ -676,7 +676,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
 
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
-    with pytest.raises(FloatingPointError, match="at step 0"):
+    with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
         R.train(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 0
 
@@ -827,3 +827,146 @@ def test_crash_and_bomb_files_are_refused_quickly_and_skipped(data_dir, tmp_path
     assert last.split()[0] == "1" and float(last.split()[1]) < 10
     for sid, (_, message) in enumerate(CRASH_FILES, 1):
         assert any(f"{sid}_level3.npy: refused to unpickle {message}" in line for line in skipped), sid
+
+
+@pytest.fixture(scope="session")
+def micro_run(tmp_path_factory, micro_data):
+    """A finished 2-step MICRO run: its folder (checkpoint.npz, config.json)."""
+    out = tmp_path_factory.mktemp("micro_run")
+    R.train(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
+    return out
+
+
+def cli(argv, capsys):
+    """Exit code and the last line on stderr of the command line (argparse exits)."""
+    try:
+        code = R.main([str(a) for a in argv])
+    except SystemExit as stop:
+        code = stop.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err.strip().splitlines()[-1]
+
+
+def test_a_folder_holding_a_run_is_refused_and_a_refused_resume_writes_nothing(micro_run, data_dir, capsys):
+    before = {f.name: f.read_bytes() for f in micro_run.iterdir()}
+    assert cli(["train", "--tiny", "--out", micro_run, "--data-dir", data_dir], capsys) == (
+        2, f"error: --out {micro_run}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
+    code, err = cli(["train", "--tiny", "--resume", "--out", micro_run, "--data-dir", data_dir], capsys)
+    assert code == 2 and "checkpoint.npz: field 'config': expected the same config as this run" in err
+    assert {f.name: f.read_bytes() for f in micro_run.iterdir()} == before
+
+
+def test_a_signal_while_a_checkpoint_is_written_waits_for_the_write(data_dir, tmp_path):
+    """SIGTERM then SIGINT arrive inside the periodic save of step 3: the save completes, then
+    the run stops as on Ctrl-C with a consistent checkpoint (a subprocess: a lost signal
+    would kill it, not pytest)."""
+    run = python(f"""
+import os, signal, dataclasses, rgl_min as R
+config = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=7, edge_widths=(5,),
+                       feat_widths=(5, 4), rel_widths=(3,), pose_width=6, noise_dim=3, steps=9)
+shapes = R.load_split({str(data_dir)!r}, "Chair", "train", n_points=16)
+real = R.atomic_write
+def write(path, fn):
+    if path.name == "checkpoint.npz":
+        os.kill(os.getpid(), signal.SIGTERM); os.kill(os.getpid(), signal.SIGINT)
+    real(path, fn)
+R.atomic_write = write
+try:
+    R.train(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
+except KeyboardInterrupt:
+    _, opt, _, _, history = R.load_checkpoint({str(tmp_path / "checkpoint.npz")!r})
+    print("stopped", opt["step"], len(history["train"]))
+""")
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert run.stdout.splitlines()[-2:] == [
+        f"interrupted at step 3: checkpoint written to {tmp_path / 'checkpoint.npz'}; continue with --resume",
+        "stopped 3 3"]
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["checkpoint.npz", "config.json"]
+
+
+def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
+    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny", "--steps", "500", "--batch-size", "2",
+                          "--data-dir", str(data_dir), "--out", str(tmp_path)], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:
+        if line.startswith("step    10"):
+            break
+    p.send_signal(R.signal.SIGTERM)
+    p.send_signal(R.signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "Traceback" not in err, err
+    _, opt, _, _, history = R.load_checkpoint(tmp_path / "checkpoint.npz")
+    assert opt["step"] >= 10 and len(history["train"]) == opt["step"]
+    assert f"interrupted at step {opt['step']}" in out
+
+
+def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
+    def killed(step):
+        if step == 5:
+            raise SystemExit("killed")                        # no handler runs, as on kill -9
+    with pytest.raises(SystemExit):
+        R.train(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
+                on_step=killed, log_every=100)
+    assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 4
+
+
+def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, monkeypatch):
+    config, val = dataclasses.replace(MICRO_TRAIN, steps=4), micro_data[:2]
+    whole, whole_history = R.train(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
+    real = R.validate
+
+    def interrupted(*args):
+        monkeypatch.setattr(R, "validate", real)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(R, "validate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        R.train(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
+    _, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
+    assert opt["step"] == 2 and history["val"] == [] and len(history["train"]) == 2
+    resumed, resumed_history = R.train(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
+                                       log_every=100)
+    onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
+    assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
+
+
+def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
+    def interrupted(*args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(R, "compare", interrupted)
+    argv = ["train", "--tiny", "--steps", "2", "--batch-size", "2", "--data-dir", data_dir, "--out", tmp_path]
+    assert cli(argv, capsys) == (130, "interrupted: no file is left half-written; train --resume continues a run")
+    assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 2
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(micro_data, tmp_path, monkeypatch):
+    config = dataclasses.replace(MICRO_TRAIN, steps=6)
+    two, _ = R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
+    calls, real = [], R.value_and_grad
+
+    def overflowing(f):
+        def both(*args):
+            loss, g = real(f)(*args)
+            calls.append(1)
+            flat, unflatten = R.flatten(g)
+            return (1.7e37, unflatten(onp.full_like(flat, onp.inf))) if len(calls) == 4 else (loss, g)
+        return both
+    monkeypatch.setattr(R, "value_and_grad", overflowing)
+    with pytest.raises(FloatingPointError, match=r"step 4: the gradient went non-finite \(loss 1.7e\+37\); "
+                                                 r".*checkpoint.npz holds the parameters after step 2,"):
+        R.train(config, micro_data, [], tmp_path / "b", log_every=100)
+    params, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
+    assert opt["step"] == 2 and [row[0] for row in history["train"]] == [1, 2]
+    onp.testing.assert_array_equal(R.flatten(params)[0], R.flatten(two)[0])
+
+
+def test_a_resume_with_another_blas_thread_count_warns(micro_data, tmp_path, monkeypatch, capsys):
+    config = dataclasses.replace(MICRO_TRAIN, steps=1)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    R.train(config, micro_data, [], tmp_path, log_every=100)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
+    assert ("was written with 1 BLAS threads (OPENBLAS_NUM_THREADS), this run has 2 (OPENBLAS_NUM_THREADS)"
+            in capsys.readouterr().out)

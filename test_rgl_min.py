@@ -843,6 +843,8 @@ def cli(argv, capsys):
         code = R.main([str(a) for a in argv])
     except SystemExit as stop:
         code = stop.code
+    except KeyboardInterrupt:                                  # would stop pytest itself
+        code = "KeyboardInterrupt escaped main"
     err = capsys.readouterr().err
     assert "Traceback" not in err
     return code, err.strip().splitlines()[-1]
@@ -970,3 +972,94 @@ def test_a_resume_with_another_blas_thread_count_warns(micro_data, tmp_path, mon
     R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
     assert ("was written with 1 BLAS threads (OPENBLAS_NUM_THREADS), this run has 2 (OPENBLAS_NUM_THREADS)"
             in capsys.readouterr().out)
+
+
+def bad_checkpoints(good, tmp_path):
+    """name -> (a broken checkpoint file or folder, the message it must get)."""
+    with onp.load(good) as z:
+        arrays = dict(z)
+    write = lambda name, **change: onp.savez(tmp_path / name, **{**arrays, **change}) or tmp_path / name
+    (tmp_path / "random.npz").write_bytes(onp.random.default_rng(0).bytes(5000))
+    (tmp_path / "truncated.npz").write_bytes(good.read_bytes()[:3000])
+    return {"missing": (tmp_path / "none.npz", "none.npz: file not found"),
+            "folder": (tmp_path, f"{tmp_path}: expected a file, found a directory"),
+            "truncated": (tmp_path / "truncated.npz", "truncated.npz: not a readable checkpoint (BadZipFile"),
+            "random": (tmp_path / "random.npz", "random.npz: not a readable checkpoint"),
+            "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
+                             "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
+            "not JSON": (write("json.npz", config=onp.array("{nope")),
+                         "json.npz: not a readable checkpoint (JSONDecodeError"),
+            "unknown config": (write("unknown.npz", config=onp.array('{"colour": 1}')),
+                               "unknown.npz: field 'colour': expected a Config field")}
+
+
+@pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "object array", "not JSON",
+                                  "unknown config"])
+def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
+    path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
+    code, err = cli(["eval", "--ckpt", path], capsys)
+    assert code == 2 and err.startswith(f"error: {path}") and message in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "--steps", "0"], "argument --steps: expected an integer >= 1, found '0'"),
+    (["train", "--steps", "-3"], "argument --steps: expected an integer >= 1, found '-3'"),
+    (["train", "--batch-size", "0"], "argument --batch-size: expected an integer >= 1, found '0'"),
+    (["train", "--mon", "0"], "argument --mon: expected an integer >= 1, found '0'"),
+    (["train", "--noise-dim", "-1"], "argument --noise-dim: expected an integer >= 0, found '-1'"),
+    (["train", "--tiny", "--noise-dim", "65"], "command line: Config: noise_dim 65 must be between 0 and hidden_dim 64"),
+    (["train", "--seed", "-1"], "argument --seed: expected an integer >= 0, found '-1'"),
+    (["train", "--save-every", "0"], "argument --save-every: expected an integer >= 1, found '0'"),
+    (["eval", "--ckpt", "c.npz", "--samples", "0"], "argument --samples: expected an integer >= 1, found '0'"),
+    (["make-data", "--out", "d", "--counts", "Chair:3"], "argument --counts: expected Category=count,..."),
+    (["make-data", "--out", "d", "--counts", "Sofa=5"], "argument --counts: expected Category=count,..."),
+])
+def test_bad_flags_are_one_line_errors(argv, message, capsys):
+    code, err = cli(argv, capsys)
+    assert code == 2 and message in err
+
+
+def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    code, err = cli(["train", "--tiny", "--steps", "1", "--data-dir", data_dir, "--out", tmp_path / "file"], capsys)
+    assert code == 2 and err == f"error: {tmp_path / 'file'}: File exists"
+    code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
+    assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
+    json_path = tmp_path / "missing" / "r.json"
+    code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
+                     "--json", json_path], capsys)
+    assert code == 2 and err == f"error: {json_path}: cannot write it (No such file or directory)"
+
+
+@pytest.mark.parametrize("errno, text", [(28, "No space left on device"), (30, "Read-only file system")])
+def test_a_failed_write_names_the_file_and_leaves_no_temporary(tmp_path, errno, text):
+    def full(f):
+        f.write(b"partial")
+        raise OSError(errno, text)
+    with pytest.raises(R.DataError, match=f"r.json: cannot write it \\({text}\\)"):
+        R.atomic_write(tmp_path / "r.json", full)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
+    head = io.BytesIO()
+    onp.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 40,)})
+    (tmp_path / "huge.npy").write_bytes(head.getvalue() + bytes(64))
+    with pytest.raises(R.DataError, match=r"huge.npy: field '<header>': expected an array of at most the "
+                                          r"file's 64 bytes, found shape \(1099511627776,\) of float64"):
+        R.read_npy(tmp_path / "huge.npy")
+    cases = [(setter("part_pcs", lambda a: a[:, :10]), "n_points = 16 points per part", 16),
+             (setter("part_pcs", lambda a: a.astype("float64") * 1e300),
+              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None)]
+    for k, (change, message, n_points) in enumerate(cases):
+        (tmp_path / str(k)).mkdir()
+        bad = broken_copy(data_dir, tmp_path / str(k), change)
+        with pytest.raises(R.DataError, match=re.escape(message)):
+            R.load_split(bad, "Chair", "train", n_points=n_points)
+        assert R.load_split(bad, "Chair", "train", n_points=n_points, skip_bad=True) == []
+    onp.save(bad / "Chair.train.npy", onp.array({"ids": 1}, dtype=object))
+    with pytest.raises(R.DataError, match=r"Chair.train.npy: field '<index>': expected a 1-D array of shape ids"):
+        R.load_split(bad, "Chair", "train")
+    onp.save(bad / "Chair.train.npy", onp.arange(0))
+    code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--split", "train", "--data-dir", bad], capsys)
+    assert code == 2 and err == f"error: {bad / 'Chair.train.npy'}: field '<index>': expected at least one usable shape, found none"

@@ -2579,12 +2579,19 @@ def cmd_train(args):
     plot_losses(out / "loss.png", history)
     plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed))
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
-    losses, tenth = [row[1] for row in history["train"]], max(1, len(history["train"]) // 10)
-    if onp.mean(losses[-tenth:]) > onp.mean(losses[:tenth]):
-        print(f"warning: the loss rose (mean {onp.mean(losses[:tenth]):.3g} over the first {tenth} steps, "
-              f"{onp.mean(losses[-tenth:]):.3g} over the last {tenth}); PA {rows[0][1]['best']['PA']:.1f}%: "
-              "the run diverged", file=sys.stderr)
+    if warning := divergence(history, rows[0][1]["best"]["PA"]):
+        print(warning, file=sys.stderr)
     return 0
+
+
+def divergence(history, pa):
+    """A warning if the mean training loss of the last tenth of the steps is above the first
+    tenth's (pa: the test PA to quote), else ''."""
+    losses = [row[1] for row in history["train"]]
+    n = max(1, len(losses) // 10)
+    first, last = onp.mean(losses[:n]), onp.mean(losses[-n:])
+    return (f"warning: the loss rose (mean {first:.3g} over the first {n} steps, {last:.3g} over the "
+            f"last {n}); PA {pa:.1f}%: the run diverged" if last > first else "")
 
 
 def cmd_eval(args):

@@ -1063,3 +1063,10 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
     onp.save(bad / "Chair.train.npy", onp.arange(0))
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--split", "train", "--data-dir", bad], capsys)
     assert code == 2 and err == f"error: {bad / 'Chair.train.npy'}: field '<index>': expected at least one usable shape, found none"
+
+
+def test_a_diverging_run_is_flagged(micro_data, tmp_path):
+    _, history = R.train(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
+    assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
+                        r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
+    assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""

@@ -1300,7 +1300,6 @@ def start_run(out_dir, config, run, resume):
     its checkpoint's if resume (checked against this run), else fresh. Writes config.json
     once the checks have passed."""
     out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.npz"
     if resume:
         params, opt, saved_run, saved, history = load_checkpoint(ckpt)
@@ -1312,6 +1311,7 @@ def start_run(out_dir, config, run, resume):
                   f"{now[0]} ({now[1]}): it will not end bit-identical to an uninterrupted run")
     else:
         params, opt, history = init_params(config, run["seed"]), None, {"train": [], "val": []}
+        out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", dataclasses.asdict(config))
     flat, unflatten = flatten(params)
     return ckpt, flat, unflatten, opt or adam_init(flat), history

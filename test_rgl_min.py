@@ -1025,6 +1025,7 @@ def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
     assert code == 2 and err == f"error: {tmp_path / 'file'}: File exists"
     code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
     assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
+    assert not (tmp_path / "new").exists()
     json_path = tmp_path / "missing" / "r.json"
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
                      "--json", json_path], capsys)

@@ -652,7 +652,7 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
     Ctrl-C). Returns (params, history)."""
     run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
-    save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history)
+    save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
     start, t0, previous = opt["step"], time.time(), (flat, opt)
     with on_stop_signals(stop_training):
         try:
@@ -670,12 +670,13 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 try:
                     new = train_step(flat, unflatten, opt, batch, z, config)
                 except FloatingPointError as err:     # the update before this step led here: undo it
-                    (flat, opt), history = previous, history_until(history, previous[1]["step"])
+                    flat, opt = previous
                     save()
                     raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
                                              f"step {opt['step']}, before the update that led to it") from None
-                previous, (flat, opt, loss, log) = (flat, opt), new
+                loss, log = new[2:]
                 history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
+                previous, (flat, opt) = (flat, opt), new[:2]           # after the row: save() trims
                 if (step + 1) % log_every == 0 or step + 1 == config.steps:
                     rate = (step + 1 - start) / (time.time() - t0)
                     print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
@@ -1318,7 +1319,8 @@ def start_run(out_dir, config, run, resume):
 
 
 def history_until(history, step):
-    """The history rows of steps up to `step` (the training rows and the validations)."""
+    """The history rows of steps up to `step` (the training rows and the validations), so
+    that a checkpoint's history always ends at its step."""
     return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
 
 

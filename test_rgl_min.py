@@ -888,7 +888,7 @@ except KeyboardInterrupt:
 
 
 def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
-    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}   # each line as printed
     p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny", "--steps", "500", "--batch-size", "2",
                           "--data-dir", str(data_dir), "--out", str(tmp_path)], cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

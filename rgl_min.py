@@ -914,8 +914,9 @@ class SafeUnpickler(pickle._Unpickler):
             if depth > self.MAX_DEPTH or budget < 0:
                 self.refuse(f"containers nested deeper than {self.MAX_DEPTH}" if depth > self.MAX_DEPTH else
                             f"more elements than the file's {self.budget} bytes (shared references)")
-            todo.extend((y, depth + 1) for y in (x.values() if isinstance(x, dict) else x if isinstance(
-                x, (list, tuple)) else x.ravel() if isinstance(x, onp.ndarray) and x.dtype.hasobject else ()))
+            items = (x.values() if isinstance(x, dict) else x if isinstance(x, (list, tuple))
+                     else x.ravel() if isinstance(x, onp.ndarray) and x.dtype.hasobject else ())
+            todo.extend((y, depth + 1) for y in items)
         return obj
 
     def refuse(self, what):
@@ -1228,7 +1229,7 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     return batch
 
 
-# ---- Checkpoints, written atomically -------------------------------------------------
+# ---- Checkpoints: written atomically, checked on resume, kept through SIGINT / SIGTERM 
 def atomic_write(path, write):
     """Call write(file) on a temporary file beside `path`, then rename it into place. On any
     failure the temporary file is removed; an OSError becomes a DataError naming `path`."""
@@ -1327,10 +1328,8 @@ def history_until(history, step):
 def blas_threads():
     """[count, where from] of the BLAS threads: OPENBLAS_NUM_THREADS or OMP_NUM_THREADS if
     set, else os.cpu_count() (OpenBLAS's default). Results differ with the count."""
-    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
-        if os.environ.get(name, "").isdigit():
-            return [int(os.environ[name]), name]
-    return [os.cpu_count(), "os.cpu_count()"]
+    name = next((n for n in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS") if os.environ.get(n, "").isdigit()), None)
+    return [int(os.environ[name]), name] if name else [os.cpu_count(), "os.cpu_count()"]
 
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)

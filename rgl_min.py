@@ -1229,7 +1229,7 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     return batch
 
 
-# ---- Checkpoints: written atomically, checked on resume, kept through SIGINT / SIGTERM 
+# ---- Checkpoints: atomic writes, resume checks, SIGINT / SIGTERM ---------------------
 def atomic_write(path, write):
     """Call write(file) on a temporary file beside `path`, then rename it into place. On any
     failure the temporary file is removed; an OSError becomes a DataError naming `path`."""

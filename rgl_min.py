@@ -636,7 +636,8 @@ def train_step(flat, unflatten, opt, batch, z, config):
         loss, g = onp.nan, {}
     g = flatten(g)[0]
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
-        raise FloatingPointError(f"the {'gradient' if onp.isfinite(loss) else 'loss'} went non-finite (loss {loss:.4g})")
+        what = "gradient" if onp.isfinite(loss) else "loss"
+        raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")
     flat, opt = adam_step(flat, g, opt, config)
     return flat, opt, float(loss), log
 
@@ -872,7 +873,8 @@ def reading(path, what):
     except DataError:
         raise
     except UNREADABLE as err:
-        raise DataError(f"{path}: not a readable {what} ({type(err).__name__}: {err})") from None
+        first = str(err).split(". ")[0]                        # not numpy's "load it unsafely" advice
+        raise DataError(f"{path}: not a readable {what} ({type(err).__name__}: {first})") from None
 
 
 def existing_file(path):

@@ -984,7 +984,8 @@ def bad_checkpoints(good, tmp_path):
     return {"missing": (tmp_path / "none.npz", "none.npz: file not found"),
             "folder": (tmp_path, f"{tmp_path}: expected a file, found a directory"),
             "truncated": (tmp_path / "truncated.npz", "truncated.npz: not a readable checkpoint (BadZipFile"),
-            "random": (tmp_path / "random.npz", "random.npz: not a readable checkpoint"),
+            "random": (tmp_path / "random.npz",
+                       "random.npz: not a readable checkpoint (ValueError: This file contains pickled (object) data)"),
             "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
                              "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
             "not JSON": (write("json.npz", config=onp.array("{nope")),
@@ -1007,7 +1008,8 @@ def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
     (["train", "--batch-size", "0"], "argument --batch-size: expected an integer >= 1, found '0'"),
     (["train", "--mon", "0"], "argument --mon: expected an integer >= 1, found '0'"),
     (["train", "--noise-dim", "-1"], "argument --noise-dim: expected an integer >= 0, found '-1'"),
-    (["train", "--tiny", "--noise-dim", "65"], "command line: Config: noise_dim 65 must be between 0 and hidden_dim 64"),
+    (["train", "--tiny", "--noise-dim", "65"],
+     "command line: Config: noise_dim 65 must be between 0 and hidden_dim 64"),
     (["train", "--seed", "-1"], "argument --seed: expected an integer >= 0, found '-1'"),
     (["train", "--save-every", "0"], "argument --save-every: expected an integer >= 1, found '0'"),
     (["eval", "--ckpt", "c.npz", "--samples", "0"], "argument --samples: expected an integer >= 1, found '0'"),
@@ -1063,7 +1065,8 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
         R.load_split(bad, "Chair", "train")
     onp.save(bad / "Chair.train.npy", onp.arange(0))
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--split", "train", "--data-dir", bad], capsys)
-    assert code == 2 and err == f"error: {bad / 'Chair.train.npy'}: field '<index>': expected at least one usable shape, found none"
+    assert code == 2 and err == (f"error: {bad / 'Chair.train.npy'}: field '<index>': "
+                                 "expected at least one usable shape, found none")
 
 
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):

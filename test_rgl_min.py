@@ -985,10 +985,11 @@ class Reduce:
 
 
 def crafted_npy(path, payload):
-    """A .npy object-array file whose pickle is exactly `payload` (never unpickled here)."""
+    """A .npy object-array file whose pickle is exactly `payload` (never unpickled here),
+    or the bytes `payload`."""
     head = io.BytesIO()
     onp.lib.format.write_array_header_1_0(head, {"descr": "|O", "fortran_order": False, "shape": ()})
-    path.write_bytes(head.getvalue() + pickle.dumps(payload, protocol=4))
+    path.write_bytes(head.getvalue() + (payload if isinstance(payload, bytes) else pickle.dumps(payload, protocol=4)))
     return path
 
 
@@ -1192,7 +1193,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
 
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
-    with pytest.raises(FloatingPointError, match="at step 0"):
+    with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
         R.train(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 0
 
@@ -1542,3 +1543,304 @@ def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
         assert [2 * kept.sum(), 2 * len(pairs)] == [int(x[0]) for x in R.contact_counts(pred, b["contact_points"],
                                                                                          b["part_valids"])]
     assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all
+
+
+# ---- issue 12: nothing crashes, nothing is lost
+import resource
+import subprocess
+import sys
+
+ROOT = pathlib.Path(R.__file__).resolve().parent
+
+
+class Built:
+    """Pickles as fn(*args), then BUILD with state: how a crafted file sets an array's state."""
+    def __init__(self, fn, args, state):
+        self.reduced = (fn, args, state)
+
+    def __reduce__(self):
+        return self.reduced
+
+
+def python(code, timeout=60, **kw):
+    """Run code in a fresh interpreter (1 BLAS thread, at most 3 GB): a crash or a memory
+    blow-up fails the test instead of killing pytest."""
+    limit = lambda: resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
+    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, preexec_fn=limit, env=env, **kw)
+
+
+NESTED = b"\x85" * 200000                          # TUPLE1 200,000 times: a tuple 200,000 deep
+LEVELS = b"".join(b"](" + bytes([104, k]) * 30 + b"e\x940" for k in range(5))   # [L_k] * 30, memoised
+CRASH_FILES = [          # (the pickle after the .npy header, the refusal it must get)
+    (Built(onp._core.multiarray._reconstruct, (onp.ndarray, (0,), b"b"), (1, (), onp.dtype("O"), False, [])),
+     "an array state other than numeric data"),                        # numpy reads item 0 unchecked
+    (b"\x80\x04})" + NESTED + b"K\x01s.", "a dict key that is not a string"),   # recursive hashing
+    (b"\x80\x04}\x8c\x01a)" + NESTED + b"s.", "containers nested deeper than 32"),
+    (b"\x80\x04}\x8c\x08part_pcs](" + b"K\x00" * 30 + b"e\x940" + LEVELS + b"h\x05s.",
+     "more elements than the file's"),                        # 30^6 ints once copied
+    (b"\x80\x04}\x8c\x01a]\x94h\x00as.", "containers nested deeper than 32"),     # a list holding itself
+    (b"\x80\x04}\x8c\x01aK\x01K\x02K\x03s.", "a dict key that is not a string"),   # mixed key types
+]
+
+
+def test_crash_and_bomb_files_are_refused_quickly_and_skipped(data_dir, tmp_path):
+    bad = broken_copy(data_dir, tmp_path, lambda raw, con: con)         # shape 0 is good
+    for sid, (payload, _) in enumerate(CRASH_FILES, 1):
+        crafted_npy(bad / "shape_data" / f"{sid}_level3.npy", payload)
+    onp.save(bad / "Chair.train.npy", onp.arange(len(CRASH_FILES) + 1))
+    run = python(f"import rgl_min as R, time; t = time.time(); "
+                 f"print(len(R.load_split({str(bad)!r}, 'Chair', 'train', skip_bad=True)), time.time() - t)")
+    assert run.returncode == 0, run.stderr[-2000:]
+    *skipped, last = run.stdout.splitlines()
+    assert last.split()[0] == "1" and float(last.split()[1]) < 10
+    for sid, (_, message) in enumerate(CRASH_FILES, 1):
+        assert any(f"{sid}_level3.npy: refused to unpickle {message}" in line for line in skipped), sid
+
+
+@pytest.fixture(scope="session")
+def micro_run(tmp_path_factory, micro_data):
+    """A finished 2-step MICRO run: its folder (checkpoint.npz, config.json)."""
+    out = tmp_path_factory.mktemp("micro_run")
+    R.train(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
+    return out
+
+
+def cli(argv, capsys):
+    """Exit code and the last line on stderr of the command line (argparse exits)."""
+    try:
+        code = R.main([str(a) for a in argv])
+    except SystemExit as stop:
+        code = stop.code
+    except KeyboardInterrupt:                                  # would stop pytest itself
+        code = "KeyboardInterrupt escaped main"
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err.strip().splitlines()[-1]
+
+
+def test_a_folder_holding_a_run_is_refused_and_a_refused_resume_writes_nothing(micro_run, data_dir, capsys):
+    before = {f.name: f.read_bytes() for f in micro_run.iterdir()}
+    assert cli(["train", "--tiny", "--out", micro_run, "--data-dir", data_dir], capsys) == (
+        2, f"error: --out {micro_run}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
+    code, err = cli(["train", "--tiny", "--resume", "--out", micro_run, "--data-dir", data_dir], capsys)
+    assert code == 2 and "checkpoint.npz: field 'config': expected the same config as this run" in err
+    assert {f.name: f.read_bytes() for f in micro_run.iterdir()} == before
+
+
+def test_a_signal_while_a_checkpoint_is_written_waits_for_the_write(data_dir, tmp_path):
+    """SIGTERM then SIGINT arrive inside the periodic save of step 3: the save completes, then
+    the run stops as on Ctrl-C with a consistent checkpoint (a subprocess: a lost signal
+    would kill it, not pytest)."""
+    run = python(f"""
+import os, signal, dataclasses, rgl_min as R
+config = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=7, edge_widths=(5,),
+                       feat_widths=(5, 4), rel_widths=(3,), pose_width=6, noise_dim=3, steps=9)
+shapes = R.load_split({str(data_dir)!r}, "Chair", "train", n_points=16)
+real = R.atomic_write
+def write(path, fn):
+    if path.name == "checkpoint.npz":
+        os.kill(os.getpid(), signal.SIGTERM); os.kill(os.getpid(), signal.SIGINT)
+    real(path, fn)
+R.atomic_write = write
+try:
+    R.train(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
+except KeyboardInterrupt:
+    _, opt, _, _, history = R.load_checkpoint({str(tmp_path / "checkpoint.npz")!r})
+    print("stopped", opt["step"], len(history["train"]))
+""")
+    assert run.returncode == 0 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert run.stdout.splitlines()[-2:] == [
+        f"interrupted at step 3: checkpoint written to {tmp_path / 'checkpoint.npz'}; continue with --resume",
+        "stopped 3 3"]
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["checkpoint.npz", "config.json"]
+
+
+def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
+    env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}   # each line as printed
+    p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny", "--steps", "500", "--batch-size", "2",
+                          "--data-dir", str(data_dir), "--out", str(tmp_path)], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:
+        if line.startswith("step    10"):
+            break
+    p.send_signal(R.signal.SIGTERM)
+    p.send_signal(R.signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "Traceback" not in err, err
+    _, opt, _, _, history = R.load_checkpoint(tmp_path / "checkpoint.npz")
+    assert opt["step"] >= 10 and len(history["train"]) == opt["step"]
+    assert f"interrupted at step {opt['step']}" in out
+
+
+def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
+    def killed(step):
+        if step == 5:
+            raise SystemExit("killed")                        # no handler runs, as on kill -9
+    with pytest.raises(SystemExit):
+        R.train(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
+                on_step=killed, log_every=100)
+    assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 4
+
+
+def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, monkeypatch):
+    config, val = dataclasses.replace(MICRO_TRAIN, steps=4), micro_data[:2]
+    whole, whole_history = R.train(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
+    real = R.validate
+
+    def interrupted(*args):
+        monkeypatch.setattr(R, "validate", real)
+        raise KeyboardInterrupt
+    monkeypatch.setattr(R, "validate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        R.train(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
+    _, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
+    assert opt["step"] == 2 and history["val"] == [] and len(history["train"]) == 2
+    resumed, resumed_history = R.train(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
+                                       log_every=100)
+    onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
+    assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
+
+
+def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
+    def interrupted(*args):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(R, "compare", interrupted)
+    argv = ["train", "--tiny", "--steps", "2", "--batch-size", "2", "--data-dir", data_dir, "--out", tmp_path]
+    assert cli(argv, capsys) == (130, "interrupted: no file is left half-written; train --resume continues a run")
+    assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 2
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(micro_data, tmp_path, monkeypatch):
+    config = dataclasses.replace(MICRO_TRAIN, steps=6)
+    two, _ = R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
+    calls, real = [], R.value_and_grad
+
+    def overflowing(f):
+        def both(*args):
+            loss, g = real(f)(*args)
+            calls.append(1)
+            flat, unflatten = R.flatten(g)
+            return (1.7e37, unflatten(onp.full_like(flat, onp.inf))) if len(calls) == 4 else (loss, g)
+        return both
+    monkeypatch.setattr(R, "value_and_grad", overflowing)
+    with pytest.raises(FloatingPointError, match=r"step 4: the gradient went non-finite \(loss 1.7e\+37\); "
+                                                 r".*checkpoint.npz holds the parameters after step 2,"):
+        R.train(config, micro_data, [], tmp_path / "b", log_every=100)
+    params, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
+    assert opt["step"] == 2 and [row[0] for row in history["train"]] == [1, 2]
+    onp.testing.assert_array_equal(R.flatten(params)[0], R.flatten(two)[0])
+
+
+def test_a_resume_with_another_blas_thread_count_warns(micro_data, tmp_path, monkeypatch, capsys):
+    config = dataclasses.replace(MICRO_TRAIN, steps=1)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
+    R.train(config, micro_data, [], tmp_path, log_every=100)
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
+    R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
+    assert ("was written with 1 BLAS threads (OPENBLAS_NUM_THREADS), this run has 2 (OPENBLAS_NUM_THREADS)"
+            in capsys.readouterr().out)
+
+
+def bad_checkpoints(good, tmp_path):
+    """name -> (a broken checkpoint file or folder, the message it must get)."""
+    with onp.load(good) as z:
+        arrays = dict(z)
+    write = lambda name, **change: onp.savez(tmp_path / name, **{**arrays, **change}) or tmp_path / name
+    (tmp_path / "random.npz").write_bytes(onp.random.default_rng(0).bytes(5000))
+    (tmp_path / "truncated.npz").write_bytes(good.read_bytes()[:3000])
+    return {"missing": (tmp_path / "none.npz", "none.npz: file not found"),
+            "folder": (tmp_path, f"{tmp_path}: expected a file, found a directory"),
+            "truncated": (tmp_path / "truncated.npz", "truncated.npz: not a readable checkpoint (BadZipFile"),
+            "random": (tmp_path / "random.npz",
+                       "random.npz: not a readable checkpoint (ValueError: This file contains pickled (object) data)"),
+            "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
+                             "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
+            "not JSON": (write("json.npz", config=onp.array("{nope")),
+                         "json.npz: not a readable checkpoint (JSONDecodeError"),
+            "unknown config": (write("unknown.npz", config=onp.array('{"colour": 1}')),
+                               "unknown.npz: field 'colour': expected a Config field")}
+
+
+@pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "object array", "not JSON",
+                                  "unknown config"])
+def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
+    path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
+    code, err = cli(["eval", "--ckpt", path], capsys)
+    assert code == 2 and err.startswith(f"error: {path}") and message in err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train", "--steps", "0"], "argument --steps: expected an integer >= 1, found '0'"),
+    (["train", "--steps", "-3"], "argument --steps: expected an integer >= 1, found '-3'"),
+    (["train", "--batch-size", "0"], "argument --batch-size: expected an integer >= 1, found '0'"),
+    (["train", "--mon", "0"], "argument --mon: expected an integer >= 1, found '0'"),
+    (["train", "--noise-dim", "-1"], "argument --noise-dim: expected an integer >= 0, found '-1'"),
+    (["train", "--tiny", "--noise-dim", "65"],
+     "command line: Config: noise_dim 65 must be between 0 and hidden_dim 64"),
+    (["train", "--seed", "-1"], "argument --seed: expected an integer >= 0, found '-1'"),
+    (["train", "--save-every", "0"], "argument --save-every: expected an integer >= 1, found '0'"),
+    (["eval", "--ckpt", "c.npz", "--samples", "0"], "argument --samples: expected an integer >= 1, found '0'"),
+    (["make-data", "--out", "d", "--counts", "Chair:3"], "argument --counts: expected Category=count,..."),
+    (["make-data", "--out", "d", "--counts", "Sofa=5"], "argument --counts: expected Category=count,..."),
+])
+def test_bad_flags_are_one_line_errors(argv, message, capsys):
+    code, err = cli(argv, capsys)
+    assert code == 2 and message in err
+
+
+def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    code, err = cli(["train", "--tiny", "--steps", "1", "--data-dir", data_dir, "--out", tmp_path / "file"], capsys)
+    assert code == 2 and err == f"error: {tmp_path / 'file'}: File exists"
+    code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
+    assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
+    assert not (tmp_path / "new").exists()
+    json_path = tmp_path / "missing" / "r.json"
+    code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
+                     "--json", json_path], capsys)
+    assert code == 2 and err == f"error: {json_path}: cannot write it (No such file or directory)"
+
+
+@pytest.mark.parametrize("errno, text", [(28, "No space left on device"), (30, "Read-only file system")])
+def test_a_failed_write_names_the_file_and_leaves_no_temporary(tmp_path, errno, text):
+    def full(f):
+        f.write(b"partial")
+        raise OSError(errno, text)
+    with pytest.raises(R.DataError, match=f"r.json: cannot write it \\({text}\\)"):
+        R.atomic_write(tmp_path / "r.json", full)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
+    head = io.BytesIO()
+    onp.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": (2 ** 40,)})
+    (tmp_path / "huge.npy").write_bytes(head.getvalue() + bytes(64))
+    with pytest.raises(R.DataError, match=r"huge.npy: field '<header>': expected an array of at most the "
+                                          r"file's 64 bytes, found shape \(1099511627776,\) of float64"):
+        R.read_npy(tmp_path / "huge.npy")
+    cases = [(setter("part_pcs", lambda a: a[:, :10]), "n_points = 16 points per part", 16),
+             (setter("part_pcs", lambda a: a.astype("float64") * 1e300),
+              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None)]
+    for k, (change, message, n_points) in enumerate(cases):
+        (tmp_path / str(k)).mkdir()
+        bad = broken_copy(data_dir, tmp_path / str(k), change)
+        with pytest.raises(R.DataError, match=re.escape(message)):
+            R.load_split(bad, "Chair", "train", n_points=n_points)
+        assert R.load_split(bad, "Chair", "train", n_points=n_points, skip_bad=True) == []
+    onp.save(bad / "Chair.train.npy", onp.array({"ids": 1}, dtype=object))
+    with pytest.raises(R.DataError, match=r"Chair.train.npy: field '<index>': expected a 1-D array of shape ids"):
+        R.load_split(bad, "Chair", "train")
+    onp.save(bad / "Chair.train.npy", onp.arange(0))
+    code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--split", "train", "--data-dir", bad], capsys)
+    assert code == 2 and err == (f"error: {bad / 'Chair.train.npy'}: field '<index>': "
+                                 "expected at least one usable shape, found none")
+
+
+def test_a_diverging_run_is_flagged(micro_data, tmp_path):
+    _, history = R.train(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
+    assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
+                        r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
+    assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""

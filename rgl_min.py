@@ -572,10 +572,12 @@ def tile_batch(batch, n):
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; B-DGL's is per part, [S, B, P, Z]."""
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype; per part, [S, B, P, Z], for B-DGL and
+    Table 2's noise in the pose decoder (one independent z for every part)."""
     B, P = batch["part_pcs"].shape[:2]
-    size = (n_samples, B, P, config.part_noise_dim) if config.model == "dgl" else (n_samples, B, config.noise_dim)
-    return rng.normal(size=size).astype(config.dtype)
+    Z = config.part_noise_dim if config.model == "dgl" else config.noise_dim
+    per_part = config.model == "dgl" or config.noise_in_decoder
+    return rng.normal(size=(n_samples, B) + (P,) * per_part + (Z,)).astype(config.dtype)
 
 
 def mon_loss(params, batch, config, z, log=None):
@@ -1606,14 +1608,14 @@ def table2_iterations(params, batch, config, z):
     -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
       directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
       hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
-      noise_in_decoder: h_1 = 0 and z goes to f_pose (of every part);
+      noise_in_decoder: h_1 = 0 and z [B, P, Z], one z per part, goes to f_pose ("part-wise randomness");
       graph=False: m_i = 0 (no graph learning);
       sequential_first: the GRU runs before the graph, whose message is taken over the
         GRU's outputs. NOTE: our reading of the paper's one-line description."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1)) if config.noise_in_decoder else None  # [B, P, Z]
-    h1 = initial_hidden(0 * z if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
+    noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
+    h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
     for t, p in enumerate(params["iters"]):
         graph_first = config.graph and not config.sequential_first

@@ -726,7 +726,7 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     last = 0 if name == "dgl" else -1
     rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :2], params)
     alone = {k: v[1:, :2] for k, v in batch.items()}
-    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if name == "dgl" else z[1:])[-1][0],
+    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
 
@@ -772,3 +772,18 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+
+
+# ---- issue 10: paper and release
+def test_noise_in_decoder_is_part_wise():
+    config = dataclasses.replace(MICRO, noise_in_decoder=True)
+    batch = random_batch(onp.random.default_rng(30), config, [3, 2])
+    z = R.sample_noise(onp.random.default_rng(31), config, 2, batch)
+    assert z.shape == (2, 2, 3, config.noise_dim)                 # [S, B, P, Z]
+    assert onp.abs(z[0, 0, 0] - z[0, 0, 1]).min() > 0             # two parts of one shape differ
+    params = R.init_params(config, 0)
+    swapped = z[0].copy()
+    swapped[0, 1] = z[0, 0, 2]                                    # change only part 1's noise
+    before, after = (R.forward(params, batch, config, zz)[0] for zz in (z[0], swapped))
+    assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
+    onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not

@@ -111,7 +111,7 @@ class Config:
     noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
-    part_noise_dim: int = 16                  # dgl: per-part noise of its pose decoder, as released
+    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
 
     def __post_init__(self):
         if self.model not in ("rgl", "dgl", "global", "lstm"):
@@ -146,13 +146,11 @@ def init_mlp(rng, widths, dtype):
     return [init_linear(rng, a, b, dtype) for a, b in zip(widths[:-1], widths[1:])]
 
 
-def init_gru(rng, n_in, hidden, dtype, gates=3):
-    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n
-    (gates=4: nn.LSTM's layout, gate order i, f, g, o)."""
+def init_gru(rng, n_in, hidden, dtype):
+    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n."""
     bound = 1.0 / onp.sqrt(hidden)
     u = lambda *s: rng.uniform(-bound, bound, s).astype(dtype)
-    return {"W_ih": u(gates * hidden, n_in), "W_hh": u(gates * hidden, hidden),
-            "b_ih": u(gates * hidden), "b_hh": u(gates * hidden)}
+    return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
 
 
 def init_iteration(rng, c, t):
@@ -466,10 +464,13 @@ def pose_head(params, x):
     NOTE: the paper does not give f_pose's layers; the tanh and the + (1, 0, 0, 0) are the
     release's, which also initialises the quaternion layer's bias to zero (ours: like every bias)."""
     h = relu(linear(params["hidden"], x))
-    trans = np.tanh(linear(params["trans"], h))                # [B, P, 3]
-    unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
-    quat = quat_normalize(linear(params["quat"], h) + unit)    # [B, P, 4]
-    return np.concatenate([trans, quat], axis=-1)
+    return pose_output(linear(params["trans"], h), linear(params["quat"], h))
+
+
+def pose_output(trans, quat):
+    """The pose [tanh(trans); normalise(quat + (1, 0, 0, 0))]: [..., 3], [..., 4] -> [..., 7]."""
+    unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(quat).dtype)
+    return np.concatenate([np.tanh(trans), quat_normalize(quat + unit)], axis=-1)
 
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
@@ -575,7 +576,7 @@ def sample_noise(rng, config, n_samples, batch):
     """z [S, B, Z] ~ N(0, 1) in the config's dtype; per part, [S, B, P, Z], for B-DGL and
     Table 2's noise in the pose decoder (one independent z for every part)."""
     B, P = batch["part_pcs"].shape[:2]
-    Z = config.part_noise_dim if config.model == "dgl" else config.noise_dim
+    Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
     per_part = config.model == "dgl" or config.noise_in_decoder
     return rng.normal(size=(n_samples, B) + (P,) * per_part + (Z,)).astype(config.dtype)
 
@@ -1683,59 +1684,59 @@ def forward_dgl(params, batch, config, z):
 
 
 def init_global(rng, c):
-    """B-Global: a second PointNet for the global feature and one pose regressor."""
-    F = c.feat_dim
-    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths + (F,), c.dtype),
-            "f_pose": init_pose_head(rng, 2 * F + c.max_parts + c.noise_dim, c)}
+    """B-Global: a PointNet over all the shape's points, and an MLP to max_parts pose slots."""
+    F, M, dt = c.feat_dim, c.max_parts, c.dtype
+    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths[:-1] + (F,), dt),
+            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, F, F // 2), dt),
+                       "trans": init_linear(rng, F // 2, 3 * M, dt), "quat": init_linear(rng, F // 2, 4 * M, dt)}}
 
 
 def forward_global(params, batch, config, z):
-    """B-Global: one PointNet feature of all the shape's parts' points together (the max over
-    points is the max over the parts' own maxima, padded parts left out), concatenated with
-    each part's feature, its instance one-hot and the noise, regresses each pose in one go."""
+    """B-Global as B-DGL released it (exps/Baseline-Global/models/model.py of
+    hyperplane-lab/Generative-3D-Part-Assembly): one PointNet (3-64-64-64-128-F, max over
+    every point of every part) gives a global feature g; [g; z] (z [B, 16] noise) goes
+    through F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose.
+    No per-part features. NOTE: padded parts' points are left out (the release's max also
+    sees the zeros of the slots up to 20); no BatchNorm, as everywhere here."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    layers = params["pointnet_global"]
-    per_part = max_pool(mlp(layers[:-1], pcs))                 # [B, P, C]: each part's maximum
-    whole = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))   # [B, C]: over valid parts
-    g = relu(linear(layers[-1], whole))[:, None] * onp.ones((1, pcs.shape[1], 1))   # [B, P, F]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1))        # [B, P, Z]
-    return [pose_head(params["f_pose"], np.concatenate([v, g, batch["instance_onehot"], noise], -1))]
+    (B, P), M = pcs.shape[:2], config.max_parts
+    per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
+    g = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))        # [B, F]: over the valid points
+    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F/2]
+    slots = lambda p, k: np.reshape(linear(p, h), (B, M, k))[:, :P]   # [B, P, k]
+    return [pose_output(slots(params["f_pose"]["trans"], 3), slots(params["f_pose"]["quat"], 4))]
 
 
 def init_lstm(rng, c):
-    """B-LSTM: an encoder and a decoder LSTM (PyTorch nn.LSTM layout, gates i, f, g, o)."""
-    F, H = c.feat_dim, c.hidden_dim
-    return {"encoder": init_gru(rng, F, H, c.dtype, gates=4), "decoder": init_gru(rng, F + 7, H, c.dtype, gates=4),
-            "f_pose": init_pose_head(rng, H + F + c.max_parts, c)}
-
-
-def lstm_cell(p, x, h, cstate):
-    """PyTorch's nn.LSTM step: i, f, g, o = split(W_ih x + b_ih + W_hh h + b_hh);
-    c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c'). x [B, D], h, c [B, H] -> (h', c')."""
-    i, f, g, o = np.split(np.matmul(x, p["W_ih"].T) + p["b_ih"] + np.matmul(h, p["W_hh"].T) + p["b_hh"], 4, axis=-1)
-    c_new = sigmoid(f) * cstate + sigmoid(i) * np.tanh(g)
-    return sigmoid(o) * np.tanh(c_new), c_new
+    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers, f_pose."""
+    F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
+    return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
+            "code": init_mlp(rng, (D, F, F), dt), "f_pose": init_pose_head(rng, F, c)}
 
 
 def forward_lstm(params, batch, config, z):
-    """B-LSTM (PQ-NET style): an LSTM reads the part features in order into a shape code
-    (h_1 = [z; 0] as in Eq. 4); a second LSTM, started from that code, emits one pose per
-    part, reading the part's feature and the previous pose. Padding leaves the state alone."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    h = initial_hidden(z, config.hidden_dim)
-    c, P = 0 * h, pcs.shape[1]
-    for t in range(P):
-        h_new, c_new = lstm_cell(params["encoder"], v[:, t], h, c)
-        keep = valid[:, t, None] > 0
-        h, c = np.where(keep, h_new, h), np.where(keep, c_new, c)
-    pose, poses = identity_pose(pcs.shape[:1], config.dtype), []
-    for t in range(P):
-        h, c = lstm_cell(params["decoder"], np.concatenate([v[:, t], pose], -1), h, c)
-        pose = pose_head(params["f_pose"], np.concatenate([h, v[:, t], batch["instance_onehot"][:, t]], -1))
-        poses.append(pose)
-    return [np.stack(poses, axis=1)]
+    """B-LSTM as B-DGL released it (exps/Baseline-LSTM/models/model.py of
+    hyperplane-lab/Generative-3D-Part-Assembly), a PQ-NET-style sequence-to-sequence
+    model: a bidirectional GRU reads the part features v_i; its final states and the
+    noise, s = [h_fwd; h_bwd; z] (z [B, 16]), start a GRU decoder that, with teacher
+    forcing, reads 0, v_1, ..., v_{n-1} (no gradient) and emits a code per part (two
+    linear layers: the release's LeakyReLU(True) has slope 1); f_pose turns each code
+    into the part's pose. NOTE: the release has two GRU layers in both, but only the
+    first layers reach the output (the code is read off the decoder's first layer);
+    it flips a coin (p = 0.5, also at test) between teacher forcing and feeding back its
+    own codes, and drops 20 % of the decoder input: here one layer, always teacher
+    forcing, no dropout; the encoder skips padding (packed)."""
+    valid = batch["part_valids"]
+    v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
+    B, P, F = v.shape
+    a, b = progressive_encoder(params, v, valid, onp.zeros((B, config.hidden_dim), getval(v).dtype))
+    s, states = np.concatenate([*last_hidden(a, b, valid), z], -1), []   # [B, 2H + 16]
+    inputs = onp.concatenate([onp.zeros((B, 1, F), getval(v).dtype), getval(v)[:, :-1]], 1)  # [B, P, F]
+    for k in range(P):
+        s = gru_cell(params["decoder"], inputs[:, k], s)
+        states.append(s)
+    code = linear(params["code"][1], linear(params["code"][0], np.stack(states, 1)))   # [B, P, F]
+    return [pose_head(params["f_pose"], code)]
 
 
 VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,

@@ -722,9 +722,10 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
     assert all(p.shape == (2, 3, 7) for p in poses)
     # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
-    # so finite differences and the gradient agree only on its first iteration's poses.
-    last = 0 if name == "dgl" else -1
-    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :2], params)
+    # so finite differences and the gradient agree only on its first iteration's poses;
+    # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
+    last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
+    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :parts], params)
     alone = {k: v[1:, :2] for k, v in batch.items()}
     onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
@@ -787,3 +788,13 @@ def test_noise_in_decoder_is_part_wise():
     before, after = (R.forward(params, batch, config, zz)[0] for zz in (z[0], swapped))
     assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
     onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not
+
+
+def test_b_global_as_released_sees_only_the_union_of_the_points():
+    config = dataclasses.replace(MICRO, model="global", part_noise_dim=2)
+    batch = random_batch(onp.random.default_rng(32), config, [3, 2])
+    params, z = R.init_params(config, 0), onp.random.default_rng(33).normal(size=(2, 2))
+    swapped = {**batch, "part_pcs": batch["part_pcs"][:, [1, 0, 2]]}   # the same points, parts reordered
+    (poses,), (again,) = R.forward(params, batch, config, z), R.forward(params, swapped, config, z)
+    onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
+    assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose

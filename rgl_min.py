@@ -756,10 +756,22 @@ def release_contact_counts(pred, contact_points, valid, tau=0.01):
 def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
     """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
 
-    protocol "release": the release divides by the padded point count (max_parts x N),
-    so its value is the paper's scaled by (valid parts / max_parts)."""
-    scd = shape_loss(pred, gt, part_pcs, valid)
-    return scd * valid.sum(1) / max_parts if protocol == "release" else scd
+    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N
+    points with only the query side masked, so a shape of n < max_parts parts has padded
+    points at the origin among the neighbours of both sides, and the value is n / max_parts
+    of a Chamfer that can use them. NOTE: in the release the prediction's padded points
+    sit at the network's translations of the padded slots; here at the origin, as the
+    ground truth's."""
+    if protocol != "release":
+        return shape_loss(pred, gt, part_pcs, valid)
+    B, P, N, _ = part_pcs.shape
+    n, dt = valid.sum(1), part_pcs.dtype
+    whole = lambda pose: onp.concatenate([(transform(pose, part_pcs) * valid[..., None, None]).reshape(B, P * N, 3),
+                                          onp.zeros((B, 1, 3), dt)], 1)          # [B, P*N + 1, 3]: the origin last
+    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
+    near = onp.concatenate([onp.repeat(valid, N, 1), (n < max_parts)[:, None].astype(dt)], 1)
+    x, y = whole(pred), whole(gt)
+    return (one_way_chamfer(x, y, query, near) + one_way_chamfer(y, x, query, near)) * n / max_parts
 
 
 def variability(values):
@@ -784,7 +796,13 @@ def sample_metrics(poses, batch, protocol, config):
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
     pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
+    if protocol == "release":                 # NOTE: the release's matching permutes the ground
+        gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}   # truth in place:
+        for pose in poses:                    # sample s starts from sample s - 1's permuted one
+            gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
+        gt = onp.concatenate(gts[1:])
+    else:
+        gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
     scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
     counts = release_contact_counts if protocol == "release" else contact_counts
@@ -793,10 +811,23 @@ def sample_metrics(poses, batch, protocol, config):
             dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
 
 
+def release_groups(batch):
+    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
+    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
+    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
+    kept, count = [], {}
+    for b, idx in batch["groups"]:
+        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
+            kept.append((b, idx))
+            count[b] = count.get(b, 0) + 1
+    return kept
+
+
 def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
+    # SCD: under the release protocol every batch has one size (drop_last), so this mean is its mean of batch means
     return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
@@ -814,12 +845,18 @@ def best_of(m, protocol, batch_size):
     return best
 
 
-def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=16,
+def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None,
              predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
-    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample)."""
+    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
+    Batches of batch_size shapes (default 16; the release protocol: 4, as B-DGL's test code,
+    and drop_last: the shapes of a last partial batch are not scored)."""
+    batch_size = batch_size or (4 if protocol == "release" else 16)
+    stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
+    if stop == 0:
+        raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
-    for k in range(0, len(shapes), batch_size):
+    for k in range(0, stop, batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
         if predict is None:
             poses = predict_samples(params, batch, config, sample_noise(rng, config, samples, batch))
@@ -829,7 +866,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
-            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "protocol": protocol}
+            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
+            "batch_size": batch_size, "protocol": protocol}
 
 
 def mean_pose_baseline(train_shapes, batch):
@@ -2438,9 +2476,10 @@ def cmd_train(args):
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
           f"(protocol: paper); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
     print(results_table(rows))
-    release = evaluate(params, test_s, config, 10, "release", seed=args.seed)["best"]
+    r = evaluate(params, test_s, config, 10, "release", seed=args.seed, batch_size=min(4, len(test_s)))
+    release = r["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
-          f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
+          f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release,
                                       "wall_seconds": wall, "peak_mb": peak})
     plot_losses(out / "loss.png", history)
@@ -2452,13 +2491,19 @@ def cmd_train(args):
 def cmd_eval(args):
     params, _, _, config, _ = load_checkpoint(args.ckpt)
     (shapes,) = load_splits(args, config, (args.split,))
-    r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed)
-    print(f"{args.category} {args.split}: {r['shapes']} shapes, protocol {args.protocol}\n")
+    r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
+    print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
     print(results_table([(f"best of {args.samples}", r), ("single sample", {"best": r["single"]})]))
     path = args.json or pathlib.Path(args.ckpt).with_name(f"eval_{args.category}_{args.split}_{args.protocol}.json")
     write_json(path, r)
     print(f"wrote {path}")
     return 0
+
+
+def scored(r):
+    """How many shapes an evaluate() result scored, of how many, in batches of how many."""
+    return f"{r['shapes']} of {r['of_shapes']} shapes scored in batches of {r['batch_size']}" + (
+        " (drop_last, as the release)" if r["protocol"] == "release" else "")
 
 
 def cmd_plot(args):
@@ -2546,6 +2591,7 @@ def parser():
     e.add_argument("--samples", type=int, default=10, help="noise samples per shape (best of them is kept)")
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
+    e.add_argument("--eval-batch", type=int, help="shapes per batch (default 16; release: 4 with drop_last)")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
     g = sub.add_parser("plot", parents=[data], help="progressive assembly of one shape, as a PNG")
     g.add_argument("--ckpt", required=True)

@@ -595,9 +595,15 @@ def test_metrics_on_a_hand_built_two_part_shape():
 
 def test_release_protocol_differs_where_it_should():
     pcs, gt, contacts, valid = two_parts()
-    scd_p = R.shape_chamfer(gt + [0.1, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "paper")
-    scd_r = R.shape_chamfer(gt + [0.1, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", max_parts=20)
-    onp.testing.assert_allclose(scd_r, scd_p * 2 / 20)
+    moved = gt + [0.3, 0, 0, 0, 0, 0, 0]
+    scd_p = R.shape_chamfer(moved, gt, pcs, valid, "paper")
+    scd_r = R.shape_chamfer(moved, gt, pcs, valid, "release", max_parts=20)
+    x, y = (R.transform(p, pcs).reshape(-1, 3) for p in (moved, gt))      # the release's rule by hand:
+    with_origin = lambda a: onp.concatenate([a, onp.zeros((1, 3))])        # padded points at the origin
+    one_way = lambda a, b: ((a[:, None] - b[None]) ** 2).sum(-1).min(1).mean()   # are neighbours,
+    onp.testing.assert_allclose(scd_r, [(one_way(x, with_origin(y)) + one_way(y, with_origin(x))) * 2 / 20])
+    assert scd_r[0] < 0.99 * scd_p[0] * 2 / 20                             # so not just the paper's x n / 20
+    onp.testing.assert_allclose(R.shape_chamfer(moved, gt, pcs, valid, "release", max_parts=2), scd_p)  # no padding
     flipped = gt.copy()                       # part 1 turned 180 degrees about z: its contact
     flipped[0, 1, 3:] = [0, 0, 0, 1]          # point lands at x = 1.5; a mirror candidate fixes it
     assert R.contact_counts(flipped, contacts, valid)[0][0] == 0
@@ -692,8 +698,11 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["results"]["RGL-NET (trained)"]["shapes"] == len(R.load_split(data_dir, "Chair", "test"))
     ckpt = str(out / "checkpoint.npz")
-    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release"] + common) == 0
-    assert "| best of 2 |" in capsys.readouterr().out
+    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release"] + common) == 2
+    assert "fewer than one batch of 4 (drop_last)" in capsys.readouterr().err     # 2 test shapes
+    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release", "--eval-batch", "2"] + common) == 0
+    printed = capsys.readouterr().out
+    assert "| best of 2 |" in printed and "2 of 2 shapes scored in batches of 2 (drop_last" in printed
     assert json.loads((out / "eval_Chair_test_release.json").read_text())["protocol"] == "release"
     assert R.main(["plot", "--ckpt", ckpt, "--shape", "0", "--out", str(tmp_path / "p.png")] + common) == 0
     assert R.main(["export", "--shape", "0", "--out", str(tmp_path / "s.ply")] + common) == 0
@@ -798,3 +807,37 @@ def test_b_global_as_released_sees_only_the_union_of_the_points():
     (poses,), (again,) = R.forward(params, batch, config, z), R.forward(params, swapped, config, z)
     onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
     assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose
+
+
+def test_release_matching_skips_geo_class_0_and_keeps_at_most_9_groups():
+    geo = onp.array([[0, 0, 1, 1] + [-1] * 16, onp.arange(20) // 2 + 1])   # shape 1: ten pairs, ids 1..10
+    groups = [(0, onp.array([0, 1])), (0, onp.array([2, 3]))] + [(1, onp.array([k, k + 1])) for k in range(0, 20, 2)]
+    kept = R.release_groups({"groups": groups, "geo_part_ids": geo})
+    assert [(b, list(i)) for b, i in kept] == [(0, [2, 3])] + [(1, [k, k + 1]) for k in range(0, 18, 2)]
+
+
+def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample():
+    config, differs = dataclasses.replace(MICRO, max_parts=20, match_points=16), []
+    for seed in range(5):
+        rng = onp.random.default_rng(seed)
+        shape = {"part_pcs": rng.normal(size=(4, 16, 3)) * 0.2, "geo_part_ids": onp.array([1, 1, 1, 2]),
+                 "part_ids": onp.array([1, 1, 1, 2]), "sym": onp.zeros((4, 3)), "contact_points": onp.zeros((4, 4, 4)),
+                 "part_poses": onp.concatenate([0.02 * rng.normal(size=(4, 3)), random_quat(rng, (4,))], 1), "shape_id": 0}
+        batch = R.make_batch([shape])
+        gt = batch["part_poses"]
+        poses = onp.stack([gt[:, [1, 2, 0, 3]], gt + onp.r_[0.01 * rng.normal(size=3), [0] * 4]])   # [S, B, P, 7]
+        for protocol in ("paper", "release"):
+            both, alone = (R.sample_metrics(p, batch, protocol, config) for p in (poses, poses[1:]))
+            same = all(onp.allclose(both[k][1], alone[k][0]) for k in ("scd", "right"))
+            assert same or protocol == "release"          # the paper protocol scores each sample alone
+            differs += [not same] if protocol == "release" else []
+    assert any(differs)                                   # the release's second sample sees the first's
+
+
+def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
+    shapes = R.load_split(data_dir, "Chair", "train", n_points=16)[:6]
+    gt = lambda batch: batch["part_poses"]
+    r = R.evaluate(None, shapes, MICRO, protocol="release", predict=gt)
+    assert (r["shapes"], r["of_shapes"], r["batch_size"]) == (4, 6, 4)
+    assert R.evaluate(None, shapes, MICRO, protocol="release", predict=gt, batch_size=3)["shapes"] == 6
+    assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape

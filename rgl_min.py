@@ -112,12 +112,16 @@ class Config:
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
     part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
+    release: tuple = ()                       # the release's reading: names of RELEASE_SWITCHES (appendix C); () = the paper's
 
     def __post_init__(self):
         if self.model not in ("rgl", "dgl", "global", "lstm"):
             raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
         if self.directions not in ("both", "forward", "backward"):
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
+        if not set(self.release) <= set(RELEASE_SWITCHES):
+            raise ValueError(f"Config: release switches {sorted(set(self.release) - set(RELEASE_SWITCHES))} are not "
+                             f"among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
@@ -183,7 +187,7 @@ def init_params(config, seed=0):
         params["iters"] = [init_iteration(rng, c, t) for t in range(c.n_iters)]
     else:
         params.update(BASELINE_INITS[c.model](rng, c))
-    return params
+    return share_release_modules(params) if "shared" in c.release else params
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
@@ -555,11 +559,13 @@ def assembly_losses(poses, batch, config):
     """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
     NOTE: the sum over iterations is the release's; the paper does not say."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
-    total = [0.0, 0.0, 0.0]
-    for pred in poses:
-        target = match_equivalent_parts(pred, gt, batch, config.match_points)
-        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid),
-                 shape_loss(pred, target, pcs, valid))
+    total, target, rel = [0.0, 0.0, 0.0], gt, config.release
+    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
+    for pred in poses:       # NOTE: "matching" (appendix C): the release permutes gt in place, iteration to iteration
+        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
+        ls = (shape_chamfer(pred, target, pcs, valid, "release", config.max_parts, pcs.shape[1])
+              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))      # NOTE: "shape_loss"
+        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid), ls)
         total = [a + b for a, b in zip(total, terms)]
     return total
 
@@ -591,9 +597,13 @@ def mon_loss(params, batch, config, z, log=None):
     loss terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
+    if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
+        tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
     poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))
     lt, lr, ls = assembly_losses(poses, tiled, config)
     total = np.reshape(config.w_trans * lt + config.w_rot * lr + config.w_shape * ls, (S, B))
+    if "mon_batch" in config.release:         # NOTE: the release's MoN, the minimum of batch means (appendix C)
+        total = np.mean(total, axis=1, keepdims=True)
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
         log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"),
@@ -611,7 +621,8 @@ def adam_step(x, g, state, config):
     """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
     clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
     NOTE: the clipping is ours (the release has none)."""
-    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    if "no_clip" not in config.release:
+        g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
     g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
     t = state["step"] + 1
     m = 0.9 * state["m"] + 0.1 * g
@@ -666,6 +677,8 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
             batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
                                config.max_parts, config.dtype)
             z = sample_noise(rng, config, config.mon, batch)
+            if "dropout" in config.release:
+                batch["gru_dropout"] = release_dropout(rng, config, batch)
             try:
                 flat, opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
             except FloatingPointError as err:
@@ -753,23 +766,24 @@ def release_contact_counts(pred, contact_points, valid, tau=0.01):
     return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
 
 
-def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
+def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
     """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
 
     protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N
     points with only the query side masked, so a shape of n < max_parts parts has padded
     points at the origin among the neighbours of both sides, and the value is n / max_parts
-    of a Chamfer that can use them. NOTE: in the release the prediction's padded points
-    sit at the network's translations of the padded slots; here at the origin, as the
-    ground truth's."""
+    of a Chamfer that can use them (padded_to: the slots padded; B-DGL's test pads to
+    max_parts, the RGL-NET release's training to the batch's P). NOTE: in the release the
+    prediction's padded points sit at the network's translations of the padded slots;
+    here at the origin, as the ground truth's."""
     if protocol != "release":
         return shape_loss(pred, gt, part_pcs, valid)
     B, P, N, _ = part_pcs.shape
     n, dt = valid.sum(1), part_pcs.dtype
-    whole = lambda pose: onp.concatenate([(transform(pose, part_pcs) * valid[..., None, None]).reshape(B, P * N, 3),
-                                          onp.zeros((B, 1, 3), dt)], 1)          # [B, P*N + 1, 3]: the origin last
+    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
+                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
     query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
-    near = onp.concatenate([onp.repeat(valid, N, 1), (n < max_parts)[:, None].astype(dt)], 1)
+    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
     x, y = whole(pred), whole(gt)
     return (one_way_chamfer(x, y, query, near) + one_way_chamfer(y, x, query, near)) * n / max_parts
 
@@ -1636,14 +1650,61 @@ def write_dataset(out_dir, seed=0, counts=None):
 # APPENDIX C  TABLE 1 BASELINES AND THE TABLE 2 VARIANTS (not the paper's network)
 # B-Complement is not here: it needs a retrieval database.
 # ======================================================================================
+RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
+    # the computation (README's table gives the paper's and rgl_min's side). Model: table2_iterations.
+    "shared": "one f_feat for iterations 2-3 and one f_concat for all iterations (share_release_modules)",
+    "m_v": "the GRU input is [m_i; v_i]",
+    "0_z": "the initial hidden state is [0; z]",
+    "T0_zero": "T(0) is all zeros, the quaternion included",
+    "dropout": "LockedDropout(0.2) on the GRU input in training: one mask [P, 2F] per pass and iteration, "
+               "shared by the batch's shapes (release_dropout); off at evaluation",
+    "pooling": "at odd iterations the pose features of each class of equivalent parts, and without gradient "
+               "the part features of the edge messages, are max-pooled (pooled_graph_message)",
+    "matching": "geo class 0 is never matched and its instance one-hot is all zero, at most 9 groups are "
+                "(release_groups), and the ground truth is permuted in place from iteration to iteration",
+    "shape_loss": "L_s is d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
+    "mon_batch": "the min-of-N loss is the minimum over samples of the batch-mean loss",
+    "no_clip": "no gradient-norm clipping",
+}
+
+
 def is_variant(config):
-    """Whether a Table 2 switch is set (forward then runs table2_iterations)."""
+    """Whether a Table 2 switch or a release switch is set (forward then runs table2_iterations)."""
     return (config.directions != "both" or config.hidden_from_previous or config.noise_in_decoder
-            or not config.graph or config.sequential_first)
+            or not config.graph or config.sequential_first or bool(config.release))
+
+
+def share_release_modules(params):
+    """The release's sharing: one f_feat (iteration 2's) and one f_concat (iteration 1's) at
+    the top of the tree, used by every iteration; the other copies are removed."""
+    iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
+    return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+
+
+def release_dropout(rng, config, batch):
+    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (values 0 or
+    1 / 0.8): one per noise sample and iteration. The release applies LockedDropout, made
+    for [seq, batch, feature], to a [batch, seq, feature] input: its mask is shared by the
+    batch's shapes and differs from part to part; so here."""
+    shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
+    return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
+
+
+def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
+    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose
+    features of each class of equivalent parts, and without gradient the part features of
+    the edge messages, are max-pooled into one. -> m [B, P, F]."""
+    geo, valid, odd = batch["geo_part_ids"], batch["part_valids"], t % 2 == 1
+    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid) if odd else v)
+    if t == 0:
+        return aggregate_messages(e, onp.ones(e.shape[:3], getval(v).dtype), valid)
+    feats = pose_features(p["f_feat"], pose)
+    return aggregate_messages(e, relation_weights(p[f_rel], pool_equivalent(feats, geo, valid) if odd else feats), valid)
 
 
 def table2_iterations(params, batch, config, z):
-    """forward with the Table 2 switches of the config (all off: forward itself, tested)
+    """forward with the Table 2 switches and the release switches (RELEASE_SWITCHES) of the
+    config (all off: forward itself, tested)
     -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
       directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
       hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
@@ -1651,21 +1712,27 @@ def table2_iterations(params, batch, config, z):
       graph=False: m_i = 0 (no graph learning);
       sequential_first: the GRU runs before the graph, whose message is taken over the
         GRU's outputs. NOTE: our reading of the paper's one-line description."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
+    pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
     h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
-    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
+    onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
+    shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
+    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
-        graph_first = config.graph and not config.sequential_first
-        m = graph_message(p, v, pose, valid, t) if graph_first else 0 * v
-        a, b = progressive_encoder(p, np.concatenate([v, m], axis=-1), valid, h1)
+        p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
+        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
+             ) if graph_first else 0 * v
+        r = np.concatenate([m, v] if "m_v" in rel else [v, m], axis=-1)             # [B, P, 2F]
+        r = r * batch["gru_dropout"][:, t] if "gru_dropout" in batch else r         # training only
+        a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
             v = graph_message(p, v, pose, valid, t)
-        pose = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"], noise)
+        pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
         poses.append(pose)
@@ -1704,17 +1771,11 @@ def forward_dgl(params, batch, config, z):
     v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
     without gradient, are max-pooled over equivalent parts and f_rel2 is used.
     z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
-    pcs, valid, geo = batch["part_pcs"], batch["part_valids"], batch["geo_part_ids"]
+    pcs = batch["part_pcs"]
     v0 = pointnet(params["pointnet"], pcs)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        odd = t % 2 == 1
-        edges_from = pool_equivalent(getval(v), geo, valid) if odd else v
-        e = edge_messages(it["f_edge"], edges_from)
-        feats = pose_features(it["f_feat"], pose)
-        feats = pool_equivalent(feats, geo, valid) if odd else feats
-        w = relation_weights(it["f_rel2" if odd else "f_rel"], feats) if t else onp.ones(e.shape[:3])
-        m = aggregate_messages(e, w, valid)
+        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2" if t % 2 else "f_rel")
         v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)
@@ -2444,7 +2505,9 @@ def run_config(args):
                                       ("graph", False if args.no_graph else None),
                                       ("sequential_first", args.sequential_first or None),
                                       ("w_trans", 0.0 if args.no_lt else None), ("w_rot", 0.0 if args.no_lr else None),
-                                      ("w_shape", 0.0 if args.no_ls else None)] if v is not None})
+                                      ("w_shape", 0.0 if args.no_ls else None),
+                                      ("release", tuple(RELEASE_SWITCHES) if args.recipe == "release" else None)]
+                    if v is not None})
     return dataclasses.replace(base, **changes)
 
 
@@ -2583,6 +2646,8 @@ def parser():
     t.add_argument("--no-lt", action="store_true", help="Table 3: without the translation loss L_t")
     t.add_argument("--no-lr", action="store_true", help="Table 3: without the rotation loss L_r")
     t.add_argument("--no-ls", action="store_true", help="Table 3: without the shape loss L_s")
+    t.add_argument("--recipe", default="paper", choices=("paper", "release"),
+                   help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
     t.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
     e = sub.add_parser("eval", parents=[data], help="SCD / PA / CA of a checkpoint")

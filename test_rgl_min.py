@@ -841,3 +841,135 @@ def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
     assert (r["shapes"], r["of_shapes"], r["batch_size"]) == (4, 6, 4)
     assert R.evaluate(None, shapes, MICRO, protocol="release", predict=gt, batch_size=3)["shapes"] == 6
     assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape
+
+
+# The release recipe: each switch tested for what it means
+RELEASE = dataclasses.replace(MICRO, max_parts=20, part_noise_dim=2)
+
+
+def release_batch(seed=34):
+    """A hand-built batch (parts 0 and 1 equivalent, geo class 1) with ground truth."""
+    rng = onp.random.default_rng(seed)
+    batch = random_batch(rng, RELEASE, [3, 3])
+    batch["part_pcs"][:, 1] = batch["part_pcs"][:, 0]
+    batch.update(geo_part_ids=onp.array([[1, 1, 0], [1, 1, 2]]), groups=[(0, onp.array([0, 1])), (1, onp.array([0, 1]))],
+                 part_poses=onp.concatenate([0.3 * rng.normal(size=(2, 3, 3)), random_quat(rng, (2, 3))], -1))
+    return batch
+
+
+def recorded(monkeypatch, name):
+    """Record the arguments of every call of R.<name> (the function still runs)."""
+    calls, original = [], getattr(R, name)
+    monkeypatch.setattr(R, name, lambda *a: calls.append(a) or original(*a))
+    return calls
+
+
+def test_table2_iterations_with_every_switch_off_is_forward():
+    batch, params = release_batch(), R.init_params(RELEASE, 0)
+    z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch)[0]
+    for a, b in zip(R.forward(params, batch, RELEASE, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
+        onp.testing.assert_allclose(a, b, atol=1e-14)
+    with pytest.raises(ValueError, match="release switches"):
+        R.Config(release=("nope",))
+
+
+def test_release_shares_f_feat_and_f_concat():
+    config = dataclasses.replace(RELEASE, release=("shared",))
+    params, batch = R.init_params(config, 0), release_batch()
+    assert all("f_feat" not in it and "f_concat" not in it for it in params["iters"])
+    paper = R.init_params(RELEASE, 0)              # the same weights with the copies made equal
+    for it in paper["iters"]:
+        it["f_concat"] = params["f_concat"]
+    paper["iters"][2]["f_feat"] = params["f_feat"]
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    for a, b in zip(R.forward(params, batch, config, z), R.forward(paper, batch, RELEASE, z)):
+        onp.testing.assert_allclose(a, b, atol=1e-14)
+    assert onp.abs(R.forward(R.init_params(RELEASE, 0), batch, RELEASE, z)[-1] - R.forward(paper, batch, RELEASE, z)[-1]).max() > 1e-6
+
+
+def test_release_gru_input_hidden_start_pose_and_instance_label(monkeypatch):
+    config = dataclasses.replace(RELEASE, release=("m_v", "0_z", "T0_zero", "matching"))
+    batch, params = release_batch(), R.init_params(config, 0)
+    gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_decoder")
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    R.forward(params, batch, config, z)
+    _, r, _, h1 = gru[0]
+    F, H, Z = config.feat_dim, config.hidden_dim, config.noise_dim
+    onp.testing.assert_allclose(r[..., F:], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [m; v(0)]
+    onp.testing.assert_allclose(h1, onp.concatenate([onp.zeros((2, H - Z)), z], 1))              # [0; z]
+    _, _, _, start, onehot = decoder[0][:5]
+    assert onp.all(start == 0)                                                                    # T(0) = 0
+    assert onp.all(onehot[0, 2] == 0) and onp.all(onehot[0, :2].sum(-1) == 1)                   # geo 0: zeros
+
+
+def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
+    params, batch = R.init_params(RELEASE, 0)["iters"][1], release_batch()
+    rng = onp.random.default_rng(35)
+    v, pose = rng.normal(size=(2, 3, RELEASE.feat_dim)), batch["part_poses"]
+    swapped = pose[:, [1, 0, 2]]                   # the poses of the two equivalent parts exchanged
+    pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)
+    onp.testing.assert_allclose(pooled(pose, 1), pooled(swapped, 1), atol=1e-12)     # pooled: no difference
+    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)
+    assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
+    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
+
+
+def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):
+    config = dataclasses.replace(RELEASE, release=("dropout",), mon=2)
+    batch = release_batch()
+    mask = R.release_dropout(onp.random.default_rng(36), config, batch)
+    assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
+    assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
+    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
+    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": mask}, batch))
+    ones = R.mon_loss(params, {**batch, "gru_dropout": onp.ones_like(mask)}, config, z)
+    assert abs(on - off) > 1e-6 and abs(ones - off) < 1e-12
+    same = {**batch, "part_pcs": batch["part_pcs"][[0, 0]], "part_valids": batch["part_valids"][[0, 0]],
+            "instance_onehot": batch["instance_onehot"][[0, 0]], "geo_part_ids": batch["geo_part_ids"][[0, 0]]}
+    zs = onp.repeat(z[:, :1], 2, axis=1)           # two copies of one shape with the same noise
+    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": onp.repeat(mask[:1], 2, 0)}, config, zs[0])
+    onp.testing.assert_allclose(poses[-1][0], poses[-1][1], atol=1e-12)   # one mask shared by the batch's shapes
+    shapes = R.load_split(data_dir, "Chair", "test", n_points=config.n_points)
+    a, b = (R.evaluate(params, shapes, c, 2)["best"] for c in (config, dataclasses.replace(config, release=())))
+    assert a == b                                  # evaluation: no dropout
+
+
+def test_release_losses_matching_shape_loss_and_min_of_batch_means():
+    batch, rng = release_batch(), onp.random.default_rng(37)
+    gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
+    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free after matching
+    for geo, kept in (([1, 1, 0], 0), ([0, 0, 2], 1e-3)):   # geo class 0 is never matched by the release
+        b = {**batch, "geo_part_ids": onp.array([geo, geo])}
+        lt = R.assembly_losses([swapped], b, dataclasses.replace(RELEASE, release=("matching",)))[0]
+        assert (lt[0] < 1e-12) == (kept == 0) and lt[0] >= kept
+    ls = lambda c: R.assembly_losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, c)[2]
+    want = R.shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", 20, 3)
+    onp.testing.assert_allclose(ls(dataclasses.replace(RELEASE, release=("shape_loss",))), want)
+    assert onp.all(want < ls(RELEASE))             # n / 20 of d_c (and the origin can be nearest)
+    rev_check(lambda p: R.shape_chamfer(p, gt, pcs, valid, "release", 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
+    config = dataclasses.replace(RELEASE, release=("mon_batch",))
+    params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
+    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(R.forward(params, batch, config, z[s]), batch, config)))
+                  for s in range(3)]
+    onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
+    assert R.mon_loss(params, batch, RELEASE, z) < R.mon_loss(params, batch, config, z)   # per shape: lower
+
+
+def test_release_adam_does_not_clip():
+    x, g, config = onp.ones(3), onp.array([30.0, -40.0, 0.0]), dataclasses.replace(RELEASE, weight_decay=1.0)
+    state = R.adam_init(x)
+    unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
+    onp.testing.assert_allclose(R.adam_step(x, g, state, dataclasses.replace(config, release=("no_clip",)))[0], unclipped)
+    assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
+
+
+def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
+    config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, release=tuple(R.RELEASE_SWITCHES))
+    assert R.run_config(R.parser().parse_args(["train", "--recipe", "release"])).release == tuple(R.RELEASE_SWITCHES)
+    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    losses = onp.array(history["train"])[:, 1]
+    assert losses[-5:].mean() < 0.85 * losses[:5].mean()
+    batch, params = release_batch(), R.init_params(config, 0)
+    batch["gru_dropout"] = R.release_dropout(onp.random.default_rng(0), config, batch)
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    rev_check(lambda p: R.forward(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)

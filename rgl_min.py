@@ -1880,11 +1880,16 @@ SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
+    "paper recipe": (MON, "stored"), "release recipe": ({**MON, "release": tuple(RELEASE_SWITCHES)}, "stored"),
+    **{f"release, {k} as the paper": ({**MON, "release": tuple(x for x in RELEASE_SWITCHES if x != k)}, "stored")
+       for k in RELEASE_SWITCHES},
 }
+RECIPES = ["paper recipe", "release recipe"] + [f"release, {k} as the paper" for k in RELEASE_SWITCHES]
 TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",))}
-EXPERIMENTS = ("table1", "table2", "table3", "table4", "noise", "missing", "subparts", "recovery", "qualitative")
+EXPERIMENTS = ("table1", "table2", "table3", "table4", "noise", "missing", "subparts", "recovery", "qualitative",
+               "recipes")
 
 
 class Study(typing.NamedTuple):
@@ -2174,7 +2179,24 @@ def exp_qualitative(ex):
     return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category."
 
 
-EXPERIMENT_SECTIONS = {"noise": exp_noise, "missing": exp_missing, "subparts": exp_subparts,
+def exp_recipes(ex):
+    """Paper reading vs release reading: both recipes, and the release recipe with each
+    switch turned back to the paper's, under both test protocols."""
+    rows = []
+    for name in RECIPES:
+        runs = []
+        for seed in ex.seeds:
+            params, config, test = load_cell(ex, name, "Chair", seed)
+            runs.append([evaluate(params, test, config, 10, protocol, seed, min(4, len(test)))["best"][k]
+                         for protocol in ("paper", "release") for k in ("PA", "CA")])
+        rows.append(f"| {name} | " + " | ".join(mean_std(col) for col in onp.array(runs).T) + " |")
+    return ("| setting (Chair) | PA paper (%) | CA paper (%) | PA release (%) | CA release (%) |\n|---|---|---|---|---|\n"
+            + "\n".join(rows) + "\n\nThe release recipe is `train --recipe release` (RELEASE_SWITCHES, README); each "
+            "\"as the paper\" row turns one switch back. Protocol paper scores every test shape; release, as B-DGL's "
+            "test code, batches of 4 with drop_last.")
+
+
+EXPERIMENT_SECTIONS = {"recipes": exp_recipes, "noise": exp_noise, "missing": exp_missing, "subparts": exp_subparts,
                        "recovery": exp_recovery, "qualitative": exp_qualitative}
 
 
@@ -2184,7 +2206,7 @@ def run_experiments(only, seeds, steps, root, data_dir, workers=2, base=None):
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
     root.mkdir(parents=True, exist_ok=True)
     needs = {"table1": TABLES["table1"][0], "table2": TABLES["table2"][0], "table3": TABLES["table3"][0],
-             "table4": TABLES["table4"][0], "noise": [f"noise {d}" for d in (0, 16, 32, 64)],
+             "table4": TABLES["table4"][0], "noise": [f"noise {d}" for d in (0, 16, 32, 64)], "recipes": RECIPES,
              "missing": ["RGL-NET", "B-DGL"], "subparts": ["RGL-NET", "B-DGL"], "recovery": ["RGL-NET"],
              "qualitative": ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"]}
     jobs = sorted({(ex, n, c, s) for e in only for n in needs[e]

@@ -761,6 +761,7 @@ def test_experiment_runner_writes_every_section(data_dir, tmp_path):
     for section in R.EXPERIMENTS:
         assert f"## {section}\n" in report
     assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
+    assert "| release, dropout as the paper |" in report
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
         assert (tmp_path / fig).stat().st_size > 0
 

@@ -89,13 +89,13 @@ class Config:
     rel_widths: tuple = (256, 512)            # f_rel hidden layers, output a scalar (Eq. 3)
     pose_width: int = 512                     # f_pose hidden layer (Eq. 10)
     n_iters: int = 3                          # graph-learning iterations, each with its own weights
-    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128)
+    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); NOTE: release train.py: 0
     max_parts: int = 20                       # loaders skip larger shapes; width of the instance one-hot
     dtype: str = "float32"                    # "float64" for gradient checks
     w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
     w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11)
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); NOTE: release train.py: 1
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
@@ -484,6 +484,8 @@ def iteration(params, v, v0, pose, h1, batch, t):
     m = graph_message(params, v, pose, batch["part_valids"], t)            # Eqs. 1-3
     # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
+    # NOTE: the release drops 20 % of r in training (LockedDropout) and, at odd iterations,
+    # max-pools equivalent parts' features in Eqs. 1-3: release switches "dropout", "pooling".
     a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
     return v_new, pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])  # Eq. 10
@@ -528,7 +530,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 def shape_loss(pred, gt, part_pcs, valid):
     """Eq. 15: L_s = d_c of the whole assembled prediction and the whole ground truth,
     padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
-    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as neighbours."""
+    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
+    neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -863,8 +866,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
              predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
     (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
-    Batches of batch_size shapes (default 16; the release protocol: 4, as B-DGL's test code,
-    and drop_last: the shapes of a last partial batch are not scored)."""
+    Batches of batch_size shapes (default 16). NOTE: the release protocol is B-DGL's test
+    code (RGL-NET ships none): batches of 4 and drop_last, a last partial batch is not scored."""
     batch_size = batch_size or (4 if protocol == "release" else 16)
     stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
     if stop == 0:
@@ -1208,7 +1211,8 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),))
                 for s in shapes]
-    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)
+    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)   # NOTE: the
+    # release's one-hot of geo class 0 is all zero (release switch "matching")
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
              "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
              "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
@@ -1651,20 +1655,14 @@ def write_dataset(out_dir, seed=0, counts=None):
 # B-Complement is not here: it needs a retrieval database.
 # ======================================================================================
 RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
-    # the computation (README's table gives the paper's and rgl_min's side). Model: table2_iterations.
-    "shared": "one f_feat for iterations 2-3 and one f_concat for all iterations (share_release_modules)",
-    "m_v": "the GRU input is [m_i; v_i]",
-    "0_z": "the initial hidden state is [0; z]",
-    "T0_zero": "T(0) is all zeros, the quaternion included",
-    "dropout": "LockedDropout(0.2) on the GRU input in training: one mask [P, 2F] per pass and iteration, "
-               "shared by the batch's shapes (release_dropout); off at evaluation",
-    "pooling": "at odd iterations the pose features of each class of equivalent parts, and without gradient "
-               "the part features of the edge messages, are max-pooled (pooled_graph_message)",
-    "matching": "geo class 0 is never matched and its instance one-hot is all zero, at most 9 groups are "
-                "(release_groups), and the ground truth is permuted in place from iteration to iteration",
-    "shape_loss": "L_s is d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
-    "mon_batch": "the min-of-N loss is the minimum over samples of the batch-mean loss",
-    "no_clip": "no gradient-norm clipping",
+    # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
+    "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
+    "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
+    "dropout": "LockedDropout(0.2) on the GRU input in training, its mask shared by the batch's shapes (release_dropout)",
+    "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
+    "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
+    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
+    "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
 }
 
 

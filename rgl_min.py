@@ -94,13 +94,13 @@ class Config:
     rel_widths: tuple = (256, 512)            # f_rel hidden layers, output a scalar (Eq. 3)
     pose_width: int = 512                     # f_pose hidden layer (Eq. 10)
     n_iters: int = 3                          # graph-learning iterations, each with its own weights
-    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128)
+    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); NOTE: release train.py: 0
     max_parts: int = 20                       # loaders skip larger shapes; width of the instance one-hot
     dtype: str = "float32"                    # "float64" for gradient checks
     w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
     w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11)
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); NOTE: release train.py: 1
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
@@ -116,13 +116,17 @@ class Config:
     noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
-    part_noise_dim: int = 16                  # dgl: per-part noise of its pose decoder, as released
+    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
+    release: tuple = ()                       # the release's reading: names of RELEASE_SWITCHES (appendix C); () = the paper's
 
     def __post_init__(self):
         if self.model not in ("rgl", "dgl", "global", "lstm"):
             raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
         if self.directions not in ("both", "forward", "backward"):
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
+        if not set(self.release) <= set(RELEASE_SWITCHES):
+            raise ValueError(f"Config: release switches {sorted(set(self.release) - set(RELEASE_SWITCHES))} are not "
+                             f"among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
@@ -153,13 +157,11 @@ def init_mlp(rng, widths, dtype):
     return [init_linear(rng, a, b, dtype) for a, b in zip(widths[:-1], widths[1:])]
 
 
-def init_gru(rng, n_in, hidden, dtype, gates=3):
-    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n
-    (gates=4: nn.LSTM's layout, gate order i, f, g, o)."""
+def init_gru(rng, n_in, hidden, dtype):
+    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n."""
     bound = 1.0 / onp.sqrt(hidden)
     u = lambda *s: rng.uniform(-bound, bound, s).astype(dtype)
-    return {"W_ih": u(gates * hidden, n_in), "W_hh": u(gates * hidden, hidden),
-            "b_ih": u(gates * hidden), "b_hh": u(gates * hidden)}
+    return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
 
 
 def init_iteration(rng, c, t):
@@ -192,7 +194,7 @@ def init_params(config, seed=0):
         params["iters"] = [init_iteration(rng, c, t) for t in range(c.n_iters)]
     else:
         params.update(BASELINE_INITS[c.model](rng, c))
-    return params
+    return share_release_modules(params) if "shared" in c.release else params
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
@@ -476,10 +478,13 @@ def pose_head(params, x):
     NOTE: the paper does not give f_pose's layers; the tanh and the + (1, 0, 0, 0) are the
     release's, which also initialises the quaternion layer's bias to zero (ours: like every bias)."""
     h = relu(linear(params["hidden"], x))
-    trans = np.tanh(linear(params["trans"], h))                # [B, P, 3]
-    unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
-    quat = quat_normalize(linear(params["quat"], h) + unit)    # [B, P, 4]
-    return np.concatenate([trans, quat], axis=-1)
+    return pose_output(linear(params["trans"], h), linear(params["quat"], h))
+
+
+def pose_output(trans, quat):
+    """The pose [tanh(trans); normalise(quat + (1, 0, 0, 0))]: [..., 3], [..., 4] -> [..., 7]."""
+    unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(quat).dtype)
+    return np.concatenate([np.tanh(trans), quat_normalize(quat + unit)], axis=-1)
 
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
@@ -489,6 +494,8 @@ def iteration(params, v, v0, pose, h1, batch, t):
     m = graph_message(params, v, pose, batch["part_valids"], t)            # Eqs. 1-3
     # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
+    # NOTE: the release drops 20 % of r in training (LockedDropout) and, at odd iterations,
+    # max-pools equivalent parts' features in Eqs. 1-3: release switches "dropout", "pooling".
     a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
     return v_new, pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])  # Eq. 10
@@ -533,7 +540,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 def shape_loss(pred, gt, part_pcs, valid):
     """Eq. 15: L_s = d_c of the whole assembled prediction and the whole ground truth,
     padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
-    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as neighbours."""
+    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
+    neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -564,11 +572,13 @@ def assembly_losses(poses, batch, config):
     """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
     NOTE: the sum over iterations is the release's; the paper does not say."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
-    total = [0.0, 0.0, 0.0]
-    for pred in poses:
-        target = match_equivalent_parts(pred, gt, batch, config.match_points)
-        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid),
-                 shape_loss(pred, target, pcs, valid))
+    total, target, rel = [0.0, 0.0, 0.0], gt, config.release
+    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
+    for pred in poses:       # NOTE: "matching" (appendix C): the release permutes gt in place, iteration to iteration
+        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
+        ls = (shape_chamfer(pred, target, pcs, valid, "release", config.max_parts, pcs.shape[1])
+              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))      # NOTE: "shape_loss"
+        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid), ls)
         total = [a + b for a, b in zip(total, terms)]
     return total
 
@@ -582,10 +592,12 @@ def tile_batch(batch, n):
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; B-DGL's is per part, [S, B, P, Z]."""
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype; per part, [S, B, P, Z], for B-DGL and
+    Table 2's noise in the pose decoder (one independent z for every part)."""
     B, P = batch["part_pcs"].shape[:2]
-    size = (n_samples, B, P, config.part_noise_dim) if config.model == "dgl" else (n_samples, B, config.noise_dim)
-    return rng.normal(size=size).astype(config.dtype)
+    Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
+    per_part = config.model == "dgl" or config.noise_in_decoder
+    return rng.normal(size=(n_samples, B) + (P,) * per_part + (Z,)).astype(config.dtype)
 
 
 def mon_loss(params, batch, config, z, log=None):
@@ -598,9 +610,13 @@ def mon_loss(params, batch, config, z, log=None):
     loss terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
+    if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
+        tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
     poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))
     lt, lr, ls = assembly_losses(poses, tiled, config)
     total = np.reshape(config.w_trans * lt + config.w_rot * lr + config.w_shape * ls, (S, B))
+    if "mon_batch" in config.release:         # NOTE: the release's MoN, the minimum of batch means (appendix C)
+        total = np.mean(total, axis=1, keepdims=True)
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
         log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"),
@@ -618,7 +634,8 @@ def adam_step(x, g, state, config):
     """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
     clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
     NOTE: the clipping is ours (the release has none)."""
-    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    if "no_clip" not in config.release:
+        g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
     g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
     t = state["step"] + 1
     m = 0.9 * state["m"] + 0.1 * g
@@ -674,6 +691,8 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
                                    config.max_parts, config.dtype)
                 z = sample_noise(rng, config, config.mon, batch)
+                if "dropout" in config.release:
+                    batch["gru_dropout"] = release_dropout(rng, config, batch)
                 try:
                     new = train_step(flat, unflatten, opt, batch, z, config)
                 except FloatingPointError as err:     # the update before this step led here: undo it
@@ -764,13 +783,26 @@ def release_contact_counts(pred, contact_points, valid, tau=0.01):
     return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
 
 
-def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
+def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
     """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
 
-    protocol "release": the release divides by the padded point count (max_parts x N),
-    so its value is the paper's scaled by (valid parts / max_parts)."""
-    scd = shape_loss(pred, gt, part_pcs, valid)
-    return scd * valid.sum(1) / max_parts if protocol == "release" else scd
+    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N
+    points with only the query side masked, so a shape of n < max_parts parts has padded
+    points at the origin among the neighbours of both sides, and the value is n / max_parts
+    of a Chamfer that can use them (padded_to: the slots padded; B-DGL's test pads to
+    max_parts, the RGL-NET release's training to the batch's P). NOTE: in the release the
+    prediction's padded points sit at the network's translations of the padded slots;
+    here at the origin, as the ground truth's."""
+    if protocol != "release":
+        return shape_loss(pred, gt, part_pcs, valid)
+    B, P, N, _ = part_pcs.shape
+    n, dt = valid.sum(1), part_pcs.dtype
+    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
+                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
+    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
+    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
+    x, y = whole(pred), whole(gt)
+    return (one_way_chamfer(x, y, query, near) + one_way_chamfer(y, x, query, near)) * n / max_parts
 
 
 def variability(values):
@@ -795,7 +827,13 @@ def sample_metrics(poses, batch, protocol, config):
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
     pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
+    if protocol == "release":                 # NOTE: the release's matching permutes the ground
+        gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}   # truth in place:
+        for pose in poses:                    # sample s starts from sample s - 1's permuted one
+            gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
+        gt = onp.concatenate(gts[1:])
+    else:
+        gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
     scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
     counts = release_contact_counts if protocol == "release" else contact_counts
@@ -804,10 +842,23 @@ def sample_metrics(poses, batch, protocol, config):
             dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
 
 
+def release_groups(batch):
+    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
+    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
+    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
+    kept, count = [], {}
+    for b, idx in batch["groups"]:
+        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
+            kept.append((b, idx))
+            count[b] = count.get(b, 0) + 1
+    return kept
+
+
 def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
+    # SCD: under the release protocol every batch has one size (drop_last), so this mean is its mean of batch means
     return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
@@ -825,12 +876,18 @@ def best_of(m, protocol, batch_size):
     return best
 
 
-def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=16,
+def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None,
              predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
-    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample)."""
+    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
+    Batches of batch_size shapes (default 16). NOTE: the release protocol is B-DGL's test
+    code (RGL-NET ships none): batches of 4 and drop_last, a last partial batch is not scored."""
+    batch_size = batch_size or (4 if protocol == "release" else 16)
+    stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
+    if stop == 0:
+        raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
-    for k in range(0, len(shapes), batch_size):
+    for k in range(0, stop, batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
         if predict is None:
             poses = predict_samples(params, batch, config, sample_noise(rng, config, samples, batch))
@@ -840,7 +897,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
-            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "protocol": protocol}
+            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
+            "batch_size": batch_size, "protocol": protocol}
 
 
 def mean_pose_baseline(train_shapes, batch):
@@ -1222,7 +1280,8 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),))
                 for s in shapes]
-    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)
+    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)   # NOTE: the
+    # release's one-hot of geo class 0 is all zero (release switch "matching")
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
              "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
              "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
@@ -1734,36 +1793,83 @@ def write_dataset(out_dir, seed=0, counts=None):
 # APPENDIX C  TABLE 1 BASELINES AND THE TABLE 2 VARIANTS (not the paper's network)
 # B-Complement is not here: it needs a retrieval database.
 # ======================================================================================
+RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
+    # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
+    "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
+    "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
+    "dropout": "LockedDropout(0.2) on the GRU input in training, its mask shared by the batch's shapes (release_dropout)",
+    "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
+    "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
+    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
+    "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
+}
+
+
 def is_variant(config):
-    """Whether a Table 2 switch is set (forward then runs table2_iterations)."""
+    """Whether a Table 2 switch or a release switch is set (forward then runs table2_iterations)."""
     return (config.directions != "both" or config.hidden_from_previous or config.noise_in_decoder
-            or not config.graph or config.sequential_first)
+            or not config.graph or config.sequential_first or bool(config.release))
+
+
+def share_release_modules(params):
+    """The release's sharing: one f_feat (iteration 2's) and one f_concat (iteration 1's) at
+    the top of the tree, used by every iteration; the other copies are removed."""
+    iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
+    return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+
+
+def release_dropout(rng, config, batch):
+    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (values 0 or
+    1 / 0.8): one per noise sample and iteration. The release applies LockedDropout, made
+    for [seq, batch, feature], to a [batch, seq, feature] input: its mask is shared by the
+    batch's shapes and differs from part to part; so here."""
+    shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
+    return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
+
+
+def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
+    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose
+    features of each class of equivalent parts, and without gradient the part features of
+    the edge messages, are max-pooled into one. -> m [B, P, F]."""
+    geo, valid, odd = batch["geo_part_ids"], batch["part_valids"], t % 2 == 1
+    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid) if odd else v)
+    if t == 0:
+        return aggregate_messages(e, onp.ones(e.shape[:3], getval(v).dtype), valid)
+    feats = pose_features(p["f_feat"], pose)
+    return aggregate_messages(e, relation_weights(p[f_rel], pool_equivalent(feats, geo, valid) if odd else feats), valid)
 
 
 def table2_iterations(params, batch, config, z):
-    """forward with the Table 2 switches of the config (all off: forward itself, tested)
+    """forward with the Table 2 switches and the release switches (RELEASE_SWITCHES) of the
+    config (all off: forward itself, tested)
     -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
       directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
       hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
-      noise_in_decoder: h_1 = 0 and z goes to f_pose (of every part);
+      noise_in_decoder: h_1 = 0 and z [B, P, Z], one z per part, goes to f_pose ("part-wise randomness");
       graph=False: m_i = 0 (no graph learning);
       sequential_first: the GRU runs before the graph, whose message is taken over the
         GRU's outputs. NOTE: our reading of the paper's one-line description."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
+    pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1)) if config.noise_in_decoder else None  # [B, P, Z]
-    h1 = initial_hidden(0 * z if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
-    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
+    h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
+    h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
+    onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
+    shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
+    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
-        graph_first = config.graph and not config.sequential_first
-        m = graph_message(p, v, pose, valid, t) if graph_first else 0 * v
-        a, b = progressive_encoder(p, np.concatenate([v, m], axis=-1), valid, h1)
+        p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
+        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
+             ) if graph_first else 0 * v
+        r = np.concatenate([m, v] if "m_v" in rel else [v, m], axis=-1)             # [B, P, 2F]
+        r = r * batch["gru_dropout"][:, t] if "gru_dropout" in batch else r         # training only
+        a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
             v = graph_message(p, v, pose, valid, t)
-        pose = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"], noise)
+        pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
         poses.append(pose)
@@ -1802,17 +1908,11 @@ def forward_dgl(params, batch, config, z):
     v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
     without gradient, are max-pooled over equivalent parts and f_rel2 is used.
     z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
-    pcs, valid, geo = batch["part_pcs"], batch["part_valids"], batch["geo_part_ids"]
+    pcs = batch["part_pcs"]
     v0 = pointnet(params["pointnet"], pcs)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        odd = t % 2 == 1
-        edges_from = pool_equivalent(getval(v), geo, valid) if odd else v
-        e = edge_messages(it["f_edge"], edges_from)
-        feats = pose_features(it["f_feat"], pose)
-        feats = pool_equivalent(feats, geo, valid) if odd else feats
-        w = relation_weights(it["f_rel2" if odd else "f_rel"], feats) if t else onp.ones(e.shape[:3])
-        m = aggregate_messages(e, w, valid)
+        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2" if t % 2 else "f_rel")
         v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)
@@ -1820,59 +1920,59 @@ def forward_dgl(params, batch, config, z):
 
 
 def init_global(rng, c):
-    """B-Global: a second PointNet for the global feature and one pose regressor."""
-    F = c.feat_dim
-    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths + (F,), c.dtype),
-            "f_pose": init_pose_head(rng, 2 * F + c.max_parts + c.noise_dim, c)}
+    """B-Global: a PointNet over all the shape's points, and an MLP to max_parts pose slots."""
+    F, M, dt = c.feat_dim, c.max_parts, c.dtype
+    return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths[:-1] + (F,), dt),
+            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, F, F // 2), dt),
+                       "trans": init_linear(rng, F // 2, 3 * M, dt), "quat": init_linear(rng, F // 2, 4 * M, dt)}}
 
 
 def forward_global(params, batch, config, z):
-    """B-Global: one PointNet feature of all the shape's parts' points together (the max over
-    points is the max over the parts' own maxima, padded parts left out), concatenated with
-    each part's feature, its instance one-hot and the noise, regresses each pose in one go."""
+    """B-Global as B-DGL released it (exps/Baseline-Global/models/model.py of
+    hyperplane-lab/Generative-3D-Part-Assembly): one PointNet (3-64-64-64-128-F, max over
+    every point of every part) gives a global feature g; [g; z] (z [B, 16] noise) goes
+    through F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose.
+    No per-part features. NOTE: padded parts' points are left out (the release's max also
+    sees the zeros of the slots up to 20); no BatchNorm, as everywhere here."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    layers = params["pointnet_global"]
-    per_part = max_pool(mlp(layers[:-1], pcs))                 # [B, P, C]: each part's maximum
-    whole = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))   # [B, C]: over valid parts
-    g = relu(linear(layers[-1], whole))[:, None] * onp.ones((1, pcs.shape[1], 1))   # [B, P, F]
-    noise = z[:, None] * onp.ones((1, pcs.shape[1], 1))        # [B, P, Z]
-    return [pose_head(params["f_pose"], np.concatenate([v, g, batch["instance_onehot"], noise], -1))]
+    (B, P), M = pcs.shape[:2], config.max_parts
+    per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
+    g = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))        # [B, F]: over the valid points
+    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F/2]
+    slots = lambda p, k: np.reshape(linear(p, h), (B, M, k))[:, :P]   # [B, P, k]
+    return [pose_output(slots(params["f_pose"]["trans"], 3), slots(params["f_pose"]["quat"], 4))]
 
 
 def init_lstm(rng, c):
-    """B-LSTM: an encoder and a decoder LSTM (PyTorch nn.LSTM layout, gates i, f, g, o)."""
-    F, H = c.feat_dim, c.hidden_dim
-    return {"encoder": init_gru(rng, F, H, c.dtype, gates=4), "decoder": init_gru(rng, F + 7, H, c.dtype, gates=4),
-            "f_pose": init_pose_head(rng, H + F + c.max_parts, c)}
-
-
-def lstm_cell(p, x, h, cstate):
-    """PyTorch's nn.LSTM step: i, f, g, o = split(W_ih x + b_ih + W_hh h + b_hh);
-    c' = s(f) c + s(i) tanh(g), h' = s(o) tanh(c'). x [B, D], h, c [B, H] -> (h', c')."""
-    i, f, g, o = np.split(np.matmul(x, p["W_ih"].T) + p["b_ih"] + np.matmul(h, p["W_hh"].T) + p["b_hh"], 4, axis=-1)
-    c_new = sigmoid(f) * cstate + sigmoid(i) * np.tanh(g)
-    return sigmoid(o) * np.tanh(c_new), c_new
+    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers, f_pose."""
+    F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
+    return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
+            "code": init_mlp(rng, (D, F, F), dt), "f_pose": init_pose_head(rng, F, c)}
 
 
 def forward_lstm(params, batch, config, z):
-    """B-LSTM (PQ-NET style): an LSTM reads the part features in order into a shape code
-    (h_1 = [z; 0] as in Eq. 4); a second LSTM, started from that code, emits one pose per
-    part, reading the part's feature and the previous pose. Padding leaves the state alone."""
-    pcs, valid = batch["part_pcs"], batch["part_valids"]
-    v = pointnet(params["pointnet"], pcs)                      # [B, P, F]
-    h = initial_hidden(z, config.hidden_dim)
-    c, P = 0 * h, pcs.shape[1]
-    for t in range(P):
-        h_new, c_new = lstm_cell(params["encoder"], v[:, t], h, c)
-        keep = valid[:, t, None] > 0
-        h, c = np.where(keep, h_new, h), np.where(keep, c_new, c)
-    pose, poses = identity_pose(pcs.shape[:1], config.dtype), []
-    for t in range(P):
-        h, c = lstm_cell(params["decoder"], np.concatenate([v[:, t], pose], -1), h, c)
-        pose = pose_head(params["f_pose"], np.concatenate([h, v[:, t], batch["instance_onehot"][:, t]], -1))
-        poses.append(pose)
-    return [np.stack(poses, axis=1)]
+    """B-LSTM as B-DGL released it (exps/Baseline-LSTM/models/model.py of
+    hyperplane-lab/Generative-3D-Part-Assembly), a PQ-NET-style sequence-to-sequence
+    model: a bidirectional GRU reads the part features v_i; its final states and the
+    noise, s = [h_fwd; h_bwd; z] (z [B, 16]), start a GRU decoder that, with teacher
+    forcing, reads 0, v_1, ..., v_{n-1} (no gradient) and emits a code per part (two
+    linear layers: the release's LeakyReLU(True) has slope 1); f_pose turns each code
+    into the part's pose. NOTE: the release has two GRU layers in both, but only the
+    first layers reach the output (the code is read off the decoder's first layer);
+    it flips a coin (p = 0.5, also at test) between teacher forcing and feeding back its
+    own codes, and drops 20 % of the decoder input: here one layer, always teacher
+    forcing, no dropout; the encoder skips padding (packed)."""
+    valid = batch["part_valids"]
+    v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
+    B, P, F = v.shape
+    a, b = progressive_encoder(params, v, valid, onp.zeros((B, config.hidden_dim), getval(v).dtype))
+    s, states = np.concatenate([*last_hidden(a, b, valid), z], -1), []   # [B, 2H + 16]
+    inputs = onp.concatenate([onp.zeros((B, 1, F), getval(v).dtype), getval(v)[:, :-1]], 1)  # [B, P, F]
+    for k in range(P):
+        s = gru_cell(params["decoder"], inputs[:, k], s)
+        states.append(s)
+    code = linear(params["code"][1], linear(params["code"][0], np.stack(states, 1)))   # [B, P, F]
+    return [pose_head(params["f_pose"], code)]
 
 
 VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,
@@ -1917,11 +2017,16 @@ SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
+    "paper recipe": (MON, "stored"), "release recipe": ({**MON, "release": tuple(RELEASE_SWITCHES)}, "stored"),
+    **{f"release, {k} as the paper": ({**MON, "release": tuple(x for x in RELEASE_SWITCHES if x != k)}, "stored")
+       for k in RELEASE_SWITCHES},
 }
+RECIPES = ["paper recipe", "release recipe"] + [f"release, {k} as the paper" for k in RELEASE_SWITCHES]
 TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",))}
-EXPERIMENTS = ("table1", "table2", "table3", "table4", "noise", "missing", "subparts", "recovery", "qualitative")
+EXPERIMENTS = ("table1", "table2", "table3", "table4", "noise", "missing", "subparts", "recovery", "qualitative",
+               "recipes")
 
 
 class Study(typing.NamedTuple):
@@ -2211,7 +2316,24 @@ def exp_qualitative(ex):
     return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category."
 
 
-EXPERIMENT_SECTIONS = {"noise": exp_noise, "missing": exp_missing, "subparts": exp_subparts,
+def exp_recipes(ex):
+    """Paper reading vs release reading: both recipes, and the release recipe with each
+    switch turned back to the paper's, under both test protocols."""
+    rows = []
+    for name in RECIPES:
+        runs = []
+        for seed in ex.seeds:
+            params, config, test = load_cell(ex, name, "Chair", seed)
+            runs.append([evaluate(params, test, config, 10, protocol, seed, min(4, len(test)))["best"][k]
+                         for protocol in ("paper", "release") for k in ("PA", "CA")])
+        rows.append(f"| {name} | " + " | ".join(mean_std(col) for col in onp.array(runs).T) + " |")
+    return ("| setting (Chair) | PA paper (%) | CA paper (%) | PA release (%) | CA release (%) |\n|---|---|---|---|---|\n"
+            + "\n".join(rows) + "\n\nThe release recipe is `train --recipe release` (RELEASE_SWITCHES, README); each "
+            "\"as the paper\" row turns one switch back. Protocol paper scores every test shape; release, as B-DGL's "
+            "test code, batches of 4 with drop_last.")
+
+
+EXPERIMENT_SECTIONS = {"recipes": exp_recipes, "noise": exp_noise, "missing": exp_missing, "subparts": exp_subparts,
                        "recovery": exp_recovery, "qualitative": exp_qualitative}
 
 
@@ -2221,7 +2343,7 @@ def run_experiments(only, seeds, steps, root, data_dir, workers=2, base=None):
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
     root.mkdir(parents=True, exist_ok=True)
     needs = {"table1": TABLES["table1"][0], "table2": TABLES["table2"][0], "table3": TABLES["table3"][0],
-             "table4": TABLES["table4"][0], "noise": [f"noise {d}" for d in (0, 16, 32, 64)],
+             "table4": TABLES["table4"][0], "noise": [f"noise {d}" for d in (0, 16, 32, 64)], "recipes": RECIPES,
              "missing": ["RGL-NET", "B-DGL"], "subparts": ["RGL-NET", "B-DGL"], "recovery": ["RGL-NET"],
              "qualitative": ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"]}
     jobs = sorted({(ex, n, c, s) for e in only for n in needs[e]
@@ -2765,7 +2887,9 @@ def run_config(args):
                                       ("graph", False if args.no_graph else None),
                                       ("sequential_first", args.sequential_first or None),
                                       ("w_trans", 0.0 if args.no_lt else None), ("w_rot", 0.0 if args.no_lr else None),
-                                      ("w_shape", 0.0 if args.no_ls else None)] if v is not None})
+                                      ("w_shape", 0.0 if args.no_ls else None),
+                                      ("release", tuple(RELEASE_SWITCHES) if args.recipe == "release" else None)]
+                    if v is not None})
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
@@ -2803,9 +2927,10 @@ def cmd_train(args):
           f"(protocol: paper; its CA is low: a Chamfer loss cannot tell a part from the part turned "
           f"180 degrees, see the README); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
     print(results_table(rows))
-    release = evaluate(params, test_s, config, 10, "release", seed=args.seed)["best"]
+    r = evaluate(params, test_s, config, 10, "release", seed=args.seed, batch_size=min(4, len(test_s)))
+    release = r["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
-          f"points): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
+          f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
     plain = config.model == "rgl" and not is_variant(config)          # the w_ij of Eq. 3 as in the paper
     weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
                (("trained", params), ("untrained", init_params(config, args.seed))) if plain}
@@ -2836,13 +2961,19 @@ def divergence(history, pa):
 def cmd_eval(args):
     params, _, _, config, _ = load_checkpoint(args.ckpt)
     (shapes,) = load_splits(args, config, (args.split,))
-    r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed)
-    print(f"{args.category} {args.split}: {r['shapes']} shapes, protocol {args.protocol}\n")
+    r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
+    print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
     print(results_table([(f"best of {args.samples}", r), ("single sample", {"best": r["single"]})]))
     path = args.json or pathlib.Path(args.ckpt).with_name(f"eval_{args.category}_{args.split}_{args.protocol}.json")
     write_json(path, r)
     print(f"wrote {path}")
     return 0
+
+
+def scored(r):
+    """How many shapes an evaluate() result scored, of how many, in batches of how many."""
+    return f"{r['shapes']} of {r['of_shapes']} shapes scored in batches of {r['batch_size']}" + (
+        " (drop_last, as the release)" if r["protocol"] == "release" else "")
 
 
 def cmd_plot(args):
@@ -2943,6 +3074,8 @@ def parser():
     t.add_argument("--no-lt", action="store_true", help="Table 3: without the translation loss L_t")
     t.add_argument("--no-lr", action="store_true", help="Table 3: without the rotation loss L_r")
     t.add_argument("--no-ls", action="store_true", help="Table 3: without the shape loss L_s")
+    t.add_argument("--recipe", default="paper", choices=("paper", "release"),
+                   help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
     again = t.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
@@ -2954,6 +3087,7 @@ def parser():
     e.add_argument("--samples", type=at_least(1), default=10, help="noise samples per shape (best of them is kept)")
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
+    e.add_argument("--eval-batch", type=int, help="shapes per batch (default 16; release: 4 with drop_last)")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
     g = sub.add_parser("plot", parents=[data], help="one shape's assembly from T(0) to T(3) (or its w_ij), as a PNG")
     g.add_argument("--ckpt", required=True)

@@ -116,13 +116,6 @@ def gru(p, x, h):
     return (1 - z) * n + z * h
 
 
-def lstm(p, x, h, c):
-    """PyTorch's nn.LSTM step on vectors, gate rows i, f, g, o."""
-    i, f, g, o = onp.split(p["W_ih"] @ x + p["b_ih"] + p["W_hh"] @ h + p["b_hh"], 4)
-    c = sig(f) * c + sig(i) * onp.tanh(g)
-    return sig(o) * onp.tanh(c), c
-
-
 def f_pose(p, x):
     """Eq. 10's f_pose: hidden = relu(linear), translation = tanh(linear), quaternion =
     linear + (1, 0, 0, 0), normalised."""
@@ -1210,8 +1203,11 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["results"]["RGL-NET (trained)"]["shapes"] == len(R.load_split(data_dir, "Chair", "test"))
     ckpt = str(out / "checkpoint.npz")
-    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release"] + common) == 0
-    assert "| best of 2 |" in capsys.readouterr().out
+    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release"] + common) == 2
+    assert "fewer than one batch of 4 (drop_last)" in capsys.readouterr().err     # 2 test shapes
+    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release", "--eval-batch", "2"] + common) == 0
+    printed = capsys.readouterr().out
+    assert "| best of 2 |" in printed and "2 of 2 shapes scored in batches of 2 (drop_last" in printed
     assert json.loads((out / "eval_Chair_test_release.json").read_text())["protocol"] == "release"
     assert R.main(["plot", "--ckpt", ckpt, "--shape", "0", "--out", str(tmp_path / "p.png")] + common) == 0
     assert R.main(["export", "--shape", "0", "--out", str(tmp_path / "s.ply")] + common) == 0
@@ -1240,11 +1236,12 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
     assert all(p.shape == (2, 3, 7) for p in poses)
     # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
-    # so finite differences and the gradient agree only on its first iteration's poses.
-    last = 0 if name == "dgl" else -1
-    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :2], params)
+    # so finite differences and the gradient agree only on its first iteration's poses;
+    # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
+    last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
+    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :parts], params)
     alone = part_of(batch, slice(1, None), slice(0, 2))
-    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if name == "dgl" else z[1:])[-1][0],
+    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
 
@@ -1379,7 +1376,7 @@ def permuted(batch, z, model, seed=42):
     return {k: take(batch[k]) for k in NET_KEYS}, (take(z) if model == "dgl" else z), order
 
 
-@pytest.mark.parametrize("model", ["global", "dgl", "rgl"])
+@pytest.mark.parametrize("model", ["dgl", "rgl"])
 def test_only_rgl_depends_on_the_order_of_the_parts(model):
     config, params, batch, z = variant(model=model)
     poses = R.forward(params, batch, config, z)[-1]
@@ -1392,35 +1389,20 @@ def test_only_rgl_depends_on_the_order_of_the_parts(model):
         onp.testing.assert_allclose(got, want, atol=1e-10)
 
 
-def test_global_poses_each_part_from_its_feature_and_one_whole_shape_feature():
-    config, params, batch, z = variant(model="global")
-    poses = R.forward(params, batch, config, z)[0]
-    for s, n in enumerate([4, 2, 3]):
-        whole = batch["part_pcs"][s, :n].reshape(1, 1, -1, 3)            # all the shape's points
-        g = R.pointnet(params["pointnet_global"], whole)[0, 0]
-        for i in range(n):
-            v = pointnet_part(params["pointnet"], batch["part_pcs"][s, i])
-            x = onp.concatenate([v, g, batch["instance_onehot"][s, i], z[s]])
-            onp.testing.assert_allclose(poses[s, i], f_pose(params["f_pose"], x), atol=1e-10)
-
-
-def test_lstm_encodes_the_parts_in_order_then_decodes_from_the_code():
+def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
     poses = R.forward(params, batch, config, z)[0]
-    H = config.hidden_dim
-    for s, n in enumerate([4, 2, 3]):
-        v = [pointnet_part(params["pointnet"], batch["part_pcs"][s, i]) for i in range(n)]
-        h, c = onp.concatenate([z[s], onp.zeros(H - len(z[s]))]), onp.zeros(H)   # [z; 0] as in Eq. 4
-        for i in range(n):
-            h, c = lstm(params["encoder"], v[i], h, c)
-        T = onp.array([0, 0, 0, 1, 0, 0, 0.])
-        for i in range(n):
-            h, c = lstm(params["decoder"], onp.concatenate([v[i], T]), h, c)
-            T = f_pose(params["f_pose"], onp.concatenate([h, v[i], batch["instance_onehot"][s, i]]))
-            onp.testing.assert_allclose(poses[s, i], T, atol=1e-10)
     later = {k: batch[k].copy() for k in NET_KEYS}
     later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
-    assert differs(R.forward(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0
+    assert differs(R.forward(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
+    mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
+    for d in ("gru_fwd", "gru_bwd"):
+        mute[d] = {k: 0 * v for k, v in mute[d].items()}
+    second = {k: batch[k].copy() for k in NET_KEYS}
+    second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
+    a, b = (R.forward(mute, x, config, z)[0][0] for x in (batch, second))
+    onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
+    assert differs(a[2], b[2]) and differs(a[3], b[3])
 
 
 # ---------------------------------------------------------------- experiments (the runner)
@@ -1431,6 +1413,7 @@ def test_experiment_runner_writes_every_section(data_dir, tmp_path):
     for section in R.EXPERIMENTS:
         assert f"## {section}\n" in report
     assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
+    assert "| release, dropout as the paper |" in report
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
         assert (tmp_path / fig).stat().st_size > 0
 
@@ -1844,3 +1827,196 @@ def test_a_diverging_run_is_flagged(micro_data, tmp_path):
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
                         r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
+
+
+# ---- issue 10: paper and release
+def test_noise_in_decoder_is_part_wise():
+    config = dataclasses.replace(MICRO, noise_in_decoder=True)
+    batch = random_batch(onp.random.default_rng(30), config, [3, 2])
+    z = R.sample_noise(onp.random.default_rng(31), config, 2, batch)
+    assert z.shape == (2, 2, 3, config.noise_dim)                 # [S, B, P, Z]
+    assert onp.abs(z[0, 0, 0] - z[0, 0, 1]).min() > 0             # two parts of one shape differ
+    params = R.init_params(config, 0)
+    swapped = z[0].copy()
+    swapped[0, 1] = z[0, 0, 2]                                    # change only part 1's noise
+    before, after = (R.forward(params, batch, config, zz)[0] for zz in (z[0], swapped))
+    assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
+    onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not
+
+
+def test_b_global_as_released_sees_only_the_union_of_the_points():
+    config = dataclasses.replace(MICRO, model="global", part_noise_dim=2)
+    batch = random_batch(onp.random.default_rng(32), config, [3, 2])
+    params, z = R.init_params(config, 0), onp.random.default_rng(33).normal(size=(2, 2))
+    swapped = {**batch, "part_pcs": batch["part_pcs"][:, [1, 0, 2]]}   # the same points, parts reordered
+    (poses,), (again,) = R.forward(params, batch, config, z), R.forward(params, swapped, config, z)
+    onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
+    assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose
+
+
+def test_release_matching_skips_geo_class_0_and_keeps_at_most_9_groups():
+    geo = onp.array([[0, 0, 1, 1] + [-1] * 16, onp.arange(20) // 2 + 1])   # shape 1: ten pairs, ids 1..10
+    groups = [(0, onp.array([0, 1])), (0, onp.array([2, 3]))] + [(1, onp.array([k, k + 1])) for k in range(0, 20, 2)]
+    kept = R.release_groups({"groups": groups, "geo_part_ids": geo})
+    assert [(b, list(i)) for b, i in kept] == [(0, [2, 3])] + [(1, [k, k + 1]) for k in range(0, 18, 2)]
+
+
+def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample():
+    config, differs = dataclasses.replace(MICRO, max_parts=20, match_points=16), []
+    for seed in range(5):
+        rng = onp.random.default_rng(seed)
+        shape = {"part_pcs": rng.normal(size=(4, 16, 3)) * 0.2, "geo_part_ids": onp.array([1, 1, 1, 2]),
+                 "part_ids": onp.array([1, 1, 1, 2]), "sym": onp.zeros((4, 3)), "contact_points": onp.zeros((4, 4, 4)),
+                 "part_poses": onp.concatenate([0.02 * rng.normal(size=(4, 3)), random_quat(rng, (4,))], 1), "shape_id": 0}
+        batch = R.make_batch([shape])
+        gt = batch["part_poses"]
+        poses = onp.stack([gt[:, [1, 2, 0, 3]], gt + onp.r_[0.01 * rng.normal(size=3), [0] * 4]])   # [S, B, P, 7]
+        for protocol in ("paper", "release"):
+            both, alone = (R.sample_metrics(p, batch, protocol, config) for p in (poses, poses[1:]))
+            same = all(onp.allclose(both[k][1], alone[k][0]) for k in ("scd", "right"))
+            assert same or protocol == "release"          # the paper protocol scores each sample alone
+            differs += [not same] if protocol == "release" else []
+    assert any(differs)                                   # the release's second sample sees the first's
+
+
+def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
+    shapes = R.load_split(data_dir, "Chair", "train", n_points=16)[:6]
+    gt = lambda batch: batch["part_poses"]
+    r = R.evaluate(None, shapes, MICRO, protocol="release", predict=gt)
+    assert (r["shapes"], r["of_shapes"], r["batch_size"]) == (4, 6, 4)
+    assert R.evaluate(None, shapes, MICRO, protocol="release", predict=gt, batch_size=3)["shapes"] == 6
+    assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape
+
+
+# The release recipe: each switch tested for what it means
+RELEASE = dataclasses.replace(MICRO, max_parts=20, part_noise_dim=2)
+
+
+def release_batch(seed=34):
+    """A hand-built batch (parts 0 and 1 equivalent, geo class 1) with ground truth."""
+    rng = onp.random.default_rng(seed)
+    batch = random_batch(rng, RELEASE, [3, 3])
+    batch["part_pcs"][:, 1] = batch["part_pcs"][:, 0]
+    batch.update(geo_part_ids=onp.array([[1, 1, 0], [1, 1, 2]]), groups=[(0, onp.array([0, 1])), (1, onp.array([0, 1]))],
+                 part_poses=onp.concatenate([0.3 * rng.normal(size=(2, 3, 3)), random_quat(rng, (2, 3))], -1))
+    return batch
+
+
+def recorded(monkeypatch, name):
+    """Record the arguments of every call of R.<name> (the function still runs)."""
+    calls, original = [], getattr(R, name)
+    monkeypatch.setattr(R, name, lambda *a: calls.append(a) or original(*a))
+    return calls
+
+
+def test_table2_iterations_with_every_switch_off_is_forward():
+    batch, params = release_batch(), R.init_params(RELEASE, 0)
+    z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch)[0]
+    for a, b in zip(R.forward(params, batch, RELEASE, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
+        onp.testing.assert_allclose(a, b, atol=1e-14)
+    with pytest.raises(ValueError, match="release switches"):
+        R.Config(release=("nope",))
+
+
+def test_release_shares_f_feat_and_f_concat():
+    config = dataclasses.replace(RELEASE, release=("shared",))
+    params, batch = R.init_params(config, 0), release_batch()
+    assert all("f_feat" not in it and "f_concat" not in it for it in params["iters"])
+    paper = R.init_params(RELEASE, 0)              # the same weights with the copies made equal
+    for it in paper["iters"]:
+        it["f_concat"] = params["f_concat"]
+    paper["iters"][2]["f_feat"] = params["f_feat"]
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    for a, b in zip(R.forward(params, batch, config, z), R.forward(paper, batch, RELEASE, z)):
+        onp.testing.assert_allclose(a, b, atol=1e-14)
+    assert onp.abs(R.forward(R.init_params(RELEASE, 0), batch, RELEASE, z)[-1] - R.forward(paper, batch, RELEASE, z)[-1]).max() > 1e-6
+
+
+def test_release_gru_input_hidden_start_pose_and_instance_label(monkeypatch):
+    config = dataclasses.replace(RELEASE, release=("m_v", "0_z", "T0_zero", "matching"))
+    batch, params = release_batch(), R.init_params(config, 0)
+    gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_decoder")
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    R.forward(params, batch, config, z)
+    _, r, _, h1 = gru[0]
+    F, H, Z = config.feat_dim, config.hidden_dim, config.noise_dim
+    onp.testing.assert_allclose(r[..., F:], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [m; v(0)]
+    onp.testing.assert_allclose(h1, onp.concatenate([onp.zeros((2, H - Z)), z], 1))              # [0; z]
+    _, _, _, start, onehot = decoder[0][:5]
+    assert onp.all(start == 0)                                                                    # T(0) = 0
+    assert onp.all(onehot[0, 2] == 0) and onp.all(onehot[0, :2].sum(-1) == 1)                   # geo 0: zeros
+
+
+def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
+    params, batch = R.init_params(RELEASE, 0)["iters"][1], release_batch()
+    rng = onp.random.default_rng(35)
+    v, pose = rng.normal(size=(2, 3, RELEASE.feat_dim)), batch["part_poses"]
+    swapped = pose[:, [1, 0, 2]]                   # the poses of the two equivalent parts exchanged
+    pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)
+    onp.testing.assert_allclose(pooled(pose, 1), pooled(swapped, 1), atol=1e-12)     # pooled: no difference
+    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)
+    assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
+    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
+
+
+def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):
+    config = dataclasses.replace(RELEASE, release=("dropout",), mon=2)
+    batch = release_batch()
+    mask = R.release_dropout(onp.random.default_rng(36), config, batch)
+    assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
+    assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
+    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
+    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": mask}, batch))
+    ones = R.mon_loss(params, {**batch, "gru_dropout": onp.ones_like(mask)}, config, z)
+    assert abs(on - off) > 1e-6 and abs(ones - off) < 1e-12
+    same = {**batch, "part_pcs": batch["part_pcs"][[0, 0]], "part_valids": batch["part_valids"][[0, 0]],
+            "instance_onehot": batch["instance_onehot"][[0, 0]], "geo_part_ids": batch["geo_part_ids"][[0, 0]]}
+    zs = onp.repeat(z[:, :1], 2, axis=1)           # two copies of one shape with the same noise
+    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": onp.repeat(mask[:1], 2, 0)}, config, zs[0])
+    onp.testing.assert_allclose(poses[-1][0], poses[-1][1], atol=1e-12)   # one mask shared by the batch's shapes
+    shapes = R.load_split(data_dir, "Chair", "test", n_points=config.n_points)
+    a, b = (R.evaluate(params, shapes, c, 2)["best"] for c in (config, dataclasses.replace(config, release=())))
+    assert a == b                                  # evaluation: no dropout
+
+
+def test_release_losses_matching_shape_loss_and_min_of_batch_means():
+    batch, rng = release_batch(), onp.random.default_rng(37)
+    gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
+    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free after matching
+    for geo, kept in (([1, 1, 0], 0), ([0, 0, 2], 1e-3)):   # geo class 0 is never matched by the release
+        b = {**batch, "geo_part_ids": onp.array([geo, geo])}
+        lt = R.assembly_losses([swapped], b, dataclasses.replace(RELEASE, release=("matching",)))[0]
+        assert (lt[0] < 1e-12) == (kept == 0) and lt[0] >= kept
+    ls = lambda c: R.assembly_losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, c)[2]
+    want = R.shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", 20, 3)
+    onp.testing.assert_allclose(ls(dataclasses.replace(RELEASE, release=("shape_loss",))), want)
+    assert onp.all(want < ls(RELEASE))             # n / 20 of d_c (and the origin can be nearest)
+    rev_check(lambda p: R.shape_chamfer(p, gt, pcs, valid, "release", 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
+    config = dataclasses.replace(RELEASE, release=("mon_batch",))
+    params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
+    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(R.forward(params, batch, config, z[s]), batch, config)))
+                  for s in range(3)]
+    onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
+    per = onp.array(per_sample)                                   # [S, B]
+    onp.testing.assert_allclose(R.mon_loss(params, batch, RELEASE, z), per.min(0).mean())   # the paper: per shape
+    assert per.min(0).mean() < per.mean(1).min() or len(set(per.argmin(0))) == 1
+
+
+def test_release_adam_does_not_clip():
+    x, g, config = onp.ones(3), onp.array([30.0, -40.0, 0.0]), dataclasses.replace(RELEASE, weight_decay=1.0)
+    state = R.adam_init(x)
+    unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
+    onp.testing.assert_allclose(R.adam_step(x, g, state, dataclasses.replace(config, release=("no_clip",)))[0], unclipped)
+    assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
+
+
+def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
+    config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, release=tuple(R.RELEASE_SWITCHES))
+    assert R.run_config(R.parser().parse_args(["train", "--recipe", "release"])).release == tuple(R.RELEASE_SWITCHES)
+    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    losses = onp.array(history["train"])[:, 1]
+    assert losses[-5:].mean() < 0.85 * losses[:5].mean()
+    batch, params = release_batch(), R.init_params(config, 0)
+    batch["gru_dropout"] = R.release_dropout(onp.random.default_rng(0), config, batch)
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    rev_check(lambda p: R.forward(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)

@@ -1743,7 +1743,8 @@ BASELINE_INITS = {"dgl": init_dgl, "global": init_global, "lstm": init_lstm}
 
 # ======================================================================================
 # APPENDIX D  EXPERIMENTS: Tables 1-4, noise (Eq. 18), missing parts, sub-parts, recovery
-# Each cell = one (setting, category, seed) training run.
+# Each cell = one (setting, category, seed) training run, evaluated once on every test shape
+# of a generated data set; every comparison is a paired difference over those shapes and seeds.
 # ======================================================================================
 PAPER = {  # the paper's numbers (REFERENCE.md): (SCD, PA, CA)
     "table1": {("B-Global", "Chair"): (0.0146, 15.70, 9.90), ("B-Global", "Table"): (0.0112, 15.37, 33.84),
@@ -1782,7 +1783,16 @@ SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
 TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",))}
-EXPERIMENTS = ("table1", "table2", "table3", "table4", "noise", "missing", "subparts", "recovery", "qualitative")
+CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
+    "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1]], ("SCD", "PA", "CA")),
+    "table2": ([("complete", v) for v in TABLES["table2"][0][1:]], ("PA", "CA")),
+    "table3": ([(b, "without L_t") for b in ("all losses", "without L_s", "without L_r")], ("PA", "CA")),
+    "table4": ([(TABLES["table4"][0][0], o) for o in TABLES["table4"][0][1:]] +
+               [(o, "random") for o in TABLES["table4"][0][1:-1]], ("PA", "CA"))}
+EXPERIMENT_COUNTS = {"Chair": 430, "Table": 430, "Lamp": 430}   # 70/10/20: 301 train, 86 test shapes each
+PROTOCOLS = ("paper", "release")
+RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sample per batch of 4
+NOISE_DIMS, FRACTIONS = (0, 16, 32, 64), (0.0, 0.2, 0.4, 0.6)
 
 
 class Study(typing.NamedTuple):
@@ -1810,17 +1820,58 @@ def cached_split(data_dir, category, split, n_points, seed):
     return tuple(load_split(data_dir, category, split, n_points=n_points, seed=seed))
 
 
+def experiment_data(root, counts):
+    """make-data's generator (write_dataset, seed 0), run once per run folder and reused:
+    -> (its folder, {"seconds", "MB"} of the generation)."""
+    data = root / ("data_" + "_".join(f"{c}{n}" for c, n in counts.items()))
+    if not (data / "made.json").is_file():
+        t0 = time.time()
+        write_dataset(data, 0, counts)
+        size = sum(f.stat().st_size for f in data.rglob("*") if f.is_file())
+        write_json(data / "made.json", {"seconds": time.time() - t0, "MB": size / 2 ** 20})
+    return data, json.loads((data / "made.json").read_text())
+
+
+def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=False, samples=10, batch_size=16):
+    """Every noise sample of every shape (its smallest parts dropped first), one batched pass
+    per batch_size shapes, in the part order the cell was trained with: {"paper", "release":
+    sample_metrics of each protocol, and with loss, "loss": {"loss": Eq. 11's training loss,
+    summed over the iterations}}, every array [E, B]. Both protocols score the same
+    prediction and matching: the release's SCD is the paper's x parts / max_parts, its
+    contacts are tried with the five mirror candidates."""
+    rng, out = onp.random.default_rng(seed), []
+    for k in range(0, len(shapes), batch_size):
+        batch = make_batch([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order,
+                           seed + k, config.max_parts, config.dtype)
+        z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
+        poses = forward(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
+        m = sample_metrics(poses[-1].reshape((samples, -1) + poses[-1].shape[1:]), batch, "paper", config)
+        kept = release_contact_counts(poses[-1], tiled["contact_points"], tiled["part_valids"])[0]
+        out.append({"paper": m, "release": {**m, "scd": m["scd"] * m["parts"] / config.max_parts,
+                                            "kept": kept.reshape(samples, -1)}})
+        if loss:
+            lt, lr, ls = assembly_losses(poses, tiled, config)
+            out[-1]["loss"] = {"loss": (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)}
+    return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
+
+
 def run_cell(job):
-    """Train one cell (or reuse its checkpoint) and evaluate it on test; -> its result dict."""
+    """Train one cell (or reuse its result) and evaluate it once on every test shape; -> its
+    result: per test shape, the best of 10 samples under both protocols, and each sample's loss."""
     ex, name, category, seed = job
-    data_dir, out, config = ex.data_dir, cell_dir(ex, name, category, seed), cell_config(ex, name)
+    out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0 = time.time()
-    train_s = list(cached_split(data_dir, category, "train", config.n_points, seed))
-    test_s = list(cached_split(data_dir, category, "test", config.n_points, seed))
-    params, _ = train(config, train_s, [], out, seed, SETTINGS[name][1], log_every=10 ** 9)
-    result = {**evaluate(params, test_s, config, 10, seed=seed), "seconds": time.time() - t0}
+    train_s = list(cached_split(ex.data_dir, category, "train", config.n_points, seed))
+    params, _ = train(config, train_s, [], out, seed, order, log_every=10 ** 9)
+    t1 = time.time()
+    noise = out in {cell_dir(ex, f"noise {d}", category, seed) for d in NOISE_DIMS}     # V_E needs the loss
+    res = sample_results(params, list(cached_split(ex.data_dir, category, "test", config.n_points, seed)),
+                         config, seed, order, loss=noise)
+    result = {**{p: {k: v.tolist() for k, v in best_of(res[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS},
+              "loss": res["loss"]["loss"].tolist() if noise else None, "train_seconds": t1 - t0,
+              "seconds": time.time() - t0}
     write_json(out / "result.json", result)
     return result
 
@@ -1845,41 +1896,61 @@ def mean_std(values, digits=1):
     return f"{onp.mean(values):.{digits}f} ± {onp.std(values):.{digits}f}"
 
 
-def table_section(key, res, seeds):
-    """A markdown table: mean ± std over seeds of our SCD / PA / CA beside the paper's."""
-    names, cats = TABLES[key]
-    lines = ["| setting | category | SCD | PA (%) | CA (%) | paper SCD / PA / CA | test shapes |",
-             "|---|---|---|---|---|---|---|"]
-    for n in names:
-        for c in cats:
-            rs = [res[n, c, s]["best"] for s in seeds]
-            paper = PAPER[key].get((n, c), PAPER[key].get(n))
-            lines.append(f"| {n} | {c} | {mean_std([r['SCD'] for r in rs], 4)} | {mean_std([r['PA'] for r in rs])} | "
-                         f"{mean_std([r['CA'] for r in rs])} | {paper[0]} / {paper[1]} / {paper[2]} | {rs[0]['shapes']} |")
-    return "\n".join(lines)
+def figure(m, metric, protocol="release"):
+    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA
+    (per shape under "paper", pooled under "release"), CA (pooled contacts). -> [...]."""
+    m = {k: onp.asarray(v, float) for k, v in m.items()}
+    if metric == "SCD":
+        return m["scd"].mean(-1)
+    if metric == "PA" and protocol == "paper":
+        return 100 * (m["right"] / m["parts"]).mean(-1)
+    hit, total = (m["right"], m["parts"]) if metric == "PA" else (m["kept"], m["pairs"])
+    return 100 * hit.sum(-1) / onp.maximum(total.sum(-1), 1)
 
 
-def verdict(res, seeds, a, rivals, cats, metric="PA"):
-    """Compare a with every rival in every category on `metric`: the mean gap over seeds,
-    and whether it is larger than the gap's spread (std) across seeds."""
-    gaps = {(b, c): [res[a, c, s]["best"][metric] - res[b, c, s]["best"][metric] for s in seeds]
-            for b in rivals for c in cats}
-    above = [k for k, g in gaps.items() if onp.mean(g) > 0]
-    clear = [k for k in above if onp.mean(gaps[k]) > onp.std(gaps[k])]
-    below = "; ".join(f"{b}{'' if len(cats) == 1 else ' on ' + c} (gap {mean_std(g)})"
-                      for (b, c), g in gaps.items() if onp.mean(g) <= 0)
-    return (f"in {metric}, {a} is above {len(above)} of its {len(gaps)} rivals"
-            f"{'' if len(cats) == 1 else ' (setting and category)'}, {len(clear)} of them by more than "
-            f"the gap's spread across seeds" + (f"; it is below {below}" if below else ""))
+def stack(dicts):
+    """Per-seed dicts of per-shape arrays [B] -> one dict of [S, B] arrays."""
+    return {k: onp.array([d[k] for d in dicts], float) for k in dicts[0]}
 
 
-def per_sample_pa(params, shapes, config, samples, seed, drop=0.0):
-    """PA of each of `samples` noise samples on each shape (parts dropped first): [E, B]."""
-    shapes = [drop_smallest_parts(s, drop) for s in shapes]
-    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
-    poses = predict_samples(params, batch, config, sample_noise(onp.random.default_rng(seed), config, samples, batch))
-    m = sample_metrics(poses, batch, "paper", config)
-    return m["right"] / m["parts"]
+def paired(a, b, stat, n=2000, seed=0):
+    """Paired bootstrap: a, b are per-seed lists of dicts of per-shape arrays [B] on the same
+    shapes; stat maps [..., B] -> [...]. -> (mean over seeds of stat(a), of stat(b), and the
+    95 % interval of their difference). Each of the n resamples draws seeds with replacement,
+    then shapes with replacement within each drawn seed, the same for a and b."""
+    rng, A, B = onp.random.default_rng(seed), stack(a), stack(b)
+    S, n_shapes = next(iter(A.values())).shape
+    s, i = rng.integers(S, size=(n, S, 1)), rng.integers(n_shapes, size=(n, S, n_shapes))
+    gaps = (stat({k: v[s, i] for k, v in A.items()}) - stat({k: v[s, i] for k, v in B.items()})).mean(-1)
+    lo, hi = onp.percentile(gaps, [2.5, 97.5])
+    return float(stat(A).mean()), float(stat(B).mean()), float(lo), float(hi)
+
+
+def claim_row(what, category, metric, paper, a, b, stat):
+    """(verdict, markdown row) of one claim: the paper has a ahead of b on metric (paper: its
+    two numbers, or a phrase). Verdict from the paired 95 % interval of a's lead."""
+    ma, mb, lo, hi = paired(a, b, stat)
+    lead, lo, hi = (mb - ma, -hi, -lo) if metric == "SCD" else (ma - mb, lo, hi)   # SCD: lower is better
+    verdict = "agrees" if lo > 0 else "disagrees" if hi < 0 else "cannot tell"
+    f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.1f}").format
+    paper = paper if isinstance(paper, str) else f"{paper[0]} vs {paper[1]}"
+    return verdict, (f"| {what} | {category} | {metric} | {paper} | {f(ma)} vs {f(mb)} | "
+                     f"{f(lead)} [{f(lo)}, {f(hi)}] | {verdict} |")
+
+
+def claims_table(claims):
+    """The report's first table: every claim tested, with the counts of each verdict."""
+    count = {v: sum(c[0] == v for c in claims) for v in ("agrees", "disagrees", "cannot tell")}
+    return ("## The paper's claims, tested\n\n" + ", ".join(f"{n} {v}" for v, n in count.items()) +
+            f" (of {len(claims)}). Lead: how far the paper's better setting is ahead here (positive: as in the "
+            "paper; for SCD, lower is better), with its 95 % paired bootstrap interval over the test shapes and "
+            "seeds. agrees: the interval is above 0; disagrees: below 0; cannot tell: it holds 0.\n\n"
+            "| claim (paper: first ahead) | category | metric | paper | here | lead [95 % interval] | verdict |\n"
+            "|---|---|---|---|---|---|---|\n" + "\n".join(c[1] for c in claims))
+
+
+def per_seed(ex, res, name, category, protocol="release"):
+    return [res[name, category, s][protocol] for s in ex.seeds]
 
 
 def load_cell(ex, name, category, seed):
@@ -1952,64 +2023,62 @@ def whole_shape(batch, points, rng):
     return onp.stack([world[b][rng.choice(onp.flatnonzero(valid[b]), points)] for b in range(B)])
 
 
-def exp_tables(key, res, seeds):
+def exp_tables(key, ex, res):
+    """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
     names, cats = TABLES[key]
-    claims = {"table1": "RGL-NET beats every baseline on SCD, PA and CA in all three categories",
-              "table2": "the complete model beats every variant on PA (the gaps are 1-4 points)",
-              "table3": "dropping L_t costs most (PA 49 -> 16); L_s and L_r matter little",
-              "table4": "the stored top-to-bottom order beats every other order; random is worst"}
-    a = names[-1] if key == "table1" else names[0]             # the full model
-    pa = lambda n: [res[n, c, s]["best"]["PA"] for c in cats for s in seeds]
-    worst = min(names, key=lambda n: onp.mean(pa(n)))
-    return (f"{table_section(key, res, seeds)}\n\nThe paper: {claims[key]}. Here, "
-            f"{verdict(res, seeds, a, [n for n in names if n != a], cats)}. The lowest PA here: {worst} "
-            f"({mean_std(pa(worst))}). Every setting of this table had the same budget (steps, batch, data).")
+    paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
+    rows = [f"| {n} | {c} | " + " | ".join(mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
+                                          for m, p in (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper")))
+            + " | {} / {} / {} |".format(*paper(n, c)) for n in names for c in cats]
+    pairs, metrics = CLAIMS[key]
+    claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)["SCD PA CA".split().index(m)] for x in (a, b)],
+                        per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m))
+              for a, b in pairs for c in cats for m in metrics]
+    return ("| setting | category | SCD | PA (%) | CA (%) | CA, Eq. 17 (%) | paper SCD / PA / CA |\n"
+            "|---|---|---|---|---|---|---|\n" + "\n".join(rows)), claims
 
 
-def exp_noise(ex):
-    root, seeds = ex.root, ex.seeds
-    dims, rows, best, worst = (0, 16, 32, 64), [], [], []
-    for d in dims:
-        b_s, w_s, v_s = [], [], []
-        for seed in seeds:
-            params, config, test = load_cell(ex, f"noise {d}", "Chair", seed)
-            pa = per_sample_pa(params, test, config, 10, seed)
-            b_s.append(100 * pa.max(0).mean())
-            w_s.append(100 * pa.min(0).mean())
-            v_s.append(100 * variability(pa).mean())
-        best.append(b_s)
-        worst.append(w_s)
-        rows.append(f"| {d} | {mean_std(b_s)} | {mean_std(w_s)} | {mean_std(v_s)} |")
-    figure_lines(root / "noise.png", dims, {"best of 10": onp.array(best).T, "worst of 10": onp.array(worst).T},
-                 "noise dimension", "PA (%)")
-    return ("| noise dim | best PA (%) | worst PA (%) | V_E (%) |\n|---|---|---|---|\n" + "\n".join(rows) +
-            "\n\n![noise](noise.png)\n\nNoise dimensions are scaled to the tiny hidden width H = 64 (the paper's "
-            "0 / 32 / 128 / 256 are for H = 256); every run uses min-of-3. The paper: more noise widens the gap "
-            "between best and worst samples (larger V_E). Here: compare the V_E column; the spread is shown.")
+def exp_noise(ex, res):
+    """Eq. 18: V_E of each test chair's loss over its 10 samples, against the noise width."""
+    ve = {d: [{"ve": variability(onp.array(res[f"noise {d}", "Chair", s]["loss"]))} for s in ex.seeds] for d in NOISE_DIMS}
+    pa = {d: figure(stack(per_seed(ex, res, f"noise {d}", "Chair")), "PA") for d in NOISE_DIMS}
+    figure_lines(ex.root / "noise.png", NOISE_DIMS, {"V_E of the loss": [[onp.mean(v[k]["ve"]) for v in ve.values()]
+                                                                        for k in range(len(ex.seeds))]},
+                 "noise dimension", "V_E (best minus worst loss)")
+    rows = [f"| {d} | {mean_std(pa[d])} | {mean_std([onp.mean(v['ve']) for v in ve[d]], 4)} |" for d in NOISE_DIMS]
+    claims = [claim_row(f"noise: V_E at {hi} vs {lo}", "Chair", "V_E", "more noise, larger V_E", ve[hi], ve[lo],
+                        lambda m: m["ve"].mean(-1)) for lo, hi in zip(NOISE_DIMS, NOISE_DIMS[1:])]
+    return ("| noise dim | best-of-10 PA (%) | V_E of the loss |\n|---|---|---|\n" + "\n".join(rows) +
+            "\n\n![noise](noise.png)\n\nV_E (Eq. 18, `variability`): per test chair, the largest minus the smallest "
+            "training loss (Eq. 11's term) among its 10 samples, as the paper measures it; mean over chairs. Noise "
+            "widths are scaled to the tiny hidden width H = 64 (the paper's 0 / 32 / 128 / 256 are for H = 256); "
+            "every run uses min-of-3."), claims
 
 
-def exp_missing(ex):
-    root, seeds = ex.root, ex.seeds
-    fractions, series = (0.0, 0.2, 0.4, 0.6), {}
+def exp_missing(ex, res):
+    """§4.6: PA with the smallest parts removed, for models trained on complete chairs."""
+    best = {}
     for name in ("RGL-NET", "B-DGL"):
-        runs = []
-        for seed in seeds:
+        for seed in ex.seeds:
             params, config, test = load_cell(ex, name, "Chair", seed)
-            runs.append([100 * per_sample_pa(params, test, config, 10, seed, f).max(0).mean() for f in fractions])
-        series[name] = runs
-    figure_lines(root / "missing.png", [100 * f for f in fractions], series, "parts removed (%)", "PA (%), best of 10")
-    params, config, test = load_cell(ex, "RGL-NET", "Chair", seeds[0])
-    shape = drop_smallest_parts(test[0], 0.4)
-    plot_grid(root / "missing_example.png", assembly_rows(params, [shape], config))
-    rows = [f"| {n} | " + " | ".join(mean_std(col) for col in onp.array(r).T) + " |" for n, r in series.items()]
-    return ("| model | " + " | ".join(f"{int(100 * f)} % removed" for f in fractions) + " |\n|---" * 1 +
-            "|---" * len(fractions) + "|\n" + "\n".join(rows) +
-            "\n\n![missing](missing.png) ![example](missing_example.png)\n\nModels trained on complete shapes, tested "
-            "with the smallest groups of equivalent parts removed (drop_smallest_parts). The paper: RGL-NET stays "
-            "ahead of B-DGL as parts go missing.")
+            for f in FRACTIONS:
+                r = sample_results(params, test, config, seed, drop=f)["release"]
+                best.setdefault((name, f), []).append(best_of(r, "release", RELEASE_BATCH))
+    pa = {k: figure(stack(v), "PA") for k, v in best.items()}
+    figure_lines(ex.root / "missing.png", [100 * f for f in FRACTIONS],
+                 {n: onp.array([pa[n, f] for f in FRACTIONS]).T for n in ("RGL-NET", "B-DGL")},
+                 "parts removed (%)", "PA (%), best of 10")
+    params, config, test = load_cell(ex, "RGL-NET", "Chair", ex.seeds[0])
+    plot_grid(ex.root / "missing_example.png", assembly_rows(params, [drop_smallest_parts(test[0], 0.4)], config))
+    rows = [f"| {n} | " + " | ".join(mean_std(pa[n, f]) for f in FRACTIONS) + " |" for n in ("RGL-NET", "B-DGL")]
+    claims = [claim_row(f"missing {100 * f:.0f} %: RGL-NET vs B-DGL", "Chair", "PA", "RGL-NET stays ahead",
+                        best["RGL-NET", f], best["B-DGL", f], functools.partial(figure, metric="PA")) for f in FRACTIONS[1:]]
+    return ("| model | " + " | ".join(f"{100 * f:.0f} % removed" for f in FRACTIONS) + " |\n|---" +
+            "|---" * len(FRACTIONS) + "|\n" + "\n".join(rows) + "\n\n![missing](missing.png) ![example](missing_example.png)"
+            "\n\nThe smallest groups of equivalent parts removed (drop_smallest_parts); PA counts the remaining parts."), claims
 
 
-def exp_subparts(ex):
+def exp_subparts(ex, res):
     root, seeds = ex.root, ex.seeds
     names, per = {0: "seat", 1: "back", 2: "leg", 3: "arm", 4: "stretcher"}, {}
     for model in ("RGL-NET", "B-DGL"):
@@ -2035,10 +2104,10 @@ def exp_subparts(ex):
     save_figure(fig, root / "subparts.png")
     rows = [f"| {m} | " + " | ".join(mean_std(per[m, n]) for n in names.values()) + " |" for m in ("RGL-NET", "B-DGL")]
     return ("| model | " + " | ".join(names.values()) + " |\n|---|" + "---|" * len(names) + "\n" + "\n".join(rows) +
-            "\n\n![subparts](subparts.png)\n\nPA per semantic class of the synthetic chairs (one sample per shape).")
+            "\n\n![subparts](subparts.png)\n\nPA per semantic class of the synthetic chairs (one sample per shape)."), []
 
 
-def exp_recovery(ex):
+def exp_recovery(ex, res):
     root, seeds = ex.root, ex.seeds
     scds = []
     for seed in seeds:
@@ -2055,10 +2124,10 @@ def exp_recovery(ex):
     return (f"Shape Chamfer of recovered against ground-truth test chairs (512 points each): {mean_std(scds, 4)} "
             f"over {len(seeds)} seeds.\n\n![recovery](recovery.png)\n\nSimplified decoder: a TreeGCN-style tree with "
             "branching 4 x 8 x 16 whose ancestor term is kept to the root, no discriminator, trained with the "
-            "Chamfer loss on the frozen network's last GRU states ([a_n; b_1]).")
+            "Chamfer loss on the frozen network's last GRU states ([a_n; b_1])."), []
 
 
-def exp_qualitative(ex):
+def exp_qualitative(ex, res):
     root, seeds = ex.root, ex.seeds
     rows = {n: [] for n in ("B-Global", "B-LSTM", "B-DGL", "RGL-NET", "ground truth")}
     for cat in ("Chair", "Table", "Lamp"):
@@ -2069,45 +2138,55 @@ def exp_qualitative(ex):
                 if name == "RGL-NET":
                     rows["ground truth"].append((f"ground truth {cat}", r[2][1]))
     plot_grid(root / "qualitative.png", list(rows.values()))
-    return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category."
+    return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category.", []
 
 
-EXPERIMENT_SECTIONS = {"noise": exp_noise, "missing": exp_missing, "subparts": exp_subparts,
-                       "recovery": exp_recovery, "qualitative": exp_qualitative}
+SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
+    **{k: (functools.partial(exp_tables, k), names, cats) for k, (names, cats) in TABLES.items()},
+    "noise": (exp_noise, [f"noise {d}" for d in NOISE_DIMS], ("Chair",)),
+    "missing": (exp_missing, ["RGL-NET", "B-DGL"], ("Chair",)),
+    "subparts": (exp_subparts, ["RGL-NET", "B-DGL"], ("Chair",)),
+    "recovery": (exp_recovery, ["RGL-NET"], ("Chair",)),
+    "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp"))}
+EXPERIMENTS = tuple(SECTIONS)
 
 
-def run_experiments(only, seeds, steps, root, data_dir, workers=2, base=None):
-    """Train every cell the chosen experiments need (cached), then write REPORT.md and figures."""
+def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None):
+    """Train every cell the chosen experiments need (cached), then write REPORT.md and figures.
+    Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts)."""
     root, t0 = pathlib.Path(root), time.time()
-    ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
     root.mkdir(parents=True, exist_ok=True)
-    needs = {"table1": TABLES["table1"][0], "table2": TABLES["table2"][0], "table3": TABLES["table3"][0],
-             "table4": TABLES["table4"][0], "noise": [f"noise {d}" for d in (0, 16, 32, 64)],
-             "missing": ["RGL-NET", "B-DGL"], "subparts": ["RGL-NET", "B-DGL"], "recovery": ["RGL-NET"],
-             "qualitative": ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"]}
-    jobs = sorted({(ex, n, c, s) for e in only for n in needs[e]
-                   for c in (TABLES[e][1] if e in TABLES else ("Chair", "Table", "Lamp") if e == "qualitative" else ("Chair",))
-                   for s in seeds}, key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
+    data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts or EXPERIMENT_COUNTS)
+    ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
+    jobs = sorted({(ex, n, c, s) for e in only for n in SECTIONS[e][1] for c in SECTIONS[e][2] for s in seeds},
+                  key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
     cells = {cell_dir(*j): j for j in jobs}                    # rows with the same settings share a run
     done = dict(zip(cells, run_cells(list(cells.values()), workers)))
-    res = {j[1:]: done[cell_dir(*j)] for j in jobs}
-    report = [f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
-              f"{','.join(only)} --seeds {len(seeds)}`; written {time.strftime('%Y-%m-%d')}. Synthetic data "
-              f"(data_sample/), Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; evaluation on the "
-              "test split, best of 10 samples, protocol paper; mean ± std over seeds. RGL-NET, B-DGL and the "
-              "variants of Tables 2-4 train with min-of-3 (noise 32 for RGL-NET); B-Global, B-LSTM and RGL-NET "
-              "w/o MoN with one sample. Not comparable with the paper's numbers (different data, a CPU budget): "
-              "compare the orderings."]
+    res, sections, claims = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], []
     for e in only:
         t = time.time()
-        body = exp_tables(e, res, seeds) if e in TABLES else EXPERIMENT_SECTIONS[e](ex)
-        report.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
+        body, rows = SECTIONS[e][0](ex, res)
+        claims += rows
+        sections.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
+    tests = {c: len(r["release"]["scd"]) for (_, c, _), r in sorted(res.items())}
+    data = (f"generated by make-data's write_dataset (seed 0, {dict(counts or EXPERIMENT_COUNTS)} shapes) in "
+            f"{made['seconds']:.0f} s, {made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
+    head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
+            f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
+            f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
+            "RGL-NET, B-DGL and the variants of Tables 2-4 train with min-of-3 (noise 32 for RGL-NET), B-Global, "
+            "B-LSTM and RGL-NET w/o MoN with one sample. Each run is evaluated once, best of 10 samples per test "
+            "shape, and scored under both protocols from the same predictions. The verdicts, and the SCD, PA and CA "
+            "columns, follow the release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made "
+            "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "
+            "candidates and the best sample per batch of 4. \"CA, Eq. 17\" is the paper's protocol (no mirrors, "
+            "best sample per shape). The data differ from PartNet: compare orderings, not values.")
     train_time = sum(r["seconds"] for r in done.values())
     reused = sum(bool(r.get("reused")) for r in done.values())
-    report.append(f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
-                  f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
-                  f"in {workers} processes).")
-    atomic_write(root / "REPORT.md", lambda f: f.write("\n\n".join(report).encode()))
+    tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
+            f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
+            f"in {workers} processes).")
+    atomic_write(root / "REPORT.md", lambda f: f.write("\n\n".join([head, claims_table(claims)] + sections + [tail]).encode()))
     return root / "REPORT.md"
 
 
@@ -2558,7 +2637,8 @@ def parser():
     r.add_argument("--seeds", type=int, default=3, help="seeds per setting (mean ± std are reported)")
     r.add_argument("--steps", type=int, default=150, help="training steps per run, equal for every setting")
     r.add_argument("--workers", type=int, default=2, help="training processes at once")
-    r.add_argument("--data-dir", default=str(DATA_SAMPLE))
+    r.add_argument("--data-dir", help="prepared data to use (default: generate %s shapes under --out, once)"
+                   % ",".join(f"{c}={n}" for c, n in EXPERIMENT_COUNTS.items()))
     r.add_argument("--out", default="runs/experiments")
     bp = sub.add_parser("bench", help="time the Chamfer distance and training steps on this machine")
     bp.add_argument("--json", help="also write the table as JSON")

@@ -744,13 +744,19 @@ def test_variability_is_best_minus_worst_per_shape():
     onp.testing.assert_allclose(R.variability(pa), [1.0, 0.0, 0.4], atol=1e-12)
 
 
-def test_experiment_runner_writes_every_section(data_dir, tmp_path):
+def test_experiment_runner_writes_every_section(tmp_path):
     base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
                          rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
-    report = R.run_experiments(R.EXPERIMENTS, (0,), 2, tmp_path, data_dir, workers=1, base=base).read_text()
+    counts = {"Chair": 10, "Table": 3, "Lamp": 3}
+    report = R.run_experiments(R.EXPERIMENTS, (0,), 2, tmp_path, workers=1, base=base, counts=counts).read_text()
+    assert report.startswith("# rgl_min") and report.index("## The paper's claims, tested") < report.index("## table1")
     for section in R.EXPERIMENTS:
         assert f"## {section}\n" in report
     assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
+    assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
+    noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
+    assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
+    assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
         assert (tmp_path / fig).stat().st_size > 0
 
@@ -772,3 +778,52 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+
+
+# ---- issue 11: experiments that can decide
+def test_paired_interval_removes_the_shape_spread():
+    rng = onp.random.default_rng(11)
+    b = [{"x": rng.normal(size=30)} for _ in range(3)]                  # 3 seeds x 30 shapes, widely spread
+    a = [{"x": d["x"] + 1.0} for d in b]                                 # the same shapes, one better
+    mean = lambda m: m["x"].mean(-1)
+    ma, mb, lo, hi = R.paired(a, b, mean)
+    assert abs(ma - mb - 1) < 1e-12 and abs(lo - 1) < 1e-12 and abs(hi - 1) < 1e-12
+    _, _, lo, hi = R.paired(b, [{"x": rng.permutation(d["x"])} for d in b], mean)   # shapes unpaired: no lead
+    assert lo < 0 < hi
+
+
+def test_claim_verdicts_and_the_scd_direction():
+    stat = lambda m: m["scd"].mean(-1)
+    low, high = [{"scd": onp.full(5, 0.01)}], [{"scd": onp.full(5, 0.02)}]
+    assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low, high, stat)[0] == "agrees"
+    assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), high, low, stat)[0] == "disagrees"
+    assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}],
+                       [{"scd": onp.array([1.0, 0.0])}], stat)[0] == "cannot tell"
+
+
+def test_figure_is_summarise_vectorised():
+    rng = onp.random.default_rng(12)
+    parts, pairs = rng.integers(2, 9, 7), rng.integers(0, 6, 7)
+    m = {"scd": rng.random(7), "parts": parts, "right": rng.integers(0, 2, 7) * parts // 2,
+         "pairs": pairs, "kept": pairs // 2}
+    for protocol in R.PROTOCOLS:
+        want = R.summarise(m, protocol)
+        for metric in ("SCD", "PA", "CA"):
+            assert abs(R.figure(m, metric, protocol) - want[metric]) < 1e-12
+
+
+def test_every_claim_is_the_papers_direction():
+    for key, (pairs, metrics) in R.CLAIMS.items():
+        for a, b, c, m in [(a, b, c, m) for a, b in pairs for c in R.TABLES[key][1] for m in metrics]:
+            k, (pa, pb) = "SCD PA CA".split().index(m), [R.PAPER[key].get((n, c), R.PAPER[key].get(n)) for n in (a, b)]
+            assert (pa[k] < pb[k]) if m == "SCD" else (pa[k] > pb[k]), (key, a, b, c, m)
+
+
+def test_one_prediction_scored_as_evaluate_scores_it(micro_data):
+    params, shapes = R.init_params(MICRO_TRAIN, 0), micro_data[:5]
+    res = R.sample_results(params, shapes, MICRO_TRAIN, seed=4, loss=True, samples=3)
+    for protocol, metrics in (("paper", ("SCD", "PA", "CA")), ("release", ("SCD", "PA"))):
+        want = R.evaluate(params, shapes, MICRO_TRAIN, 3, protocol, seed=4)["best"]
+        got = R.summarise(R.best_of(res[protocol], protocol, R.RELEASE_BATCH), protocol)
+        assert all(abs(got[m] - want[m]) < 1e-9 for m in metrics)
+    assert res["loss"]["loss"].shape == (3, 5) and (res["loss"]["loss"] > 0).all()

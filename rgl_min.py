@@ -761,7 +761,7 @@ def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20):
 
 def variability(values):
     """Eq. 18: V_E = max minus min over the E samples, per shape: values [E, B] -> [B].
-    The paper applies it to the loss; the noise experiment (appendix D) also to PA."""
+    The paper applies it to the loss, and so does the noise experiment (appendix D)."""
     return values.max(0) - values.min(0)
 
 
@@ -1835,10 +1835,10 @@ def experiment_data(root, counts):
 def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=False, samples=10, batch_size=16):
     """Every noise sample of every shape (its smallest parts dropped first), one batched pass
     per batch_size shapes, in the part order the cell was trained with: {"paper", "release":
-    sample_metrics of each protocol, and with loss, "loss": {"loss": Eq. 11's training loss,
-    summed over the iterations}}, every array [E, B]. Both protocols score the same
-    prediction and matching: the release's SCD is the paper's x parts / max_parts, its
-    contacts are tried with the five mirror candidates."""
+    sample_metrics of each protocol, every array [E, B]}; with loss, "paper" also holds each
+    sample's training loss (Eq. 11's term, summed over the iterations). Both protocols score
+    the same prediction and matching: the release's SCD is the paper's x parts / max_parts,
+    its contacts are tried with the five mirror candidates."""
     rng, out = onp.random.default_rng(seed), []
     for k in range(0, len(shapes), batch_size):
         batch = make_batch([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order,
@@ -1851,13 +1851,19 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
                                             "kept": kept.reshape(samples, -1)}})
         if loss:
             lt, lr, ls = assembly_losses(poses, tiled, config)
-            out[-1]["loss"] = {"loss": (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)}
+            m["loss"] = (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
+
+
+def needed_by(ex, section, out, seed):
+    """Whether the cell in folder `out` is one the section reads."""
+    return out in {cell_dir(ex, n, c, seed) for n in SECTIONS[section][1] for c in SECTIONS[section][2]}
 
 
 def run_cell(job):
     """Train one cell (or reuse its result) and evaluate it once on every test shape; -> its
-    result: per test shape, the best of 10 samples under both protocols, and each sample's loss."""
+    result: per test shape, the best of 10 samples under both protocols, and for the cells the
+    noise and missing sections read, each sample's loss and the best of 10 with parts removed."""
     ex, name, category, seed = job
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
     if (out / "result.json").is_file():
@@ -1866,12 +1872,13 @@ def run_cell(job):
     train_s = list(cached_split(ex.data_dir, category, "train", config.n_points, seed))
     params, _ = train(config, train_s, [], out, seed, order, log_every=10 ** 9)
     t1 = time.time()
-    noise = out in {cell_dir(ex, f"noise {d}", category, seed) for d in NOISE_DIMS}     # V_E needs the loss
-    res = sample_results(params, list(cached_split(ex.data_dir, category, "test", config.n_points, seed)),
-                         config, seed, order, loss=noise)
-    result = {**{p: {k: v.tolist() for k, v in best_of(res[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS},
-              "loss": res["loss"]["loss"].tolist() if noise else None, "train_seconds": t1 - t0,
-              "seconds": time.time() - t0}
+    test, noise, missing = (list(cached_split(ex.data_dir, category, "test", config.n_points, seed)),
+                            needed_by(ex, "noise", out, seed), needed_by(ex, "missing", out, seed))
+    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS}
+    res = sample_results(params, test, config, seed, order, loss=noise)
+    result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
+              "missing": {str(f): best(sample_results(params, test, config, seed, order, f)) for f in FRACTIONS[1:]}
+              if missing else None, "train_seconds": t1 - t0, "seconds": time.time() - t0}
     write_json(out / "result.json", result)
     return result
 
@@ -2057,13 +2064,8 @@ def exp_noise(ex, res):
 
 def exp_missing(ex, res):
     """§4.6: PA with the smallest parts removed, for models trained on complete chairs."""
-    best = {}
-    for name in ("RGL-NET", "B-DGL"):
-        for seed in ex.seeds:
-            params, config, test = load_cell(ex, name, "Chair", seed)
-            for f in FRACTIONS:
-                r = sample_results(params, test, config, seed, drop=f)["release"]
-                best.setdefault((name, f), []).append(best_of(r, "release", RELEASE_BATCH))
+    best = {(n, f): [res[n, "Chair", s]["missing"][str(f)]["release"] if f else res[n, "Chair", s]["release"]
+                     for s in ex.seeds] for n in ("RGL-NET", "B-DGL") for f in FRACTIONS}
     pa = {k: figure(stack(v), "PA") for k, v in best.items()}
     figure_lines(ex.root / "missing.png", [100 * f for f in FRACTIONS],
                  {n: onp.array([pa[n, f] for f in FRACTIONS]).T for n in ("RGL-NET", "B-DGL")},
@@ -2185,7 +2187,7 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     reused = sum(bool(r.get("reused")) for r in done.values())
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
-            f"in {workers} processes).")
+            f"in {workers} processes, {train_time / len(done):.0f} s per run).")
     atomic_write(root / "REPORT.md", lambda f: f.write("\n\n".join([head, claims_table(claims)] + sections + [tail]).encode()))
     return root / "REPORT.md"
 
@@ -2584,6 +2586,8 @@ def cmd_experiments(args):
     unknown = [e for e in only if e not in EXPERIMENTS]
     if unknown:
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
+    if min(args.seeds, args.steps, args.workers) < 1:
+        raise DataError(f"--seeds {args.seeds}, --steps {args.steps}, --workers {args.workers}: each must be at least 1")
     path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers)
     print(f"wrote {path}")
     return 0

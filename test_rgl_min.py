@@ -826,4 +826,9 @@ def test_one_prediction_scored_as_evaluate_scores_it(micro_data):
         want = R.evaluate(params, shapes, MICRO_TRAIN, 3, protocol, seed=4)["best"]
         got = R.summarise(R.best_of(res[protocol], protocol, R.RELEASE_BATCH), protocol)
         assert all(abs(got[m] - want[m]) < 1e-9 for m in metrics)
-    assert res["loss"]["loss"].shape == (3, 5) and (res["loss"]["loss"] > 0).all()
+    assert res["paper"]["loss"].shape == (3, 5) and (res["paper"]["loss"] > 0).all()
+
+
+def test_experiments_refuses_zero_seeds(tmp_path, capsys):
+    assert R.main(["experiments", "--tiny", "--seeds", "0", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.count("\n") == 1 and not list(tmp_path.iterdir())

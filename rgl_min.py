@@ -2034,11 +2034,12 @@ def exp_tables(key, ex, res):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
     names, cats = TABLES[key]
     paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
-    rows = [f"| {n} | {c} | " + " | ".join(mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
-                                          for m, p in (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper")))
-            + " | {} / {} / {} |".format(*paper(n, c)) for n in names for c in cats]
+    cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
+    cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
+    rows = [f"| {n} | {c} | " + " | ".join(cell(n, c, m, p) for m, p in cols) + " | {} / {} / {} |".format(*paper(n, c))
+            for n in names for c in cats]
     pairs, metrics = CLAIMS[key]
-    claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)["SCD PA CA".split().index(m)] for x in (a, b)],
+    claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
                         per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m))
               for a, b in pairs for c in cats for m in metrics]
     return ("| setting | category | SCD | PA (%) | CA (%) | CA, Eq. 17 (%) | paper SCD / PA / CA |\n"

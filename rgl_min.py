@@ -2049,14 +2049,15 @@ def exp_tables(key, ex, res):
 def exp_noise(ex, res):
     """Eq. 18: V_E of each test chair's loss over its 10 samples, against the noise width."""
     ve = {d: [{"ve": variability(onp.array(res[f"noise {d}", "Chair", s]["loss"]))} for s in ex.seeds] for d in NOISE_DIMS}
-    pa = {d: figure(stack(per_seed(ex, res, f"noise {d}", "Chair")), "PA") for d in NOISE_DIMS}
+    fig = lambda d, m, p: mean_std(figure(stack(per_seed(ex, res, f"noise {d}", "Chair", p)), m))
     figure_lines(ex.root / "noise.png", NOISE_DIMS, {"V_E of the loss": [[onp.mean(v[k]["ve"]) for v in ve.values()]
                                                                         for k in range(len(ex.seeds))]},
                  "noise dimension", "V_E (best minus worst loss)")
-    rows = [f"| {d} | {mean_std(pa[d])} | {mean_std([onp.mean(v['ve']) for v in ve[d]], 4)} |" for d in NOISE_DIMS]
+    rows = [f"| {d} | {fig(d, 'PA', 'release')} | {fig(d, 'CA', 'release')} | {fig(d, 'CA', 'paper')} | "
+            f"{mean_std([onp.mean(v['ve']) for v in ve[d]], 4)} |" for d in NOISE_DIMS]
     claims = [claim_row(f"noise: V_E at {hi} vs {lo}", "Chair", "V_E", "more noise, larger V_E", ve[hi], ve[lo],
                         lambda m: m["ve"].mean(-1)) for lo, hi in zip(NOISE_DIMS, NOISE_DIMS[1:])]
-    return ("| noise dim | best-of-10 PA (%) | V_E of the loss |\n|---|---|---|\n" + "\n".join(rows) +
+    return ("| noise dim | PA (%) | CA (%) | CA, Eq. 17 (%) | V_E of the loss |\n|---|---|---|---|---|\n" + "\n".join(rows) +
             "\n\n![noise](noise.png)\n\nV_E (Eq. 18, `variability`): per test chair, the largest minus the smallest "
             "training loss (Eq. 11's term) among its 10 samples, as the paper measures it; mean over chairs. Noise "
             "widths are scaled to the tiny hidden width H = 64 (the paper's 0 / 32 / 128 / 256 are for H = 256); "
@@ -2064,19 +2065,21 @@ def exp_noise(ex, res):
 
 
 def exp_missing(ex, res):
-    """§4.6: PA with the smallest parts removed, for models trained on complete chairs."""
-    best = {(n, f): [res[n, "Chair", s]["missing"][str(f)]["release"] if f else res[n, "Chair", s]["release"]
-                     for s in ex.seeds] for n in ("RGL-NET", "B-DGL") for f in FRACTIONS}
-    pa = {k: figure(stack(v), "PA") for k, v in best.items()}
+    """§4.6: PA and CA with the smallest parts removed, for models trained on complete chairs."""
+    best = {(n, f, p): [(res[n, "Chair", s]["missing"][str(f)] if f else res[n, "Chair", s])[p] for s in ex.seeds]
+            for n in ("RGL-NET", "B-DGL") for f in FRACTIONS for p in PROTOCOLS}
+    fig = lambda n, f, m, p: figure(stack(best[n, f, p]), m)
     figure_lines(ex.root / "missing.png", [100 * f for f in FRACTIONS],
-                 {n: onp.array([pa[n, f] for f in FRACTIONS]).T for n in ("RGL-NET", "B-DGL")},
+                 {n: onp.array([fig(n, f, "PA", "release") for f in FRACTIONS]).T for n in ("RGL-NET", "B-DGL")},
                  "parts removed (%)", "PA (%), best of 10")
     params, config, test = load_cell(ex, "RGL-NET", "Chair", ex.seeds[0])
     plot_grid(ex.root / "missing_example.png", assembly_rows(params, [drop_smallest_parts(test[0], 0.4)], config))
-    rows = [f"| {n} | " + " | ".join(mean_std(pa[n, f]) for f in FRACTIONS) + " |" for n in ("RGL-NET", "B-DGL")]
+    rows = [f"| {n} | {m}{', Eq. 17' if p == 'paper' else ''} | " + " | ".join(mean_std(fig(n, f, m, p)) for f in FRACTIONS)
+            + " |" for n in ("RGL-NET", "B-DGL") for m, p in (("PA", "release"), ("CA", "release"), ("CA", "paper"))]
     claims = [claim_row(f"missing {100 * f:.0f} %: RGL-NET vs B-DGL", "Chair", "PA", "RGL-NET stays ahead",
-                        best["RGL-NET", f], best["B-DGL", f], functools.partial(figure, metric="PA")) for f in FRACTIONS[1:]]
-    return ("| model | " + " | ".join(f"{100 * f:.0f} % removed" for f in FRACTIONS) + " |\n|---" +
+                        best["RGL-NET", f, "release"], best["B-DGL", f, "release"], functools.partial(figure, metric="PA"))
+              for f in FRACTIONS[1:]]
+    return ("| model | metric (%) | " + " | ".join(f"{100 * f:.0f} % removed" for f in FRACTIONS) + " |\n|---|---" +
             "|---" * len(FRACTIONS) + "|\n" + "\n".join(rows) + "\n\n![missing](missing.png) ![example](missing_example.png)"
             "\n\nThe smallest groups of equivalent parts removed (drop_smallest_parts); PA counts the remaining parts."), claims
 

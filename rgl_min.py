@@ -46,6 +46,7 @@ Commands:
 """
 import argparse
 import concurrent.futures
+import ctypes
 import dataclasses
 import functools
 import hashlib
@@ -66,6 +67,7 @@ from autograd.extend import defvjp, defvjp_argnums, primitive
 from autograd.misc import flatten
 from autograd.scipy.special import expit
 from autograd.tracer import getval
+import scipy.sparse
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
@@ -318,9 +320,9 @@ def sigmoid(x):
 
 
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out]."""
-    flat = np.reshape(x, (-1, x.shape[-1]))                    # [M, n_in]: a 2-D matmul
-    return np.reshape(np.matmul(flat, p["W"]) + p["b"], x.shape[:-1] + (-1,))   # whose VJP is cheap
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], as the primitive dense (appendix F:
+    one 2-D matmul with a hand-written gradient, tested equal to np.matmul(x, W) + b)."""
+    return dense(p["W"], p["b"], x)
 
 
 def mlp(layers, x, last_relu=True):
@@ -335,11 +337,13 @@ def mlp(layers, x, last_relu=True):
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
 
-    max_pool is np.max(x, axis=-2) with a faster gradient (appendix F, tested equal).
+    The last per-point layer and the max run as dense_max (appendix F, tested equal): the
+    same values, without the [B, P, N, 1024] activations in autograd's graph.
     NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
     prediction never depends on its batch-mates or on padding."""
-    per_point = mlp(params[:-1], part_pcs)                     # [B, P, N, 1024]
-    return relu(linear(params[-1], max_pool(per_point)))       # [B, P, F]
+    per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
+    pooled = dense_max(params[-2], per_point)                  # max_pool(relu(linear(params[-2], .))) [B, P, 1024]
+    return relu(linear(params[-1], pooled))                    # [B, P, F]
 
 
 # ---- Eq. 1: edge messages e_ij -------------------------------------------------------
@@ -2211,19 +2215,39 @@ def bench_table(rows):
 # ======================================================================================
 # APPENDIX F  SPEED-UPS: primitives with hand-written gradients (not in the paper)
 # Each computes what the plain function that calls it reads as; the tests check the
-# gradients (check_grads) and the equality.
+# gradients (check_grads) and the equality. Each casts its incoming gradient to its value's
+# dtype: autograd's VJPs of np.where, np.min and np.maximum turn float32 gradients into
+# float64, which would run the whole backward pass in float64.
 # ======================================================================================
+def keep_freed_memory():
+    """Ask glibc's malloc to serve large arrays from its heap and keep what is freed there
+    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 2 GB) instead of mapping fresh pages for each one:
+    on this 2-core VM fresh pages are slow, and a paper-size step frees and re-allocates
+    gigabytes (45 000 page faults -> 150 per step, CPU 11 -> 8 s). No-op without glibc."""
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(-4, 0)                                             # M_MMAP_MAX
+    mallopt(-1, 2 ** 31 - 1)                                   # M_TRIM_THRESHOLD
+
+
+keep_freed_memory()
+
+
 @primitive
 def take_rows(a, idx):
-    """a[idx] for a [M, 3] and integer idx of any shape -> [*idx.shape, 3]."""
+    """a[idx] for a [M, D] and integer idx of any shape -> [*idx.shape, D]."""
     return a[idx]
 
 
 def take_rows_vjp(ans, a, idx):
-    """Scatter-add the gradient back to the rows (bincount: faster than np.add.at)."""
-    flat = idx.reshape(-1)
-    return lambda g: onp.stack([onp.bincount(flat, g[..., k].reshape(-1), len(a)) for k in range(3)],
-                               axis=-1).astype(g.dtype)
+    """Scatter-add the gradient back to the rows, as a sparse [len(a), idx.size] 0/1 matrix
+    times the gradient's rows (faster than np.add.at or one bincount per column)."""
+    n = idx.size
+    pick = lambda dt: scipy.sparse.csr_matrix((onp.ones(n, dt), idx.reshape(-1), onp.arange(n + 1)),
+                                              shape=(n, len(a))).T
+    return lambda g: pick(a.dtype) @ g.reshape(n, -1).astype(a.dtype, copy=False)
 
 
 defvjp(take_rows, take_rows_vjp)
@@ -2246,6 +2270,69 @@ def max_pool_vjp(ans, x):
 
 
 defvjp(max_pool, max_pool_vjp)
+
+
+@primitive
+def dense(W, b, x):
+    """linear's x @ W + b as one primitive: x [..., n_in] -> [..., n_out]."""
+    return (onp.matmul(x.reshape(-1, x.shape[-1]), W) + b).reshape(x.shape[:-1] + (-1,))
+
+
+def dense_vjp(argnums, ans, args, kwargs):
+    """x^T g, g summed over rows, g W^T, each only when asked for (x is often the data)."""
+    W, b, x = args
+    x2 = x.reshape(-1, x.shape[-1])
+
+    def vjp(g):
+        g2 = g.reshape(-1, g.shape[-1]).astype(ans.dtype, copy=False)
+        grads = (lambda: onp.matmul(x2.T, g2), lambda: g2.sum(0), lambda: onp.matmul(g2, W.T).reshape(x.shape))
+        return tuple(grads[k]() for k in argnums)
+    return vjp
+
+
+defvjp_argnums(dense, dense_vjp)
+
+
+def dense_max(p, x):
+    """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of
+    each channel found untraced (argmax_points) and only those points' x W + b traced
+    (dense_at), so the [..., N, C] activations never enter autograd's graph."""
+    N, D = x.shape[-2:]
+    flat = np.reshape(x, (-1, D))                              # [K N, D]
+    rows = argmax_points(getval(flat).reshape(-1, N, D), getval(p["W"]))   # [K, C]
+    return np.reshape(relu(dense_at(p["W"], p["b"], flat, rows)), x.shape[:-2] + (-1,))
+
+
+@primitive
+def dense_at(W, b, x, rows):
+    """Channel c of dense(W, b, x) at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
+    return onp.einsum("kcd,dc->kc", x[rows], W) + b
+
+
+def dense_at_vjp(argnums, ans, args, kwargs):
+    """With S [M, C] the sparse matrix of g at (rows[k, c], c): dW = (S^T x)^T, db = sum_k g,
+    dx = S W^T; no [K, C, D] array and no dense [M, C] one."""
+    W, b, x, rows = args
+
+    def vjp(g):
+        g = g.astype(ans.dtype, copy=False)
+        S = scipy.sparse.csr_matrix((g.reshape(-1), (rows.reshape(-1), onp.tile(onp.arange(g.shape[1]), len(g)))),
+                                    shape=(len(x), g.shape[1]))
+        grads = (lambda: (S.T @ x).T, lambda: g.sum(0), lambda: S @ W.T)
+        return tuple(grads[k]() for k in argnums)
+    return vjp
+
+
+defvjp_argnums(dense_at, dense_at_vjp)
+
+
+def argmax_points(x, W, block=1 << 24):
+    """Row k N + n of the point n maximising (x_k W)_c (the bias does not move it), per part
+    k and channel c. x [K, N, D], W [D, C] -> [K, C]; blocks of ~block entries of x W."""
+    K, N = x.shape[:2]
+    step = max(1, block // (N * W.shape[1]))
+    idx = [onp.argmax(onp.matmul(W.T, x[s:s + step].swapaxes(1, 2)), axis=-1) for s in range(0, K, step)]
+    return onp.concatenate(idx) + N * onp.arange(K)[:, None]
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
@@ -2272,6 +2359,7 @@ def gru_step_vjp(argnums, ans, args, kwargs):
     r, z, n, h_n, _ = gru_gates(*args)
 
     def vjp(g):
+        g = g.astype(ans.dtype, copy=False)
         d_an = g * (1 - z) * (1 - n ** 2)                      # through n = tanh(a_n)
         d_ar = d_an * h_n * r * (1 - r)                        # through r = s(a_r)
         d_az = g * (h - n) * z * (1 - z)                       # through z = s(a_z)

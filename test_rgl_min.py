@@ -772,3 +772,19 @@ def test_bench_references_agree_with_the_tree_chamfer():
     onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     fwd, both = R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)
     assert 0 < fwd[0] and 0 < both[0] and fwd[1] <= fwd[0] <= fwd[2]
+
+
+# ---------------------------------------------------------------- issue 13: performance
+def test_dense_layer_primitives_equal_the_plain_layers():
+    rng = onp.random.default_rng(13)
+    W, b, x = rng.normal(size=(5, 6)), rng.normal(size=6), rng.normal(size=(2, 3, 7, 5))
+    onp.testing.assert_allclose(R.dense(W, b, x), onp.matmul(x, W) + b, atol=1e-12)
+    plain = onp.max(onp.maximum(onp.matmul(x, W) + b, 0), axis=-2)          # [2, 3, 6]
+    onp.testing.assert_allclose(R.dense_max({"W": W, "b": b}, x), plain, atol=1e-12)
+    onp.testing.assert_allclose(R.take_rows(x.reshape(-1, 5), onp.array([[4, 0], [4, 41]])),
+                                x.reshape(-1, 5)[[[4, 0], [4, 41]]], atol=0)
+    rev_check(R.dense, W, b, x)
+    rev_check(lambda W, b, x: R.dense_max({"W": W, "b": b}, x), W, b, x)
+    rev_check(lambda a: R.take_rows(a, onp.array([[4, 0], [4, 41]])), x.reshape(-1, 5))
+    xs = rng.normal(size=(5, 7, 5))
+    onp.testing.assert_array_equal(R.argmax_points(xs, W, block=50), R.argmax_points(xs, W))   # 1 part per block

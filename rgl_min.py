@@ -279,34 +279,40 @@ def chamfer(x, y, x_valid=None, y_valid=None):
     if onp.any((xv.sum(1) > 0) != (yv.sum(1) > 0)):
         raise ValueError("chamfer: a pair has valid points on one side only")
     xv, yv = xv.astype(getval(x).dtype), yv.astype(getval(y).dtype)
-    d = one_way_chamfer(xf, yf, xv, yv) + one_way_chamfer(yf, xf, yv, xv)
+    to_y, to_x = nearest_valid(getval(xf).astype("float64"), getval(yf).astype("float64"), xv, yv)
+    d = one_way_chamfer(xf, yf, xv, to_y) + one_way_chamfer(yf, xf, yv, to_x)
     return np.reshape(d, lead)
 
 
-def one_way_chamfer(x, y, x_valid, y_valid):
-    """mean over valid x of min over valid y of |x - y|^2; x [K, N, 3], y [K, M, 3] -> [K]."""
-    idx = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), y_valid)
+def one_way_chamfer(x, y, x_valid, idx):
+    """mean over valid x of |x - y_nn|^2, idx [K, N] the rows of y.reshape(-1, 3) nearest
+    to x [K, N, 3] (nearest_valid); y [K, M, 3] -> [K]."""
     near = take_rows(np.reshape(y, (-1, 3)), idx)              # [K, N, 3] nearest points (appendix F)
     return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
 
 
-def nearest_valid(x, y, y_valid):
-    """For each point of x, the flat index into y.reshape(-1, 3) of its nearest valid point
-    of y in the same pair. Raw arrays x [K, N, 3], y [K, M, 3], y_valid [K, M] -> [K, N].
+def nearest_valid(x, y, x_valid, y_valid):
+    """Both directions' nearest valid points in the same pair. Raw arrays x [K, N, 3],
+    y [K, M, 3] and their masks -> flat rows of y.reshape(-1, 3) nearest to each point of x
+    [K, N], and of x.reshape(-1, 3) nearest to each point of y [K, M] (0 at padded points).
 
-    All K pairs share one cKDTree: pair k is shifted by k * 8R along the x axis, where R
-    bounds every coordinate. A pair spans at most 2 sqrt(3) R, so the gap to the next pair
-    (8R - 2R) is wider and a point's nearest neighbour is always in its own pair."""
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted
+    by k * 8R, x of pair k by (K + k) * 8R, where R bounds every coordinate; x's queries are
+    shifted into region k, y's into K + k. A pair spans at most 2 sqrt(3) R, so the gap
+    between regions (8R - 2R) is wider and each nearest point is in the query's region."""
     if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
         raise FloatingPointError("chamfer: points are NaN or inf")
-    reach = max(onp.abs(x).max(), onp.abs(y).max()) + 1.0
-    shift = onp.zeros((x.shape[0], 1, 3))
-    shift[:, 0, 0] = onp.arange(x.shape[0]) * 8.0 * reach     # [K, 1, 3]
-    keep = onp.flatnonzero(y_valid.reshape(-1))
-    tree = cKDTree((y + shift).reshape(-1, 3)[keep], balanced_tree=False, compact_nodes=False)
-    queries = (x + shift).reshape(-1, 3)                      # threads pay off on big queries only
-    _, j = tree.query(queries, workers=-1 if len(queries) > 2000 else 1)
-    return keep[j].reshape(x.shape[:2])
+    K, N = x.shape[:2]
+    shift = onp.zeros((2 * K, 1, 3))
+    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
+    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
+    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
+    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
+    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                      workers=-1 if len(keep) > 50000 else 1)
+    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
+    rows[keep] = keep[j]                                       # into [x rows; y rows]
+    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
 
 
 # ---- §3.1 PointNet encoder: v_i(0) ---------------------------------------------------

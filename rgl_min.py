@@ -444,7 +444,7 @@ def progressive_encoder(params, r, valid, h1):
     fwd, bwd = ({k: v for k, v in params[d].items()} for d in ("gru_fwd", "gru_bwd"))  # (untraced lookups)
     keep = valid[..., None] > 0                                # [B, P, 1]
     B, P, D = r.shape
-    ri = [np.reshape(x, (B, D)) for x in np.split(r, P, axis=1)]   # r_i [B, D] (split: a cheap gradient)
+    ri = np.split(np.reshape(r, (B, P * D)), P, axis=1)        # r_i [B, D] (split: a cheap gradient)
     a, b = [], []
     for i in range(P):                                         # forward: parts 1 .. n
         h = np.where(keep[:, i], gru_cell(fwd, ri[i], h), h)
@@ -452,7 +452,8 @@ def progressive_encoder(params, r, valid, h1):
     for i in reversed(range(P)):                               # backward: parts n .. 1
         g = np.where(keep[:, i], gru_cell(bwd, ri[i], g), g)
         b.insert(0, g)
-    return np.stack(a, axis=1) * keep, np.stack(b, axis=1) * keep
+    stack = lambda hs: np.reshape(np.concatenate(hs, axis=1), (B, P, -1)) * keep   # np.stack(hs, 1): 2P
+    return stack(a), stack(b)                                  # traced operations fewer
 
 
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------

@@ -46,7 +46,6 @@ Commands:
 """
 import argparse
 import concurrent.futures
-import ctypes
 import dataclasses
 import functools
 import hashlib
@@ -2226,22 +2225,6 @@ def bench_table(rows):
 # dtype: autograd's VJPs of np.where, np.min and np.maximum turn float32 gradients into
 # float64, which would run the whole backward pass in float64.
 # ======================================================================================
-def keep_freed_memory():
-    """Ask glibc's malloc to serve large arrays from its heap and keep what is freed there
-    (M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 2 GB) instead of mapping fresh pages for each one:
-    on this 2-core VM fresh pages are slow, and a paper-size step frees and re-allocates
-    gigabytes (45 000 page faults -> 150 per step, CPU 11 -> 8 s). No-op without glibc."""
-    try:
-        mallopt = ctypes.CDLL("libc.so.6").mallopt
-    except (OSError, AttributeError):
-        return
-    mallopt(-4, 0)                                             # M_MMAP_MAX
-    mallopt(-1, 2 ** 31 - 1)                                   # M_TRIM_THRESHOLD
-
-
-keep_freed_memory()
-
-
 @primitive
 def take_rows(a, idx):
     """a[idx] for a [M, D] and integer idx of any shape -> [*idx.shape, D]."""

@@ -451,8 +451,8 @@ def progressive_encoder(params, r, valid, h1):
     for i in reversed(range(P)):                               # backward: parts n .. 1
         g = np.where(keep[:, i], gru_cell(bwd, ri[i], g), g)
         b.insert(0, g)
-    stack = lambda hs: np.reshape(np.concatenate(hs, axis=1), (B, P, -1)) * keep   # np.stack(hs, 1): 2P
-    return stack(a), stack(b)                                  # traced operations fewer
+    stack = lambda hs: np.reshape(np.concatenate(hs, axis=1), (B, P, -1)) * keep   # [B, P, H]
+    return stack(a), stack(b)                  # (np.stack(hs, axis=1) would trace 2P operations)
 
 
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
@@ -2306,8 +2306,8 @@ def dense_at_vjp(argnums, ans, args, kwargs):
 
     def vjp(g):
         g = g.astype(ans.dtype, copy=False)
-        S = scipy.sparse.csr_matrix((g.reshape(-1), (rows.reshape(-1), onp.tile(onp.arange(g.shape[1]), len(g)))),
-                                    shape=(len(x), g.shape[1]))
+        cols = onp.tile(onp.arange(g.shape[1]), len(g))       # c of each (k, c)
+        S = scipy.sparse.csr_matrix((g.reshape(-1), (rows.reshape(-1), cols)), shape=(len(x), g.shape[1]))
         grads = (lambda: (S.T @ x).T, lambda: g.sum(0), lambda: S @ W.T)
         return tuple(grads[k]() for k in argnums)
     return vjp

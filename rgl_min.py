@@ -71,6 +71,7 @@ from autograd.extend import defvjp, defvjp_argnums, primitive
 from autograd.misc import flatten
 from autograd.scipy.special import expit
 from autograd.tracer import getval
+import scipy.sparse
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
@@ -289,34 +290,40 @@ def chamfer(x, y, x_valid=None, y_valid=None):
     if onp.any((xv.sum(1) > 0) != (yv.sum(1) > 0)):
         raise ValueError("chamfer: a pair has valid points on one side only")
     xv, yv = xv.astype(getval(x).dtype), yv.astype(getval(y).dtype)
-    d = one_way_chamfer(xf, yf, xv, yv) + one_way_chamfer(yf, xf, yv, xv)
+    to_y, to_x = nearest_valid(getval(xf).astype("float64"), getval(yf).astype("float64"), xv, yv)
+    d = one_way_chamfer(xf, yf, xv, to_y) + one_way_chamfer(yf, xf, yv, to_x)
     return np.reshape(d, lead)
 
 
-def one_way_chamfer(x, y, x_valid, y_valid):
-    """mean over valid x of min over valid y of |x - y|^2; x [K, N, 3], y [K, M, 3] -> [K]."""
-    idx = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), y_valid)
+def one_way_chamfer(x, y, x_valid, idx):
+    """mean over valid x of |x - y_nn|^2, idx [K, N] the rows of y.reshape(-1, 3) nearest
+    to x [K, N, 3] (nearest_valid); y [K, M, 3] -> [K]."""
     near = take_rows(np.reshape(y, (-1, 3)), idx)              # [K, N, 3] nearest points (appendix F)
     return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
 
 
-def nearest_valid(x, y, y_valid):
-    """For each point of x, the flat index into y.reshape(-1, 3) of its nearest valid point
-    of y in the same pair. Raw arrays x [K, N, 3], y [K, M, 3], y_valid [K, M] -> [K, N].
+def nearest_valid(x, y, x_valid, y_valid):
+    """Both directions' nearest valid points in the same pair. Raw arrays x [K, N, 3],
+    y [K, M, 3] and their masks -> flat rows of y.reshape(-1, 3) nearest to each point of x
+    [K, N], and of x.reshape(-1, 3) nearest to each point of y [K, M] (0 at padded points).
 
-    All K pairs share one cKDTree: pair k is shifted by k * 8R along the x axis, where R
-    bounds every coordinate. A pair spans at most 2 sqrt(3) R, so the gap to the next pair
-    (8R - 2R) is wider and a point's nearest neighbour is always in its own pair."""
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted
+    by k * 8R, x of pair k by (K + k) * 8R, where R bounds every coordinate; x's queries are
+    shifted into region k, y's into K + k. A pair spans at most 2 sqrt(3) R, so the gap
+    between regions (8R - 2R) is wider and each nearest point is in the query's region."""
     if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
         raise FloatingPointError("chamfer: points are NaN or inf")
-    reach = max(onp.abs(x).max(), onp.abs(y).max()) + 1.0
-    shift = onp.zeros((x.shape[0], 1, 3))
-    shift[:, 0, 0] = onp.arange(x.shape[0]) * 8.0 * reach     # [K, 1, 3]
-    keep = onp.flatnonzero(y_valid.reshape(-1))
-    tree = cKDTree((y + shift).reshape(-1, 3)[keep], balanced_tree=False, compact_nodes=False)
-    queries = (x + shift).reshape(-1, 3)                      # threads pay off on big queries only
-    _, j = tree.query(queries, workers=-1 if len(queries) > 2000 else 1)
-    return keep[j].reshape(x.shape[:2])
+    K, N = x.shape[:2]
+    shift = onp.zeros((2 * K, 1, 3))
+    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
+    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
+    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
+    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
+    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                      workers=-1 if len(keep) > 50000 else 1)
+    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
+    rows[keep] = keep[j]                                       # into [x rows; y rows]
+    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
 
 
 # ---- §3.1 PointNet encoder: v_i(0) ---------------------------------------------------
@@ -330,9 +337,9 @@ def sigmoid(x):
 
 
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out]."""
-    flat = np.reshape(x, (-1, x.shape[-1]))                    # [M, n_in]: a 2-D matmul
-    return np.reshape(np.matmul(flat, p["W"]) + p["b"], x.shape[:-1] + (-1,))   # whose VJP is cheap
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], as the primitive dense (appendix F:
+    one 2-D matmul with a hand-written gradient, tested equal to np.matmul(x, W) + b)."""
+    return dense(p["W"], p["b"], x)
 
 
 def mlp(layers, x, last_relu=True):
@@ -347,11 +354,13 @@ def mlp(layers, x, last_relu=True):
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
 
-    max_pool is np.max(x, axis=-2) with a faster gradient (appendix F, tested equal).
+    The last per-point layer and the max run as dense_max (appendix F, tested equal): the
+    same values, without the [B, P, N, 1024] activations in autograd's graph.
     NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
     prediction never depends on its batch-mates or on padding."""
-    per_point = mlp(params[:-1], part_pcs)                     # [B, P, N, 1024]
-    return relu(linear(params[-1], max_pool(per_point)))       # [B, P, F]
+    per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
+    pooled = dense_max(params[-2], per_point)                  # max_pool(relu(linear(params[-2], .))) [B, P, 1024]
+    return relu(linear(params[-1], pooled))                    # [B, P, F]
 
 
 # ---- Eq. 1: edge messages e_ij -------------------------------------------------------
@@ -446,7 +455,7 @@ def progressive_encoder(params, r, valid, h1):
     fwd, bwd = ({k: v for k, v in params[d].items()} for d in ("gru_fwd", "gru_bwd"))  # (untraced lookups)
     keep = valid[..., None] > 0                                # [B, P, 1]
     B, P, D = r.shape
-    ri = [np.reshape(x, (B, D)) for x in np.split(r, P, axis=1)]   # r_i [B, D] (split: a cheap gradient)
+    ri = np.split(np.reshape(r, (B, P * D)), P, axis=1)        # r_i [B, D] (split: a cheap gradient)
     a, b = [], []
     for i in range(P):                                         # forward: parts 1 .. n
         h = np.where(keep[:, i], gru_cell(fwd, ri[i], h), h)
@@ -454,7 +463,8 @@ def progressive_encoder(params, r, valid, h1):
     for i in reversed(range(P)):                               # backward: parts n .. 1
         g = np.where(keep[:, i], gru_cell(bwd, ri[i], g), g)
         b.insert(0, g)
-    return np.stack(a, axis=1) * keep, np.stack(b, axis=1) * keep
+    stack = lambda hs: np.reshape(np.concatenate(hs, axis=1), (B, P, -1)) * keep   # [B, P, H]
+    return stack(a), stack(b)                  # (np.stack(hs, axis=1) would trace 2P operations)
 
 
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
@@ -802,7 +812,8 @@ def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, pad
     query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
     near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
     x, y = whole(pred), whole(gt)
-    return (one_way_chamfer(x, y, query, near) + one_way_chamfer(y, x, query, near)) * n / max_parts
+    to_y, to_x = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), near, near)
+    return (one_way_chamfer(x, y, query, to_y) + one_way_chamfer(y, x, query, to_x)) * n / max_parts
 
 
 def variability(values):
@@ -2555,19 +2566,23 @@ def bench_table(rows):
 # ======================================================================================
 # APPENDIX F  SPEED-UPS: primitives with hand-written gradients (not in the paper)
 # Each computes what the plain function that calls it reads as; the tests check the
-# gradients (check_grads) and the equality.
+# gradients (check_grads) and the equality. Each casts its incoming gradient to its value's
+# dtype: autograd's VJPs of np.where, np.min and np.maximum turn float32 gradients into
+# float64, which would run the whole backward pass in float64.
 # ======================================================================================
 @primitive
 def take_rows(a, idx):
-    """a[idx] for a [M, 3] and integer idx of any shape -> [*idx.shape, 3]."""
+    """a[idx] for a [M, D] and integer idx of any shape -> [*idx.shape, D]."""
     return a[idx]
 
 
 def take_rows_vjp(ans, a, idx):
-    """Scatter-add the gradient back to the rows (bincount: faster than np.add.at)."""
-    flat = idx.reshape(-1)
-    return lambda g: onp.stack([onp.bincount(flat, g[..., k].reshape(-1), len(a)) for k in range(3)],
-                               axis=-1).astype(g.dtype)
+    """Scatter-add the gradient back to the rows, as a sparse [len(a), idx.size] 0/1 matrix
+    times the gradient's rows (faster than np.add.at or one bincount per column)."""
+    n = idx.size
+    pick = lambda dt: scipy.sparse.csr_matrix((onp.ones(n, dt), idx.reshape(-1), onp.arange(n + 1)),
+                                              shape=(n, len(a))).T
+    return lambda g: pick(a.dtype) @ g.reshape(n, -1).astype(a.dtype, copy=False)
 
 
 defvjp(take_rows, take_rows_vjp)
@@ -2590,6 +2605,69 @@ def max_pool_vjp(ans, x):
 
 
 defvjp(max_pool, max_pool_vjp)
+
+
+@primitive
+def dense(W, b, x):
+    """linear's x @ W + b as one primitive: x [..., n_in] -> [..., n_out]."""
+    return (onp.matmul(x.reshape(-1, x.shape[-1]), W) + b).reshape(x.shape[:-1] + (-1,))
+
+
+def dense_vjp(argnums, ans, args, kwargs):
+    """x^T g, g summed over rows, g W^T, each only when asked for (x is often the data)."""
+    W, b, x = args
+    x2 = x.reshape(-1, x.shape[-1])
+
+    def vjp(g):
+        g2 = g.reshape(-1, g.shape[-1]).astype(ans.dtype, copy=False)
+        grads = (lambda: onp.matmul(x2.T, g2), lambda: g2.sum(0), lambda: onp.matmul(g2, W.T).reshape(x.shape))
+        return tuple(grads[k]() for k in argnums)
+    return vjp
+
+
+defvjp_argnums(dense, dense_vjp)
+
+
+def dense_max(p, x):
+    """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of
+    each channel found untraced (argmax_points) and only those points' x W + b traced
+    (dense_at), so the [..., N, C] activations never enter autograd's graph."""
+    N, D = x.shape[-2:]
+    flat = np.reshape(x, (-1, D))                              # [K N, D]
+    rows = argmax_points(getval(flat).reshape(-1, N, D), getval(p["W"]))   # [K, C]
+    return np.reshape(relu(dense_at(p["W"], p["b"], flat, rows)), x.shape[:-2] + (-1,))
+
+
+@primitive
+def dense_at(W, b, x, rows):
+    """Channel c of dense(W, b, x) at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
+    return onp.einsum("kcd,dc->kc", x[rows], W) + b
+
+
+def dense_at_vjp(argnums, ans, args, kwargs):
+    """With S [M, C] the sparse matrix of g at (rows[k, c], c): dW = (S^T x)^T, db = sum_k g,
+    dx = S W^T; no [K, C, D] array and no dense [M, C] one."""
+    W, b, x, rows = args
+
+    def vjp(g):
+        g = g.astype(ans.dtype, copy=False)
+        cols = onp.tile(onp.arange(g.shape[1]), len(g))       # c of each (k, c)
+        S = scipy.sparse.csr_matrix((g.reshape(-1), (rows.reshape(-1), cols)), shape=(len(x), g.shape[1]))
+        grads = (lambda: (S.T @ x).T, lambda: g.sum(0), lambda: S @ W.T)
+        return tuple(grads[k]() for k in argnums)
+    return vjp
+
+
+defvjp_argnums(dense_at, dense_at_vjp)
+
+
+def argmax_points(x, W, block=1 << 24):
+    """Row k N + n of the point n maximising (x_k W)_c (the bias does not move it), per part
+    k and channel c. x [K, N, D], W [D, C] -> [K, C]; blocks of ~block entries of x W."""
+    K, N = x.shape[:2]
+    step = max(1, block // (N * W.shape[1]))
+    idx = [onp.argmax(onp.matmul(W.T, x[s:s + step].swapaxes(1, 2)), axis=-1) for s in range(0, K, step)]
+    return onp.concatenate(idx) + N * onp.arange(K)[:, None]
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
@@ -2616,6 +2694,7 @@ def gru_step_vjp(argnums, ans, args, kwargs):
     r, z, n, h_n, _ = gru_gates(*args)
 
     def vjp(g):
+        g = g.astype(ans.dtype, copy=False)
         d_an = g * (1 - z) * (1 - n ** 2)                      # through n = tanh(a_n)
         d_ar = d_an * h_n * r * (1 - r)                        # through r = s(a_r)
         d_az = g * (h - n) * z * (1 - z)                       # through z = s(a_z)

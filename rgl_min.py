@@ -1190,8 +1190,8 @@ def subsample_points(part_pcs, n_points, seed):
 
 
 # ---- Part orders (Table 4), missing parts (§4.6), batches ----------------------------
-# Part orders (paper Table 4) and missing parts (§4.6). These orders read the ground truth
-# (poses or contacts), as the paper's ablation does; "stored" is the file's order.
+# The orders read the ground truth (poses or contacts), as the paper's ablation does;
+# "stored" is the file's order.
 ORDERS = ("stored", "top-down", "bottom-up", "volume", "group-connectivity",
           "part-connectivity", "central-connectivity", "random")
 
@@ -1435,8 +1435,6 @@ def stop_training(signum, frame):
 # APPENDIX B  THE SYNTHETIC DATA GENERATOR (make-data; not in the paper)
 # Chairs, tables and lamps from primitives, written in the layout of appendix A. World frame y-up.
 # ======================================================================================
-# -- Synthetic PartNet-style data (make-data): chairs, tables and lamps from primitives,
-#    written in exactly the layout above. World frame y-up.
 N_PTS = 1000
 CHAIR_IDS = {"seat": 0, "back": 1, "leg": 2, "arm": 3, "stretcher": 4}
 TABLE_IDS = {"top": 0, "leg": 1, "pedestal/base": 2, "apron": 3, "stretcher": 4}
@@ -2225,8 +2223,7 @@ def figure_lines(path, xs, series, xlabel, ylabel):
     for label, runs in series.items():
         runs = onp.array(runs)
         ax.errorbar(xs, runs.mean(0), runs.std(0), marker="o", capsize=3, label=label)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
+    ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.legend()
     fig.tight_layout()
     save_figure(fig, path)
@@ -2337,10 +2334,9 @@ def exp_missing(ex, res):
 
 
 def exp_subparts(ex, res):
-    root, seeds = ex.root, ex.seeds
     names, per = {0: "seat", 1: "back", 2: "leg", 3: "arm", 4: "stretcher"}, {}
     for model in ("RGL-NET", "B-DGL"):
-        for seed in seeds:
+        for seed in ex.seeds:
             params, config, test = load_cell(ex, model, "Chair", seed)
             batch = make_batch(test, max_parts=config.max_parts, dtype=config.dtype)
             pred = predict_samples(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))[0]
@@ -2359,16 +2355,15 @@ def exp_subparts(ex, res):
     ax.set_ylabel("PA (%), one sample")
     ax.legend()
     fig.tight_layout()
-    save_figure(fig, root / "subparts.png")
+    save_figure(fig, ex.root / "subparts.png")
     rows = [f"| {m} | " + " | ".join(mean_std(per[m, n]) for n in names.values()) + " |" for m in ("RGL-NET", "B-DGL")]
     return ("| model | " + " | ".join(names.values()) + " |\n|---|" + "---|" * len(names) + "\n" + "\n".join(rows) +
             "\n\n![subparts](subparts.png)\n\nPA per semantic class of the synthetic chairs (one sample per shape)."), []
 
 
 def exp_recovery(ex, res):
-    root, seeds = ex.root, ex.seeds
     scds = []
-    for seed in seeds:
+    for seed in ex.seeds:
         params, config, test_s = load_cell(ex, "RGL-NET", "Chair", seed)
         train_s = list(cached_split(ex.data_dir, "Chair", "train", config.n_points, seed))
         dec = train_recovery(params, config, train_s, ex.steps, seed)
@@ -2376,26 +2371,25 @@ def exp_recovery(ex, res):
         rec = tree_decoder(dec, shape_code(params, batch, config))
         target = whole_shape(batch, rec.shape[1], onp.random.default_rng(seed))
         scds.append(float(chamfer(rec, target).mean()))
-        if seed == seeds[0]:
-            plot_grid(root / "recovery.png", [[("recovered", rec[b][None]), ("ground truth", target[b][None])]
+        if seed == ex.seeds[0]:
+            plot_grid(ex.root / "recovery.png", [[("recovered", rec[b][None]), ("ground truth", target[b][None])]
                                               for b in range(min(3, len(test_s)))])
     return (f"Shape Chamfer of recovered against ground-truth test chairs (512 points each): {mean_std(scds, 4)} "
-            f"over {len(seeds)} seeds.\n\n![recovery](recovery.png)\n\nSimplified decoder: a TreeGCN-style tree with "
+            f"over {len(ex.seeds)} seeds.\n\n![recovery](recovery.png)\n\nSimplified decoder: a TreeGCN-style tree with "
             "branching 4 x 8 x 16 whose ancestor term is kept to the root, no discriminator, trained with the "
             "Chamfer loss on the frozen network's last GRU states ([a_n; b_1])."), []
 
 
 def exp_qualitative(ex, res):
-    root, seeds = ex.root, ex.seeds
     rows = {n: [] for n in ("B-Global", "B-LSTM", "B-DGL", "RGL-NET", "ground truth")}
     for cat in ("Chair", "Table", "Lamp"):
         for name in ("B-Global", "B-LSTM", "B-DGL", "RGL-NET"):
-            params, config, test = load_cell(ex, name, cat, seeds[0])
+            params, config, test = load_cell(ex, name, cat, ex.seeds[0])
             for r in assembly_rows(params, test[:2], config):
                 rows[name].append((f"{name} {cat}", r[1][1]))
                 if name == "RGL-NET":
                     rows["ground truth"].append((f"ground truth {cat}", r[2][1]))
-    plot_grid(root / "qualitative.png", list(rows.values()))
+    plot_grid(ex.root / "qualitative.png", list(rows.values()))
     return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category.", []
 
 
@@ -2734,9 +2728,7 @@ def scatter_parts(ax, title, parts, ids=None, frame=None):
     allp = onp.concatenate(list(parts) + ([] if frame is None else [onp.reshape(frame, (-1, 3))]))
     allp = allp[:, [0, 2, 1]] * [1, -1, 1]                             # drawn (x, -z, y)
     mid, half = (allp.max(0) + allp.min(0)) / 2, (allp.max(0) - allp.min(0)).max() / 2 + 1e-6
-    ax.set_xlim(mid[0] - half, mid[0] + half)
-    ax.set_ylim(mid[1] - half, mid[1] + half)
-    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.set(**{f"{a}lim": (m - half, m + half) for a, m in zip("xyz", mid)})
     ax.set_box_aspect((1, 1, 1), zoom=1.25)
     ax.view_init(elev=20, azim=-60)
     ax.set_axis_off()
@@ -2795,9 +2787,7 @@ def plot_losses(path, history):
     if history["val"]:
         va = onp.array(history["val"])
         ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
-    ax.set_xlabel("step")
-    ax.set_ylabel("min-of-N loss")
-    ax.set_yscale("log")
+    ax.set(xlabel="step", ylabel="min-of-N loss", yscale="log")
     ax.legend()
     fig.tight_layout()
     save_figure(fig, path)
@@ -2817,13 +2807,12 @@ DATA_SAMPLE = pathlib.Path(__file__).resolve().parent / "data_sample"
 
 def write_ply(path, parts):
     """An ASCII PLY of points coloured per part: parts is a list of [N, 3] arrays."""
-    colours = (onp.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                          [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]]))
+    colours = onp.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                         [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]])
     rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
             for r, g, b in [colours[k % 10]] for x, y, z in pts]
-    head = ["ply", "format ascii 1.0", f"element vertex {len(rows)}", "property float x",
-            "property float y", "property float z", "property uchar red", "property uchar green",
-            "property uchar blue", "end_header"]
+    head = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
+            + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
     atomic_write(path, lambda f: f.write("\n".join(head + rows + [""]).encode()))
 
 

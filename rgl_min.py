@@ -629,8 +629,7 @@ def mon_loss(params, batch, config, z, log=None):
         total = np.mean(total, axis=1, keepdims=True)
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
-        log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"),
-                                                                          (lt, lr, ls))})
+        log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"), (lt, lr, ls))})
     return np.mean(np.min(total, axis=0))
 
 
@@ -698,8 +697,7 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 if step >= config.steps:
                     break
                 pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
-                batch = make_batch([train_shapes[k] for k in pick], order, seed + step,
-                                   config.max_parts, config.dtype)
+                batch = make_batch([train_shapes[k] for k in pick], order, seed + step, config.max_parts, config.dtype)
                 z = sample_noise(rng, config, config.mon, batch)
                 if "dropout" in config.release:
                     batch["gru_dropout"] = release_dropout(rng, config, batch)
@@ -887,8 +885,7 @@ def best_of(m, protocol, batch_size):
     return best
 
 
-def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None,
-             predict=None):
+def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
     (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
     Batches of batch_size shapes (default 16). NOTE: the release protocol is B-DGL's test
@@ -1092,8 +1089,7 @@ def as_array(raw, path, field, trailing, dtype="float64"):
     return a.astype(dtype)
 
 
-SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": (),
-                "sym": (3,)}
+SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": (), "sym": (3,)}
 
 
 def check_shape(raw, contacts, path, contact_path):
@@ -1136,8 +1132,7 @@ def index_path(data_dir, category, split):
     return path
 
 
-def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0,
-               skip_bad=False):
+def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
     """Read one split of the prepared PartNet data -> list of shape records (dicts):
     shape_id, part_pcs [P, N, 3], part_poses [P, 7], part_ids [P], geo_part_ids [P],
     sym [P, 3], contact_points [P, P, 4]. Shapes over max_parts are skipped and counted,
@@ -1289,8 +1284,7 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     shapes = [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
     P = max(len(s["part_pcs"]) for s in shapes)
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
-    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),))
-                for s in shapes]
+    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
     instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)   # NOTE: the
     # release's one-hot of geo class 0 is all zero (release switch "matching")
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
@@ -1456,18 +1450,15 @@ def sample_box(rng, size, n=N_PTS):
 
 
 def sample_cone(rng, r_bottom, r_top, height, n=N_PTS, cap_bottom=False, cap_top=False):
-    """Surface of a frustum along y, y in [-h/2, h/2], radius r_bottom at -h/2 -> (n, 3).
-
-    Lateral surface always; the bottom / top discs only when cap_* is True."""
+    """Surface of a frustum along y, y in [-h/2, h/2], radius r_bottom at -h/2 -> (n, 3):
+    the lateral surface, and the bottom / top discs only when cap_* is True."""
     r0, r1, h = float(r_bottom), float(r_top), float(height)
     areas = onp.array([onp.pi * (r0 + r1) * onp.hypot(h, r0 - r1),
                       onp.pi * r0 ** 2 * cap_bottom, onp.pi * r1 ** 2 * cap_top])
     comp = rng.choice(3, n, p=areas / areas.sum())
     u, phi, w = rng.random(n), rng.uniform(0, 2 * onp.pi, n), rng.random(n)
-    if abs(r1 - r0) < 1e-12:                       # inverse CDF of a density proportional to r(t)
-        t = u
-    else:
-        t = (onp.sqrt(r0 ** 2 + u * (r1 ** 2 - r0 ** 2)) - r0) / (r1 - r0)
+    # inverse CDF of a density proportional to r(t)
+    t = u if abs(r1 - r0) < 1e-12 else (onp.sqrt(r0 ** 2 + u * (r1 ** 2 - r0 ** 2)) - r0) / (r1 - r0)
     rad = onp.where(comp == 0, r0 + (r1 - r0) * t, onp.sqrt(w) * onp.where(comp == 1, r0, r1))
     y = onp.where(comp == 0, t, onp.where(comp == 1, 0.0, 1.0)) * h - h / 2
     return onp.stack([rad * onp.cos(phi), y, rad * onp.sin(phi)], 1)
@@ -1647,7 +1638,6 @@ MAKERS = {"Chair": make_chair, "Table": make_table, "Lamp": make_lamp}
 
 
 # -- shape record
-
 def min_area_angle(xy, centre, span, steps):
     """(angle in centre +- span minimising the bounding-rectangle area of 2-D points xy (n, 2),
     that area); only the convex hull of xy matters."""
@@ -1760,7 +1750,6 @@ def shape_record(world_parts, part_ids):
 
 
 # -- dataset + baseline
-
 def split_ids(rng, ids):
     """Shuffle ids and split 70/10/20 (at least one val/test shape when there are >= 3)."""
     ids, n = rng.permutation(ids), len(ids)
@@ -3174,8 +3163,7 @@ def cmd_bench(args):
 
 def cmd_experiments(args):
     only = args.only.split(",") if args.only else list(EXPERIMENTS)
-    unknown = [e for e in only if e not in EXPERIMENTS]
-    if unknown:
+    if unknown := [e for e in only if e not in EXPERIMENTS]:
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
     path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers)
     print(f"wrote {path}")

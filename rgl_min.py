@@ -62,6 +62,7 @@ import resource
 import signal
 import sys
 import time
+import timeit
 import zipfile
 
 import autograd.numpy as np
@@ -2036,13 +2037,9 @@ RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sam
 NOISE_DIMS, FRACTIONS = (0, 16, 32, 64), (0.0, 0.2, 0.4, 0.6)
 
 
-class Study(typing.NamedTuple):
-    """What every experiment shares: where, how long, which seeds and data, the base config."""
-    root: pathlib.Path
-    steps: int
-    seeds: tuple
-    data_dir: str
-    base: Config
+# What every experiment shares: where, how long, which seeds and data, the base config.
+Study = typing.NamedTuple("Study", [("root", pathlib.Path), ("steps", int), ("seeds", tuple), ("data_dir", str),
+                                    ("base", Config)])
 
 
 def cell_config(ex, name):
@@ -2207,8 +2204,7 @@ def load_cell(ex, name, category, seed):
 
 def figure_lines(path, xs, series, xlabel, ylabel):
     """A line plot with error bars: series is {label: [per-seed lists over xs]}."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = pyplot().subplots(figsize=(5, 3.2))
     for label, runs in series.items():
         runs = onp.array(runs)
         ax.errorbar(xs, runs.mean(0), runs.std(0), marker="o", capsize=3, label=label)
@@ -2334,8 +2330,7 @@ def exp_subparts(ex, res):
             for k, n in names.items():
                 sel = (batch["part_ids"] == k) & (batch["part_valids"] > 0)
                 per.setdefault((model, n), []).append(100 * right[sel].mean() if sel.any() else onp.nan)
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5.5, 3))
+    fig, ax = pyplot().subplots(figsize=(5.5, 3))
     for k, model in enumerate(("RGL-NET", "B-DGL")):
         vals = [per[model, n] for n in names.values()]
         ax.bar(onp.arange(len(names)) + 0.4 * k, [onp.nanmean(v) for v in vals], 0.4,
@@ -2455,11 +2450,7 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
 def timed(fn, repeats):
     """(median, min, max) seconds of fn() over `repeats` runs, after one warm-up run."""
     fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
+    times = timeit.repeat(fn, "gc.enable()", number=1, repeat=repeats)   # perf_counter, garbage collection on
     return float(onp.median(times)), min(times), max(times)
 
 
@@ -2767,8 +2758,7 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
 
 def plot_losses(path, history):
     """loss.png: training loss (and its running mean) and validation loss against step."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = pyplot().subplots(figsize=(6, 3.5))
     tr = onp.array(history["train"])
     ax.plot(tr[:, 0], tr[:, 1], lw=0.5, alpha=0.4, label="train (per step)")
     k = max(1, len(tr) // 20)

@@ -2319,7 +2319,7 @@ def exp_missing(ex, res):
 
 
 def exp_subparts(ex, res):
-    names, per = {0: "seat", 1: "back", 2: "leg", 3: "arm", 4: "stretcher"}, {}
+    names, per = {v: k for k, v in CHAIR_IDS.items()}, {}
     for model in ("RGL-NET", "B-DGL"):
         for seed in ex.seeds:
             params, config, test = load_cell(ex, model, "Chair", seed)
@@ -2772,11 +2772,11 @@ def plot_losses(path, history):
     save_figure(fig, path)
 
 
-def results_table(rows, key="best"):
+def results_table(rows):
     """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
     lines = ["| model | SCD | PA (%) | PA pooled (%) | CA (%) |", "|---|---|---|---|---|"]
     for name, r in rows:
-        m = r[key]
+        m = r["best"]
         lines.append(f"| {name} | {m['SCD']:.4f} | {m['PA_per_shape']:.1f} | {m['PA_pooled']:.1f} | {m['CA']:.1f} |")
     return "\n".join(lines)
 

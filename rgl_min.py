@@ -898,10 +898,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
     rng, parts = onp.random.default_rng(seed), []
     for k in range(0, stop, batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        if predict is None:
-            poses = predict_samples(params, batch, config, sample_noise(rng, config, samples, batch))
-        else:
-            poses = predict(batch)[None]
+        poses = (predict_samples(params, batch, config, sample_noise(rng, config, samples, batch)) if predict is None
+                 else predict(batch)[None])
         parts.append(sample_metrics(poses, batch, protocol, config))
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
@@ -1242,10 +1240,8 @@ def order_parts(shape, method="stored", seed=0):
 
 def select_parts(shape, keep):
     """The shape record restricted (and reordered) to the part indices `keep`."""
-    out = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")}
-    out["contact_points"] = shape["contact_points"][keep][:, keep]
-    out["shape_id"] = shape["shape_id"]
-    return out
+    return {**{k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")},
+            "contact_points": shape["contact_points"][keep][:, keep], "shape_id": shape["shape_id"]}
 
 
 def drop_smallest_parts(shape, fraction):
@@ -2531,10 +2527,8 @@ def run_bench(repeats=3, paper=True):
 
 
 def bench_table(rows):
-    lines = ["| what | median (s) | min | max |", "|---|---|---|---|"]
-    for what, r in rows:
-        lines.append(f"| {what} | " + (" | ".join(f"{t:.4f}" for t in r) if isinstance(r, tuple) else f"{r} | | ") + " |")
-    return "\n".join(lines)
+    return "\n".join(["| what | median (s) | min | max |", "|---|---|---|---|"] + [
+        f"| {what} | " + (" | ".join(f"{t:.4f}" for t in r) if isinstance(r, tuple) else f"{r} | | ") + " |" for what, r in rows])
 
 
 # ======================================================================================

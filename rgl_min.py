@@ -445,8 +445,8 @@ def gru_cell(p, x, h):
 def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
 
-        forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eqs. 5, 7)
-        backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eqs. 6, 8)
+        forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
+        backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
     both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one
     cell). A padded part leaves the state alone, as PyTorch's packed sequences do, so
     each shape's backward walk starts at its own last part n.

@@ -1826,12 +1826,12 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose
     features of each class of equivalent parts, and without gradient the part features of
     the edge messages, are max-pooled into one. -> m [B, P, F]."""
-    geo, valid, odd = batch["geo_part_ids"], batch["part_valids"], t % 2 == 1
-    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid) if odd else v)
-    if t == 0:
-        return aggregate_messages(e, onp.ones(e.shape[:3], getval(v).dtype), valid)
-    feats = pose_features(p["f_feat"], pose)
-    return aggregate_messages(e, relation_weights(p[f_rel], pool_equivalent(feats, geo, valid) if odd else feats), valid)
+    geo, valid = batch["geo_part_ids"], batch["part_valids"]
+    if t % 2 == 0:                                             # even iterations: graph_message itself
+        return graph_message(p, v, pose, valid, t)
+    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid))
+    feats = pool_equivalent(pose_features(p["f_feat"], pose), geo, valid)
+    return aggregate_messages(e, relation_weights(p[f_rel], feats), valid)
 
 
 def table2_iterations(params, batch, config, z):

@@ -2008,29 +2008,31 @@ ABLATIONS = {  # Tables 2-4 vary the full RGL-NET (with min-of-N), as the paper'
     "without L_s": (dict(w_shape=0.0), "stored"), "without L_t": (dict(w_trans=0.0), "stored"),
     "without L_r": (dict(w_rot=0.0), "stored"), "stored (top-to-bottom)": ({}, "stored"),
     **{o: ({}, o) for o in ("volume", "group-connectivity", "part-connectivity", "central-connectivity", "random")}}
+RECIPES = {  # name -> the release's switches turned back to the paper's (None: the paper recipe, no switch)
+    "paper recipe": None, "release recipe": (), "release, shared as the paper": ("shared",),
+    "release, training as the paper": ("matching", "shape_loss", "mon_batch", "no_clip")}
 SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
     "B-Global": (dict(model="global"), "stored"), "B-LSTM": (dict(model="lstm"), "stored"),
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
-    "paper recipe": (MON, "stored"), "release recipe": ({**MON, "release": tuple(RELEASE_SWITCHES)}, "stored"),
-    **{f"release, {k} as the paper": ({**MON, "release": tuple(x for x in RELEASE_SWITCHES if x != k)}, "stored")
-       for k in RELEASE_SWITCHES},
-}
-RECIPES = ["paper recipe", "release recipe"] + [f"release, {k} as the paper" for k in RELEASE_SWITCHES]
+    **{n: ({**MON, **({} if back is None else {"release": tuple(s for s in RELEASE_SWITCHES if s not in back)})}, "stored")
+       for n, back in RECIPES.items()}}
 TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
-          "table4": (list(PAPER["table4"]), ("Chair",))}
+          "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",))}
 CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
     "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1]], ("SCD", "PA", "CA")),
     "table2": ([("complete", v) for v in TABLES["table2"][0][1:]], ("PA", "CA")),
     "table3": ([(b, "without L_t") for b in ("all losses", "without L_s", "without L_r")], ("PA", "CA")),
     "table4": ([(TABLES["table4"][0][0], o) for o in TABLES["table4"][0][1:]] +
-               [(o, "random") for o in TABLES["table4"][0][1:-1]], ("PA", "CA"))}
+               [(o, "random") for o in TABLES["table4"][0][1:-1]], ("PA", "CA")),
+    "recipes": ([(n, "release recipe") for n in RECIPES if n != "release recipe"], ("PA", "CA"))}  # not the paper's
 EXPERIMENT_COUNTS = {"Chair": 430, "Table": 430, "Lamp": 430}   # 70/10/20: 301 train, 86 test shapes each
 PROTOCOLS = ("paper", "release")
 RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sample per batch of 4
 NOISE_DIMS, FRACTIONS = (0, 16, 32, 64), (0.0, 0.2, 0.4, 0.6)
+VERDICTS = ("agrees", "disagrees", "cannot tell")
 
 
 # What every experiment shares: where, how long, which seeds and data, the base config.
@@ -2079,17 +2081,11 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
         z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
         poses = forward(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
         final = poses[-1].reshape((samples, -1) + poses[-1].shape[1:])     # [E, B, P, 7]
-        m = sample_metrics(final, batch, "paper", config)
-        out.append({"paper": m, "release": sample_metrics(final, batch, "release", config)})
+        out.append({p: sample_metrics(final, batch, p, config) for p in PROTOCOLS})
         if loss:
             lt, lr, ls = assembly_losses(poses, tiled, config)
-            m["loss"] = (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)
+            out[-1]["paper"]["loss"] = (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
-
-
-def needed_by(ex, section, out, seed):
-    """Whether the cell in folder `out` is one the section reads."""
-    return out in {cell_dir(ex, n, c, seed) for n in SECTIONS[section][1] for c in SECTIONS[section][2]}
 
 
 def run_cell(job):
@@ -2101,11 +2097,11 @@ def run_cell(job):
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0 = time.time()
-    train_s = list(cached_split(ex.data_dir, category, "train", config.n_points, seed))
-    params, _ = train(config, train_s, [], out, seed, order, log_every=10 ** 9)
-    t1 = time.time()
-    test, noise, missing = (list(cached_split(ex.data_dir, category, "test", config.n_points, seed)),
-                            needed_by(ex, "noise", out, seed), needed_by(ex, "missing", out, seed))
+    params, _ = train(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
+                      seed, order, log_every=10 ** 9)
+    t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
+    noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
+                      for s in ("noise", "missing"))
     best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS}
     res = sample_results(params, test, config, seed, order, loss=noise)
     result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
@@ -2132,7 +2128,7 @@ def run_cells(jobs, workers):
 
 
 def mean_std(values, digits=1):
-    return f"{onp.mean(values):.{digits}f} ± {onp.std(values):.{digits}f}"
+    return f"{onp.nanmean(values):.{digits}f} ± {onp.nanstd(values):.{digits}f}"
 
 
 def figure(m, metric, protocol="release"):
@@ -2165,26 +2161,26 @@ def paired(a, b, stat, n=2000, seed=0):
     return float(stat(A).mean()), float(stat(B).mean()), float(lo), float(hi)
 
 
-def claim_row(what, category, metric, paper, a, b, stat):
+def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
     """(verdict, markdown row) of one claim: the paper has a ahead of b on metric (paper: its
-    two numbers, or a phrase). Verdict from the paired 95 % interval of a's lead."""
+    two numbers, or a phrase). Verdict from the paired 95 % interval of a's lead, in words
+    (above 0, below 0, holds 0)."""
     ma, mb, lo, hi = paired(a, b, stat)
     lead, lo, hi = (mb - ma, -hi, -lo) if metric == "SCD" else (ma - mb, lo, hi)   # SCD: lower is better
-    verdict = "agrees" if lo > 0 else "disagrees" if hi < 0 else "cannot tell"
+    verdict = words[0] if lo > 0 else words[1] if hi < 0 else words[2]
     f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.1f}").format
     paper = paper if isinstance(paper, str) else f"{paper[0]} vs {paper[1]}"
     return verdict, (f"| {what} | {category} | {metric} | {paper} | {f(ma)} vs {f(mb)} | "
                      f"{f(lead)} [{f(lo)}, {f(hi)}] | {verdict} |")
 
 
-def claims_table(claims):
-    """The report's first table: every claim tested, with the counts of each verdict."""
-    count = {v: sum(c[0] == v for c in claims) for v in ("agrees", "disagrees", "cannot tell")}
-    return ("## The paper's claims, tested\n\n" + ", ".join(f"{n} {v}" for v, n in count.items()) +
-            f" (of {len(claims)}). Lead: how far the paper's better setting is ahead here (positive: as in the "
-            "paper; for SCD, lower is better), with its 95 % paired bootstrap interval over the test shapes and "
-            "seeds. agrees: the interval is above 0; disagrees: below 0; cannot tell: it holds 0.\n\n"
-            "| claim (paper: first ahead) | category | metric | paper | here | lead [95 % interval] | verdict |\n"
+def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS):
+    """A table of paired comparisons, with the count of each verdict (the report's first table: the claims)."""
+    count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
+    return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far the first setting is ahead here (positive: "
+            "ahead; for SCD, lower is better), with its 95 % paired bootstrap interval over the test shapes and seeds. "
+            f"{words[0]}: the interval is above 0; {words[1]}: below 0; {words[2]}: it holds 0.\n\n"
+            f"| {first} | category | metric | paper | here | lead [95 % interval] | verdict |\n"
             "|---|---|---|---|---|---|---|\n" + "\n".join(c[1] for c in claims))
 
 
@@ -2210,17 +2206,15 @@ def figure_lines(path, xs, series, xlabel, ylabel):
     save_figure(fig, path)
 
 
-def init_tree_decoder(rng, n_in, config, degrees=(4, 8, 16), width=64):
-    """A TreeGCN-style decoder: each level branches every node into `degree` children."""
-    dims = (n_in,) + (width,) * len(degrees)
-    return {"branch": [init_linear(rng, a, b * d, config.dtype) for a, b, d in zip(dims[:-1], dims[1:], degrees)],
-            "root": [init_linear(rng, n_in, b, config.dtype) for b in dims[1:]],
-            "out": init_linear(rng, width, 3, config.dtype)}
+def markdown(head, rows):
+    """A markdown table: head [columns], rows [[cells]]."""
+    return "\n".join("| " + " | ".join(map(str, r)) + " |" for r in [head, ["---"] * len(head)] + rows)
 
 
 def tree_decoder(params, code):
-    """Shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level: children = branch(parent)
-    plus a term from the root (TreeGCN's ancestor term, kept to the root), leaky ReLU."""
+    """A TreeGCN-style decoder: shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level:
+    children = branch(parent) plus a term from the root (TreeGCN's ancestor term, kept to the
+    root), leaky ReLU."""
     nodes = code[:, None, :]                                   # [B, 1, C]
     for branch, root in zip(params["branch"], params["root"]):
         B, n, _ = nodes.shape
@@ -2237,11 +2231,13 @@ def shape_code(params, batch, config):
     return onp.concatenate([h[0], h[1]], axis=1)
 
 
-def train_recovery(params, config, train_s, steps, seed, points=512):
+def train_recovery(params, config, train_s, steps, seed, points=512, degrees=(4, 8, 16), width=64):
     """Train the tree decoder (assembly network frozen) with the shape Chamfer loss."""
-    rng = onp.random.default_rng(seed)
-    dec = init_tree_decoder(rng, 2 * config.hidden_dim, config)
-    flat, unflatten = flatten(dec)
+    rng, dims = onp.random.default_rng(seed), (2 * config.hidden_dim,) + (width,) * len(degrees)
+    flat, unflatten = flatten({"branch": [init_linear(rng, a, b * d, config.dtype)
+                                          for a, b, d in zip(dims[:-1], dims[1:], degrees)],
+                               "root": [init_linear(rng, dims[0], b, config.dtype) for b in dims[1:]],
+                               "out": init_linear(rng, width, 3, config.dtype)})
     opt, adam_config = adam_init(flat), dataclasses.replace(config, lr=1e-3)
     step_grad = grad(lambda x, code, target: np.mean(chamfer(tree_decoder(unflatten(x), code), target)))
     for step in range(steps):
@@ -2260,20 +2256,17 @@ def whole_shape(batch, points, rng):
     return onp.stack([world[b][rng.choice(onp.flatnonzero(valid[b]), points)] for b in range(B)])
 
 
-def exp_tables(key, ex, res):
+def exp_tables(key, ex, res, words=VERDICTS):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
-    names, cats = TABLES[key]
-    paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
+    (names, cats), (pairs, metrics) = TABLES[key], CLAIMS[key]
+    paper = lambda n, c: PAPER.get(key, {}).get((n, c), PAPER.get(key, {}).get(n, ("-",) * 3))
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
-    rows = [f"| {n} | {c} | " + " | ".join(cell(n, c, m, p) for m, p in cols) + " | {} / {} / {} |".format(*paper(n, c))
-            for n in names for c in cats]
-    pairs, metrics = CLAIMS[key]
+    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ["{} / {} / {}".format(*paper(n, c))] for n in names for c in cats]
     claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
-                        per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m))
+                        per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m), words)
               for a, b in pairs for c in cats for m in metrics]
-    return ("| setting | category | SCD | PA (%) | CA (%) | CA, Eq. 17 (%) | paper SCD / PA / CA |\n"
-            "|---|---|---|---|---|---|---|\n" + "\n".join(rows)), claims
+    return markdown(["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)", "paper SCD / PA / CA"], rows), claims
 
 
 def exp_noise(ex, res):
@@ -2283,11 +2276,11 @@ def exp_noise(ex, res):
     figure_lines(ex.root / "noise.png", NOISE_DIMS, {"V_E of the loss": [[onp.mean(v[k]["ve"]) for v in ve.values()]
                                                                         for k in range(len(ex.seeds))]},
                  "noise dimension", "V_E (best minus worst loss)")
-    rows = [f"| {d} | {fig(d, 'PA', 'release')} | {fig(d, 'CA', 'release')} | {fig(d, 'CA', 'paper')} | "
-            f"{mean_std([onp.mean(v['ve']) for v in ve[d]], 4)} |" for d in NOISE_DIMS]
+    rows = [[d, fig(d, "PA", "release"), fig(d, "CA", "release"), fig(d, "CA", "paper"),
+             mean_std([onp.mean(v["ve"]) for v in ve[d]], 4)] for d in NOISE_DIMS]
     claims = [claim_row(f"noise: V_E at {hi} vs {lo}", "Chair", "V_E", "more noise, larger V_E", ve[hi], ve[lo],
                         lambda m: m["ve"].mean(-1)) for lo, hi in zip(NOISE_DIMS, NOISE_DIMS[1:])]
-    return ("| noise dim | PA (%) | CA (%) | CA, Eq. 17 (%) | V_E of the loss |\n|---|---|---|---|---|\n" + "\n".join(rows) +
+    return (markdown(["noise dim", "PA (%)", "CA (%)", "CA, Eq. 17 (%)", "V_E of the loss"], rows) +
             "\n\n![noise](noise.png)\n\nV_E (Eq. 18, `variability`): per test chair, the largest minus the smallest "
             "training loss (Eq. 11's term) among its 10 samples, as the paper measures it; mean over chairs. Noise "
             "widths are scaled to the tiny hidden width H = 64 (the paper's 0 / 32 / 128 / 256 are for H = 256); "
@@ -2304,31 +2297,43 @@ def exp_missing(ex, res):
                  "parts removed (%)", "PA (%), best of 10")
     params, config, test = load_cell(ex, "RGL-NET", "Chair", ex.seeds[0])
     plot_grid(ex.root / "missing_example.png", assembly_rows(params, [drop_smallest_parts(test[0], 0.4)], config))
-    rows = [f"| {n} | {m}{', Eq. 17' if p == 'paper' else ''} | " + " | ".join(mean_std(fig(n, f, m, p)) for f in FRACTIONS)
-            + " |" for n in ("RGL-NET", "B-DGL") for m, p in (("PA", "release"), ("CA", "release"), ("CA", "paper"))]
+    rows = [[n, m + (", Eq. 17" if p == "paper" else "")] + [mean_std(fig(n, f, m, p)) for f in FRACTIONS]
+            for n in ("RGL-NET", "B-DGL") for m, p in (("PA", "release"), ("CA", "release"), ("CA", "paper"))]
     claims = [claim_row(f"missing {100 * f:.0f} %: RGL-NET vs B-DGL", "Chair", "PA", "RGL-NET stays ahead",
                         best["RGL-NET", f, "release"], best["B-DGL", f, "release"], functools.partial(figure, metric="PA"))
               for f in FRACTIONS[1:]]
-    return ("| model | metric (%) | " + " | ".join(f"{100 * f:.0f} % removed" for f in FRACTIONS) + " |\n|---|---" +
-            "|---" * len(FRACTIONS) + "|\n" + "\n".join(rows) + "\n\n![missing](missing.png) ![example](missing_example.png)"
-            "\n\nThe smallest groups of equivalent parts removed (drop_smallest_parts); PA counts the remaining parts."), claims
+    return (markdown(["model", "metric (%)"] + [f"{100 * f:.0f} % removed" for f in FRACTIONS], rows) +
+            "\n\n![missing](missing.png) ![example](missing_example.png)\n\nThe smallest groups of equivalent parts "
+            "removed (drop_smallest_parts); PA counts the remaining parts."), claims
+
+
+def class_counts(pred, gt, batch, k, mirrors=None):
+    """Eqs. 16-17 for the parts i of semantic class k: (parts right, parts, contacts kept, contacts).
+    A contact (i, j) counts for the class of i, so one between two classes counts for both."""
+    mine = (batch["part_ids"] == k) * batch["part_valids"]       # [B, P]
+    contacts = batch["contact_points"].copy()
+    contacts[..., 0] *= mine[:, :, None]
+    kept, pairs = contact_counts(pred, contacts, batch["part_valids"], mirrors=mirrors)
+    return part_correct(pred, gt, batch["part_pcs"], mine).sum(), mine.sum(), kept.sum(), pairs.sum()
 
 
 def exp_subparts(ex, res):
-    names, per = {v: k for k, v in CHAIR_IDS.items()}, {}
-    for model in ("RGL-NET", "B-DGL"):
+    """PA and CA (both protocols) per semantic class of the synthetic chairs, one sample per test shape."""
+    names, models, per = {v: k for k, v in CHAIR_IDS.items()}, ("RGL-NET", "B-DGL"), {}
+    for model in models:
         for seed in ex.seeds:
             params, config, test = load_cell(ex, model, "Chair", seed)
             batch = make_batch(test, max_parts=config.max_parts, dtype=config.dtype)
             pred = predict_samples(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))[0]
             gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
-            right = placed_part_chamfer(pred, gt, batch["part_pcs"]) < 0.01
             for k, n in names.items():
-                sel = (batch["part_ids"] == k) & (batch["part_valids"] > 0)
-                per.setdefault((model, n), []).append(100 * right[sel].mean() if sel.any() else onp.nan)
+                for metric, mirrors in (("CA", RELEASE_MIRRORS), ("CA, Eq. 17", None)):
+                    right, parts, kept, pairs = class_counts(pred, gt, batch, k, mirrors)
+                    per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
+                per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
     fig, ax = pyplot().subplots(figsize=(5.5, 3))
-    for k, model in enumerate(("RGL-NET", "B-DGL")):
-        vals = [per[model, n] for n in names.values()]
+    for k, model in enumerate(models):
+        vals = [per[model, n, "PA"] for n in names.values()]
         ax.bar(onp.arange(len(names)) + 0.4 * k, [onp.nanmean(v) for v in vals], 0.4,
                yerr=[onp.nanstd(v) for v in vals], label=model, capsize=3)
     ax.set_xticks(onp.arange(len(names)) + 0.2, list(names.values()))
@@ -2336,9 +2341,12 @@ def exp_subparts(ex, res):
     ax.legend()
     fig.tight_layout()
     save_figure(fig, ex.root / "subparts.png")
-    rows = [f"| {m} | " + " | ".join(mean_std(per[m, n]) for n in names.values()) + " |" for m in ("RGL-NET", "B-DGL")]
-    return ("| model | " + " | ".join(names.values()) + " |\n|---|" + "---|" * len(names) + "\n" + "\n".join(rows) +
-            "\n\n![subparts](subparts.png)\n\nPA per semantic class of the synthetic chairs (one sample per shape)."), []
+    rows = [[m, metric] + [mean_std(per[m, n, metric]) for n in names.values()]
+            for m in models for metric in ("PA", "CA", "CA, Eq. 17")]
+    return (markdown(["model", "metric (%)"] + list(names.values()), rows) + "\n\n![subparts](subparts.png)\n\n"
+            "Per semantic class of the synthetic chairs, one sample per shape: PA over the class's parts (equivalent "
+            "parts matched), CA over the contacts of the class's parts (a contact between two classes counts for "
+            "both), with the release's five mirror candidates (CA) and as Eq. 17 writes it."), []
 
 
 def exp_recovery(ex, res):
@@ -2374,39 +2382,33 @@ def exp_qualitative(ex, res):
 
 
 def exp_recipes(ex, res):
-    """Paper reading vs release reading: both recipes, and the release recipe with each
-    switch turned back to the paper's, under both test protocols."""
-    rows = []
-    for name in RECIPES:
-        runs = []
-        for seed in ex.seeds:
-            params, config, test = load_cell(ex, name, "Chair", seed)
-            runs.append([evaluate(params, test, config, 10, protocol, seed, min(4, len(test)))["best"][k]
-                         for protocol in ("paper", "release") for k in ("PA", "CA")])
-        rows.append(f"| {name} | " + " | ".join(mean_std(col) for col in onp.array(runs).T) + " |")
-    return ("| setting (Chair) | PA paper (%) | CA paper (%) | PA release (%) | CA release (%) |\n|---|---|---|---|---|\n"
-            + "\n".join(rows) + "\n\nThe release recipe is `train --recipe release` (RELEASE_SWITCHES, README); each "
-            "\"as the paper\" row turns one switch back. Protocol paper scores every test shape; release, as B-DGL's "
-            "test code, batches of 4 with drop_last."), []
+    """Paper reading vs release reading. The paper claims nothing about the release's reading,
+    so its paired comparisons stay in this section, out of the claims table."""
+    table, rows = exp_tables("recipes", ex, res, ("first ahead", "second ahead", "cannot tell"))
+    return (table + "\n\n#" + claims_table(rows, "Paired: each reading against the release recipe", "comparison",
+                                           ("first ahead", "second ahead", "cannot tell")) +
+            "\n\nThe release recipe is `train --recipe release` (RELEASE_SWITCHES, README); \"shared as the paper\" "
+            "turns back f_feat and f_concat per iteration, \"training as the paper\" the switches of the loss and the "
+            "optimiser (matching, shape_loss, mon_batch, no_clip). The paper recipe is the RGL-NET cell."), []
 
 
 SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
-    **{k: (functools.partial(exp_tables, k), names, cats) for k, (names, cats) in TABLES.items()},
+    **{k: (functools.partial(exp_tables, k), *TABLES[k]) for k in PAPER},
     "noise": (exp_noise, [f"noise {d}" for d in NOISE_DIMS], ("Chair",)),
     "missing": (exp_missing, ["RGL-NET", "B-DGL"], ("Chair",)),
     "subparts": (exp_subparts, ["RGL-NET", "B-DGL"], ("Chair",)),
     "recovery": (exp_recovery, ["RGL-NET"], ("Chair",)),
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
-    "recipes": (exp_recipes, RECIPES, ("Chair",))}
+    "recipes": (exp_recipes, *TABLES["recipes"])}
 EXPERIMENTS = tuple(SECTIONS)
 
 
 def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None):
     """Train every cell the chosen experiments need (cached), then write REPORT.md and figures.
     Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts)."""
-    root, t0 = pathlib.Path(root), time.time()
+    root, t0, counts = pathlib.Path(root), time.time(), counts or EXPERIMENT_COUNTS
     root.mkdir(parents=True, exist_ok=True)
-    data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts or EXPERIMENT_COUNTS)
+    data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts)
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
     jobs = sorted({(ex, n, c, s) for e in only for n in SECTIONS[e][1] for c in SECTIONS[e][2] for s in seeds},
                   key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
@@ -2419,8 +2421,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
         claims += rows
         sections.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
     tests = {c: len(r["release"]["scd"]) for (_, c, _), r in sorted(res.items())}
-    data = (f"generated by make-data's write_dataset (seed 0, {dict(counts or EXPERIMENT_COUNTS)} shapes) in "
-            f"{made['seconds']:.0f} s, {made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
+    data = (f"generated by make-data's write_dataset (seed 0, {dict(counts)} shapes) in {made['seconds']:.0f} s, "
+            f"{made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
             f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
@@ -2431,8 +2433,7 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
             "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "
             "candidates and the best sample per batch of 4. \"CA, Eq. 17\" is the paper's protocol (no mirrors, "
             "best sample per shape). The data differ from PartNet: compare orderings, not values.")
-    train_time = sum(r["seconds"] for r in done.values())
-    reused = sum(bool(r.get("reused")) for r in done.values())
+    train_time, reused = sum(r["seconds"] for r in done.values()), sum(bool(r.get("reused")) for r in done.values())
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
             f"in {workers} processes, {train_time / len(done):.0f} s per run).")

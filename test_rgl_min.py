@@ -1415,7 +1415,9 @@ def test_experiment_runner_writes_every_section(tmp_path):
     for section in R.EXPERIMENTS:
         assert f"## {section}\n" in report
     assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
-    assert "| release, dropout as the paper |" in report
+    assert "| release, training as the paper | Chair |" in report and "| comparison | category |" in report
+    assert "| paper recipe vs release recipe | Chair | PA | - vs - |" in report.replace("recipes: ", "")
+    assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
     assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
     noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
     assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
@@ -2061,7 +2063,7 @@ def test_figure_is_summarise_vectorised():
 
 
 def test_every_claim_is_the_papers_direction():
-    for key, (pairs, metrics) in R.CLAIMS.items():
+    for key, (pairs, metrics) in [(k, v) for k, v in R.CLAIMS.items() if k in R.PAPER]:   # recipes: no claim
         for a, b, c, m in [(a, b, c, m) for a, b in pairs for c in R.TABLES[key][1] for m in metrics]:
             k, (pa, pb) = "SCD PA CA".split().index(m), [R.PAPER[key].get((n, c), R.PAPER[key].get(n)) for n in (a, b)]
             assert (pa[k] < pb[k]) if m == "SCD" else (pa[k] > pb[k]), (key, a, b, c, m)
@@ -2096,3 +2098,26 @@ def test_dense_layer_primitives_equal_the_plain_layers():
     rev_check(lambda a: R.take_rows(a, onp.array([[4, 0], [4, 41]])), x.reshape(-1, 5))
     xs = rng.normal(size=(5, 7, 5))
     onp.testing.assert_array_equal(R.argmax_points(xs, W, block=50), R.argmax_points(xs, W))   # 1 part per block
+
+
+def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
+    batch = R.make_batch(micro_data[:4], max_parts=MICRO_TRAIN.max_parts, dtype="float64")
+    pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
+                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
+    gt = batch["part_poses"]
+    for mirrors in (None, R.RELEASE_MIRRORS):
+        per = onp.array([R.class_counts(pred, gt, batch, k, mirrors) for k in R.CHAIR_IDS.values()])
+        kept, pairs = R.contact_counts(pred, batch["contact_points"], batch["part_valids"], mirrors=mirrors)
+        assert per[:, 2].sum() == kept.sum() and per[:, 3].sum() == pairs.sum() > 0   # every contact once per end
+        assert per[:, 0].sum() == R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"]).sum()
+        assert per[:, 1].sum() == batch["part_valids"].sum()
+    right, parts, kept, pairs = R.class_counts(gt, gt, batch, R.CHAIR_IDS["leg"])
+    assert right == parts > 0 and kept == pairs > 0                     # the ground truth places every leg right
+
+
+def test_recipe_settings_turn_back_the_named_switches():
+    release = lambda n: R.cell_config(R.Study(None, 1, (0,), "", R.Config.tiny()), n).release
+    assert release("paper recipe") == () and release("release recipe") == tuple(R.RELEASE_SWITCHES)
+    assert set(R.RELEASE_SWITCHES) - set(release("release, shared as the paper")) == {"shared"}
+    assert set(R.RELEASE_SWITCHES) - set(release("release, training as the paper")) == {"matching", "shape_loss",
+                                                                                         "mon_batch", "no_clip"}

@@ -2057,8 +2057,7 @@ def cached_split(data_dir, category, split, n_points, seed):
 
 
 def experiment_data(root, counts):
-    """make-data's generator (write_dataset, seed 0), run once per run folder and reused:
-    -> (its folder, {"seconds", "MB"} of the generation)."""
+    """make-data's generator (seed 0), once per run folder: -> (its folder, {"seconds", "MB"} it took)."""
     data = root / ("data_" + "_".join(f"{c}{n}" for c, n in counts.items()))
     if not (data / "made.json").is_file():
         t0 = time.time()
@@ -2069,11 +2068,9 @@ def experiment_data(root, counts):
 
 
 def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=False, samples=10, batch_size=16):
-    """Every noise sample of every shape (its smallest parts dropped first), one batched pass
-    per batch_size shapes, in the part order the cell was trained with: {"paper", "release":
-    sample_metrics of each protocol, every array [E, B]}; with loss, "paper" also holds each
-    sample's training loss (Eq. 11's term, summed over the iterations). Both protocols score
-    the same prediction, each with its own matching and rules (sample_metrics)."""
+    """Every noise sample of every shape (smallest parts dropped first), one batched pass per batch_size
+    shapes in the cell's part order, both protocols scoring the same prediction: {"paper", "release":
+    sample_metrics, arrays [E, B]}; with loss, "paper" also holds each sample's Eq. 11 term."""
     rng, out = onp.random.default_rng(seed), []
     for k in range(0, len(shapes), batch_size):
         batch = make_batch([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order,
@@ -2089,9 +2086,8 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
 
 
 def run_cell(job):
-    """Train one cell (or reuse its result) and evaluate it once on every test shape; -> its
-    result: per test shape, the best of 10 samples under both protocols, and for the cells the
-    noise and missing sections read, each sample's loss and the best of 10 with parts removed."""
+    """Train one cell (or reuse its result), evaluate it once on every test shape: the best of 10 samples
+    under both protocols, and where the noise / missing sections read it, each sample's loss / parts removed."""
     ex, name, category, seed = job
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
     if (out / "result.json").is_file():
@@ -2112,9 +2108,8 @@ def run_cell(job):
 
 
 def run_cells(jobs, workers):
-    """Run the cells, two processes at a time on this 2-core machine; -> results in order.
-    Each process starts afresh with one BLAS thread: two processes of two threads each on
-    two cores ran a training step at half the speed."""
+    """Run the cells, `workers` processes at a time, each with one BLAS thread (two processes of two
+    threads on this 2-core machine ran a training step at half the speed); -> results in order."""
     if workers <= 1:
         return [run_cell(j) for j in jobs]
     saved = dict(os.environ)
@@ -2132,8 +2127,8 @@ def mean_std(values, digits=1):
 
 
 def figure(m, metric, protocol="release"):
-    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA
-    (per shape under "paper", pooled under "release"), CA (pooled contacts). -> [...]."""
+    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA (per shape
+    under "paper", pooled under "release"), CA (pooled contacts). -> [...]."""
     m = {k: onp.asarray(v, float) for k, v in m.items()}
     if metric == "SCD":
         return m["scd"].mean(-1)
@@ -2149,10 +2144,9 @@ def stack(dicts):
 
 
 def paired(a, b, stat, n=2000, seed=0):
-    """Paired bootstrap: a, b are per-seed lists of dicts of per-shape arrays [B] on the same
-    shapes; stat maps [..., B] -> [...]. -> (mean over seeds of stat(a), of stat(b), and the
-    95 % interval of their difference). Each of the n resamples draws seeds with replacement,
-    then shapes with replacement within each drawn seed, the same for a and b."""
+    """Paired bootstrap: a, b are per-seed lists of dicts of per-shape arrays [B] on the same shapes; stat
+    maps [..., B] -> [...]. -> (mean of stat(a), of stat(b), 95 % interval of their difference). Each of the
+    n resamples draws seeds with replacement, then shapes within each drawn seed, the same for a and b."""
     rng, A, B = onp.random.default_rng(seed), stack(a), stack(b)
     S, n_shapes = next(iter(A.values())).shape
     s, i = rng.integers(S, size=(n, S, 1)), rng.integers(n_shapes, size=(n, S, n_shapes))
@@ -2162,16 +2156,14 @@ def paired(a, b, stat, n=2000, seed=0):
 
 
 def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
-    """(verdict, markdown row) of one claim: the paper has a ahead of b on metric (paper: its
-    two numbers, or a phrase). Verdict from the paired 95 % interval of a's lead, in words
-    (above 0, below 0, holds 0)."""
+    """(verdict, table row) of one claim, a ahead of b on metric (paper: its two numbers, or a phrase);
+    the verdict in words: a's paired 95 % interval above 0, below 0, or holding 0."""
     ma, mb, lo, hi = paired(a, b, stat)
     lead, lo, hi = (mb - ma, -hi, -lo) if metric == "SCD" else (ma - mb, lo, hi)   # SCD: lower is better
     verdict = words[0] if lo > 0 else words[1] if hi < 0 else words[2]
     f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.1f}").format
     paper = paper if isinstance(paper, str) else f"{paper[0]} vs {paper[1]}"
-    return verdict, (f"| {what} | {category} | {metric} | {paper} | {f(ma)} vs {f(mb)} | "
-                     f"{f(lead)} [{f(lo)}, {f(hi)}] | {verdict} |")
+    return verdict, [what, category, metric, paper, f"{f(ma)} vs {f(mb)}", f"{f(lead)} [{f(lo)}, {f(hi)}]", verdict]
 
 
 def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS):
@@ -2179,9 +2171,9 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
     return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far the first setting is ahead here (positive: "
             "ahead; for SCD, lower is better), with its 95 % paired bootstrap interval over the test shapes and seeds. "
-            f"{words[0]}: the interval is above 0; {words[1]}: below 0; {words[2]}: it holds 0.\n\n"
-            f"| {first} | category | metric | paper | here | lead [95 % interval] | verdict |\n"
-            "|---|---|---|---|---|---|---|\n" + "\n".join(c[1] for c in claims))
+            f"{words[0]}: the interval is above 0; {words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
+            markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"],
+                     [c[1] for c in claims]))
 
 
 def per_seed(ex, res, name, category, protocol="release"):
@@ -2195,11 +2187,12 @@ def load_cell(ex, name, category, seed):
 
 
 def figure_lines(path, xs, series, xlabel, ylabel):
-    """A line plot with error bars: series is {label: [per-seed lists over xs]}."""
+    """A line plot with error bars (mean ± std over seeds): series is {label: [per-seed lists over xs]}."""
     fig, ax = pyplot().subplots(figsize=(5, 3.2))
     for label, runs in series.items():
         runs = onp.array(runs)
-        ax.errorbar(xs, runs.mean(0), runs.std(0), marker="o", capsize=3, label=label)
+        ax.errorbar(xs, onp.nanmean(runs, 0), onp.nanstd(runs, 0), marker="o", capsize=3, label=label,
+                    ls="" if isinstance(xs[0], str) else "-")           # categories: points, not lines
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.legend()
     fig.tight_layout()
@@ -2262,11 +2255,13 @@ def exp_tables(key, ex, res, words=VERDICTS):
     paper = lambda n, c: PAPER.get(key, {}).get((n, c), PAPER.get(key, {}).get(n, ("-",) * 3))
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
-    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ["{} / {} / {}".format(*paper(n, c))] for n in names for c in cats]
+    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ["{} / {} / {}".format(*paper(n, c))]
+            for n in names for c in cats]
     claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
                         per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m), words)
               for a, b in pairs for c in cats for m in metrics]
-    return markdown(["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)", "paper SCD / PA / CA"], rows), claims
+    head = ["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)", "paper SCD / PA / CA"]
+    return markdown(head, rows), claims
 
 
 def exp_noise(ex, res):
@@ -2331,16 +2326,8 @@ def exp_subparts(ex, res):
                     right, parts, kept, pairs = class_counts(pred, gt, batch, k, mirrors)
                     per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
                 per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
-    fig, ax = pyplot().subplots(figsize=(5.5, 3))
-    for k, model in enumerate(models):
-        vals = [per[model, n, "PA"] for n in names.values()]
-        ax.bar(onp.arange(len(names)) + 0.4 * k, [onp.nanmean(v) for v in vals], 0.4,
-               yerr=[onp.nanstd(v) for v in vals], label=model, capsize=3)
-    ax.set_xticks(onp.arange(len(names)) + 0.2, list(names.values()))
-    ax.set_ylabel("PA (%), one sample")
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, ex.root / "subparts.png")
+    figure_lines(ex.root / "subparts.png", list(names.values()), {m: onp.array([per[m, n, "PA"] for n in names.values()]).T
+                                                                for m in models}, "class", "PA (%), one sample")
     rows = [[m, metric] + [mean_std(per[m, n, metric]) for n in names.values()]
             for m in models for metric in ("PA", "CA", "CA, Eq. 17")]
     return (markdown(["model", "metric (%)"] + list(names.values()), rows) + "\n\n![subparts](subparts.png)\n\n"
@@ -2378,7 +2365,8 @@ def exp_qualitative(ex, res):
                 if name == "RGL-NET":
                     rows["ground truth"].append((f"ground truth {cat}", r[2][1]))
     plot_grid(ex.root / "qualitative.png", list(rows.values()))
-    return "![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test shapes per category.", []
+    return ("![qualitative](qualitative.png)\n\nRows: B-Global, B-LSTM, B-DGL, RGL-NET, ground truth; two test "
+            "shapes per category."), []
 
 
 def exp_recipes(ex, res):
@@ -2437,7 +2425,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
             f"in {workers} processes, {train_time / len(done):.0f} s per run).")
-    atomic_write(root / "REPORT.md", lambda f: f.write("\n\n".join([head, claims_table(claims)] + sections + [tail]).encode()))
+    text = "\n\n".join([head, claims_table(claims)] + sections + [tail])
+    atomic_write(root / "REPORT.md", lambda f: f.write(text.encode()))
     return root / "REPORT.md"
 
 

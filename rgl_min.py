@@ -931,41 +931,33 @@ class DataError(ValueError):
     """Bad input (a file, a flag); the message names it, what was expected and what was found."""
 
 
-UNREADABLE = (pickle.UnpicklingError, EOFError, ValueError, TypeError, OverflowError, KeyError,
-              AttributeError, IndexError, OSError, MemoryError, zipfile.BadZipFile)
+NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
 
 
 @contextlib.contextmanager
 def reading(path, what):
-    """Inside the block, a failure to read `path` as `what` is one DataError naming it."""
+    """Yields pathlib.Path(path), a DataError if it is missing or a directory; inside the block,
+    a failure to read it as `what` is one DataError naming it."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: {'expected a file, found a directory' if path.is_dir() else 'file not found'}")
     try:
-        yield
+        yield path
     except DataError:
         raise
-    except UNREADABLE as err:
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, OverflowError, KeyError,
+            AttributeError, IndexError, OSError, MemoryError, zipfile.BadZipFile) as err:
         first = str(err).split(". ")[0]                        # not numpy's "load it unsafely" advice
         raise DataError(f"{path}: not a readable {what} ({type(err).__name__}: {first})") from None
 
 
-def existing_file(path):
-    """pathlib.Path(path), or a DataError when it is missing or a directory."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: {'expected a file, found a directory' if path.is_dir() else 'file not found'}")
-    return path
-
-
-NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
-
-
 class SafeUnpickler(pickle._Unpickler):
-    """Admits only what np.save of a dict of arrays, lists, numbers and strings contains.
-    Anything else is refused before it runs: no global but numpy's array, dtype and scalar
-    reconstruction (each wrapped so it only builds plain numeric arrays), and no dtype or
-    array state with fields, sub-arrays or object data (numpy's known pickle exploits).
-    It is the pure-Python unpickler, so that its BUILD step can be checked too. What it
-    builds is bounded: dict keys are strings (hashing a deeply nested tuple overflows the C
-    stack), no sets, and load() refuses deep nesting and shared-reference bombs."""
+    """Admits only what np.save of a dict of arrays, lists, numbers and strings contains; the
+    rest is refused before it runs: no global but numpy's array, dtype and scalar reconstruction
+    (each wrapped to build only plain numeric arrays), no dtype or array state with fields,
+    sub-arrays or object data (numpy's known pickle exploits; the pure-Python unpickler, so its
+    BUILD step is checked too). What it builds is bounded: dict keys are strings (hashing a deep
+    tuple overflows the C stack), no sets, and load() refuses deep nesting and shared-reference bombs."""
     dispatch = dict(pickle._Unpickler.dispatch)
     NDARRAY = ("numpy.ndarray",)                               # a token, not callable
     MAX_DEPTH = 32                                             # a shape file nests 5 deep at most
@@ -975,9 +967,8 @@ class SafeUnpickler(pickle._Unpickler):
         self.path, self.budget = path, os.fstat(file.fileno()).st_size
 
     def load(self):
-        """The object, refused if it nests deeper than MAX_DEPTH or holds more elements than
-        the file has bytes, each shared reference counted in full (as np.asarray copies it):
-        every element costs a pickle at least one byte, so only shared references exceed it."""
+        """The object, refused if it nests deeper than MAX_DEPTH or holds more elements than the
+        file has bytes (each costs a pickle a byte or more), shared references counted in full."""
         obj = super().load()
         todo, budget = [(obj, 0)], self.budget
         while todo:
@@ -1049,11 +1040,9 @@ class SafeUnpickler(pickle._Unpickler):
 
 
 def read_npy(path):
-    """np.load without allow_pickle: plain arrays as they are; object arrays (the pickled
-    shape dicts) through SafeUnpickler. Returns the array, or the 0-d object's item.
-    A file that is not a readable .npy is a DataError naming it."""
-    path = existing_file(path)
-    with reading(path, ".npy file"), open(path, "rb") as f:
+    """np.load without allow_pickle: plain arrays as they are, object arrays (the pickled shape
+    dicts) through SafeUnpickler, a 0-d object array as its item. An unreadable file is a DataError."""
+    with reading(path, ".npy file") as path, open(path, "rb") as f:
         version = onp.lib.format.read_magic(f)
         shape, _, dtype = (onp.lib.format.read_array_header_1_0 if version == (1, 0)
                            else onp.lib.format.read_array_header_2_0)(f)
@@ -1091,8 +1080,57 @@ def as_array(raw, path, field, trailing, dtype="float64"):
 SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": (), "sym": (3,)}
 
 
-def check_shape(raw, contacts, path, contact_path):
-    """Validate one shape dict and its contact array; returns (record, renormalised?)."""
+def index_path(data_dir, category, split):
+    """<data_dir>/<Category>.<split>.npy, or an error listing what data_dir holds."""
+    path = pathlib.Path(data_dir) / f"{category}.{split}.npy"
+    if not path.is_file():
+        found = sorted(p.name[:-4] for p in pathlib.Path(data_dir).glob("*.*.npy"))
+        raise DataError(f"{path}: no such category/split; {data_dir} holds: {', '.join(found) or 'none'}")
+    return path
+
+
+def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
+    """Read one split of the prepared PartNet data -> list of shape records (load_shape). Shapes
+    over max_parts are skipped and counted, as the release does; n_points subsamples each part's
+    points (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported
+    and left out."""
+    path = index_path(data_dir, category, split)
+    ids = onp.asarray(read_npy(path))
+    expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
+           f"shape {ids.shape}, dtype {ids.dtype}")
+    shapes, too_big, bad, renormed = [], 0, 0, 0
+    for sid in ids:
+        try:
+            rec, fixed = load_shape(data_dir, sid, level)
+            if len(rec["part_pcs"]) > max_parts:
+                too_big += 1
+                continue
+            if n_points:
+                expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
+                       f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
+                rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
+        except DataError as err:
+            if not skip_bad:
+                raise
+            print(f"skipping bad shape: {err}")
+            bad += 1
+            continue
+        renormed += fixed
+        shapes.append(rec)
+    print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
+          f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
+                                            "(|norm - 1| <= 1e-3)" if renormed else ""))
+    return shapes
+
+
+def load_shape(data_dir, shape_id, level=3):
+    """One shape's record, validated, and whether its quaternions were renormalised. The record:
+    part_pcs [P, N, 3], part_poses [P, 7], part_ids [P], geo_part_ids [P], sym [P, 3],
+    contact_points [P, P, 4], shape_id."""
+    root = pathlib.Path(data_dir)
+    path = root / "shape_data" / f"{shape_id}_level{level}.npy"
+    contact_path = root / "contact_points" / f"pairs_with_contact_points_{shape_id}_level{level}.npy"
+    raw, contacts = read_npy(path), read_npy(contact_path)
     expect(isinstance(raw, dict), path, "<file>", "a dict of fields", type(raw).__name__)
     for k in SHAPE_FIELDS:
         expect(k in raw, path, k, "the field to be present", f"keys {sorted(raw)}")
@@ -1119,59 +1157,6 @@ def check_shape(raw, contacts, path, contact_path):
         rec[k] = rec[k].astype(int)
     expect(onp.all((rec["sym"] == 0) | (rec["sym"] == 1)), path, "sym", "flags in {0, 1}",
            f"values {onp.unique(rec['sym'])[:5]}")
-    return rec, fixed
-
-
-def index_path(data_dir, category, split):
-    """<data_dir>/<Category>.<split>.npy, or an error listing what data_dir holds."""
-    path = pathlib.Path(data_dir) / f"{category}.{split}.npy"
-    if not path.is_file():
-        found = sorted(p.name[:-4] for p in pathlib.Path(data_dir).glob("*.*.npy"))
-        raise DataError(f"{path}: no such category/split; {data_dir} holds: {', '.join(found) or 'none'}")
-    return path
-
-
-def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
-    """Read one split of the prepared PartNet data -> list of shape records (dicts):
-    shape_id, part_pcs [P, N, 3], part_poses [P, 7], part_ids [P], geo_part_ids [P],
-    sym [P, 3], contact_points [P, P, 4]. Shapes over max_parts are skipped and counted,
-    as the release does; n_points subsamples each part's points (seeded). A bad shape
-    stops the load with a DataError, or with skip_bad is reported and left out."""
-    root, path = pathlib.Path(data_dir), index_path(data_dir, category, split)
-    ids = onp.asarray(read_npy(path))
-    expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
-           f"shape {ids.shape}, dtype {ids.dtype}")
-    shapes, too_big, bad, renormed = [], 0, 0, 0
-    for sid in ids:
-        try:
-            rec, fixed = load_shape(root, sid, level)
-            if len(rec["part_pcs"]) > max_parts:
-                too_big += 1
-                continue
-            if n_points:
-                expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
-                       f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
-                rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
-        except DataError as err:
-            if not skip_bad:
-                raise
-            print(f"skipping bad shape: {err}")
-            bad += 1
-            continue
-        renormed += fixed
-        shapes.append(rec)
-    print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
-          f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
-                                            "(|norm - 1| <= 1e-3)" if renormed else ""))
-    return shapes
-
-
-def load_shape(data_dir, shape_id, level=3):
-    """One shape's record (validated) and whether its quaternions were renormalised."""
-    root = pathlib.Path(data_dir)
-    files = (root / "shape_data" / f"{shape_id}_level{level}.npy",
-             root / "contact_points" / f"pairs_with_contact_points_{shape_id}_level{level}.npy")
-    rec, fixed = check_shape(read_npy(files[0]), read_npy(files[1]), *files)
     rec["shape_id"] = int(shape_id)
     return rec, fixed
 
@@ -1184,12 +1169,6 @@ def subsample_points(part_pcs, n_points, seed):
 
 
 # ---- Part orders (Table 4), missing parts (§4.6), batches ----------------------------
-# The orders read the ground truth (poses or contacts), as the paper's ablation does;
-# "stored" is the file's order.
-ORDERS = ("stored", "top-down", "bottom-up", "volume", "group-connectivity",
-          "part-connectivity", "central-connectivity", "random")
-
-
 def part_volumes(shape):
     """Axis-aligned box volume of each part's canonical points: [P]."""
     pcs = shape["part_pcs"]
@@ -1212,30 +1191,33 @@ def breadth_first(adjacent, start):
     return onp.array(order)
 
 
+def group_connectivity(shape, touch, rng):
+    """Breadth first over the groups of equivalent parts (linked where members touch), from a
+    random group; each group's parts in stored order."""
+    groups = onp.unique(shape["geo_part_ids"])
+    member = shape["geo_part_ids"][None, :] == groups[:, None]       # [G, P]
+    linked = (member.astype(int) @ touch @ member.T.astype(int)) > 0   # [G, G]
+    group_order = breadth_first(linked, int(rng.integers(len(groups))))
+    return onp.concatenate([onp.flatnonzero(member[g]) for g in group_order])
+
+
+# Table 4's orders: f(shape, touch [P, P] bool, rng) -> [P] ints. They read the ground truth
+# (poses or contacts), as the paper's ablation does; "stored" is the file's order. The data is y-up.
+ORDERS = {"stored": lambda shape, touch, rng: onp.arange(len(touch)),
+          "top-down": lambda shape, touch, rng: onp.argsort(-shape["part_poses"][:, 1], kind="stable"),
+          "bottom-up": lambda shape, touch, rng: onp.argsort(shape["part_poses"][:, 1], kind="stable"),
+          "volume": lambda shape, touch, rng: onp.argsort(part_volumes(shape), kind="stable"),
+          "group-connectivity": group_connectivity,
+          "part-connectivity": lambda shape, touch, rng: breadth_first(touch, int(rng.integers(len(touch)))),
+          "central-connectivity": lambda shape, touch, rng: breadth_first(touch, int(onp.argmax(touch.sum(1)))),
+          "random": lambda shape, touch, rng: rng.permutation(len(touch))}
+
+
 def order_parts(shape, method="stored", seed=0):
-    """A permutation of the shape's parts for the GRU to walk (Table 4's orders). [P] ints."""
-    rng, P = onp.random.default_rng(seed), len(shape["part_pcs"])
-    touch = shape["contact_points"][..., 0] > 0
-    if method == "stored":
-        return onp.arange(P)
-    if method in ("top-down", "bottom-up"):
-        height = shape["part_poses"][:, 1]                         # the data is y-up
-        return onp.argsort(-height if method == "top-down" else height, kind="stable")
-    if method == "volume":
-        return onp.argsort(part_volumes(shape), kind="stable")
-    if method == "random":
-        return rng.permutation(P)
-    if method == "part-connectivity":
-        return breadth_first(touch, int(rng.integers(P)))
-    if method == "central-connectivity":
-        return breadth_first(touch, int(onp.argmax(touch.sum(1))))
-    if method == "group-connectivity":
-        groups = onp.unique(shape["geo_part_ids"])
-        member = shape["geo_part_ids"][None, :] == groups[:, None]       # [G, P]
-        linked = (member.astype(int) @ touch @ member.T.astype(int)) > 0   # [G, G]
-        group_order = breadth_first(linked, int(rng.integers(len(groups))))
-        return onp.concatenate([onp.flatnonzero(member[g]) for g in group_order])
-    raise ValueError(f"unknown order {method!r}; choose one of {ORDERS}")
+    """A permutation of the shape's parts for the GRU to walk (ORDERS[method]). [P] ints."""
+    if method not in ORDERS:
+        raise ValueError(f"unknown order {method!r}; choose one of {tuple(ORDERS)}")
+    return ORDERS[method](shape, shape["contact_points"][..., 0] > 0, onp.random.default_rng(seed))
 
 
 def select_parts(shape, keep):
@@ -1245,11 +1227,9 @@ def select_parts(shape, keep):
 
 
 def drop_smallest_parts(shape, fraction):
-    """§4.6's rule for missing parts. Each part's volume is its axis-aligned box volume and
-    every member of a group of equivalent parts gets the group's minimum; whole groups are
-    deleted, smallest first, while fewer than fraction x P parts are gone. So at least
-    ceil(fraction x P) parts go (more when the last group is larger than the remainder),
-    but never so many that fewer than 2 parts remain: that group is kept instead."""
+    """§4.6's missing parts: whole groups of equivalent parts are deleted, smallest first (a
+    group's volume is its smallest part's box volume), while fewer than fraction x P are gone;
+    a group that would leave fewer than 2 parts is kept instead."""
     P, vol, geo = len(shape["part_pcs"]), part_volumes(shape), shape["geo_part_ids"]
     groups = sorted(onp.unique(geo), key=lambda g: vol[geo == g].min())
     gone = onp.zeros(P, bool)
@@ -1322,22 +1302,6 @@ def config_to_json(config):
     return json.dumps(dataclasses.asdict(config))
 
 
-def config_from_json(text, source):
-    """Config from JSON; a field the code does not know is an error naming it."""
-    fields = json.loads(text)
-    known = {f.name for f in dataclasses.fields(Config)}
-    for k in fields:
-        expect(k in known, source, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
-
-
-def check_config(saved, wanted, source):
-    """An error naming every Config field where a checkpoint's config differs from the run's."""
-    diff = [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(wanted, f.name)!r})"
-            for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(wanted, f.name)]
-    expect(not diff, source, "config", "the same config as this run", "; ".join(diff))
-
-
 def save_checkpoint(path, flat, opt, run, config, history):
     """checkpoint.npz: parameters, Adam state, step, the run's seed and order (which with
     the step fix every random draw) and BLAS thread count, config, history; written
@@ -1353,11 +1317,13 @@ def save_checkpoint(path, flat, opt, run, config, history):
 
 
 def load_checkpoint(path):
-    """-> (params, opt, run, config, history). Parameters are checked against the code's
-    init_params(config): a size that differs is an error naming the config."""
-    path = existing_file(path)
-    with reading(path, "checkpoint"), onp.load(path, allow_pickle=False) as z:
-        config = config_from_json(str(z["config"]), path)
+    """-> (params, opt, run, config, history). A config field the code does not know, or a
+    parameter count that differs from init_params(config)'s, is an error naming it."""
+    with reading(path, "checkpoint") as path, onp.load(path, allow_pickle=False) as z:
+        fields, known = json.loads(str(z["config"])), {f.name for f in dataclasses.fields(Config)}
+        for k in fields:
+            expect(k in known, path, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
+        config = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
         flat, unflatten = flatten(init_params(config))
         expect(z["params"].shape == flat.shape, path, "params",
                f"{flat.size} numbers for this config and code", f"{z['params'].size}")
@@ -1367,13 +1333,16 @@ def load_checkpoint(path):
 
 def start_run(out_dir, config, run, resume):
     """out_dir's state to train from: (checkpoint path, flat, unflatten, Adam state, history),
-    its checkpoint's if resume (checked against this run), else fresh. Writes config.json
-    once the checks have passed."""
+    its checkpoint's if resume (an error naming every Config field or run setting that differs
+    from this run's), else fresh. Writes config.json once the checks have passed."""
     out = pathlib.Path(out_dir)
     ckpt = out / "checkpoint.npz"
     if resume:
         params, opt, saved_run, saved, history = load_checkpoint(ckpt)
-        check_config(dataclasses.replace(saved, steps=config.steps), config, ckpt)
+        saved = dataclasses.replace(saved, steps=config.steps)
+        diff = [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(config, f.name)!r})"
+                for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(config, f.name)]
+        expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
         expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
         if threads and threads[0] != now[0]:
@@ -1388,8 +1357,8 @@ def start_run(out_dir, config, run, resume):
 
 
 def history_until(history, step):
-    """The history rows of steps up to `step` (the training rows and the validations), so
-    that a checkpoint's history always ends at its step."""
+    """The history rows (training and validation) of steps up to `step`, so that a
+    checkpoint's history always ends at its step."""
     return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
 
 

@@ -1062,8 +1062,8 @@ def expect(ok, path, field, expected, found):
         raise DataError(f"{path}: field '{field}': expected {expected}, found {found}")
 
 
-def as_array(raw, path, field, trailing, dtype="float64"):
-    """raw field -> finite array [P, *trailing] (None = any size, at least 1)."""
+def as_array(raw, path, field, trailing):
+    """raw field -> finite float64 array [P, *trailing] (None = any size, at least 1)."""
     try:
         a = onp.asarray(raw)
     except (ValueError, TypeError) as err:
@@ -1074,7 +1074,7 @@ def as_array(raw, path, field, trailing, dtype="float64"):
     expect(a.dtype.kind in NUMERIC, path, field, "numbers", f"dtype {a.dtype}")
     expect(onp.all(onp.abs(a) <= onp.finfo(onp.float32).max), path, field, "finite values (in float32 too)",
            "NaN or inf (as float32)")
-    return a.astype(dtype)
+    return a.astype("float64")
 
 
 SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": (), "sym": (3,)}
@@ -1090,10 +1090,9 @@ def index_path(data_dir, category, split):
 
 
 def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
-    """Read one split of the prepared PartNet data -> list of shape records (load_shape). Shapes
-    over max_parts are skipped and counted, as the release does; n_points subsamples each part's
-    points (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported
-    and left out."""
+    """One split of the prepared PartNet data -> list of shape records (load_shape). Shapes over
+    max_parts are skipped and counted, as the release does; n_points subsamples each part's points
+    (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out."""
     path = index_path(data_dir, category, split)
     ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
@@ -1176,18 +1175,16 @@ def part_volumes(shape):
 
 
 def breadth_first(adjacent, start):
-    """Breadth-first order over a boolean adjacency [n, n] from `start`; when a component
-    is exhausted, it goes on from the first unvisited node in stored order."""
-    order, seen = [], onp.zeros(len(adjacent), bool)
-    while not seen.all():
-        queue = [start if not seen[start] else int(onp.flatnonzero(~seen)[0])]
-        seen[queue[0]] = True
-        while queue:
-            node = queue.pop(0)
-            order.append(node)
-            nxt = onp.flatnonzero(adjacent[node] & ~seen)
-            seen[nxt] = True
-            queue.extend(int(n) for n in nxt)
+    """Breadth-first order over a boolean adjacency [n, n] from `start`, then on from the first
+    unvisited node in stored order while any is left."""
+    order, seen = [start], onp.zeros(len(adjacent), bool)
+    seen[start] = True
+    for node in order:                                         # order grows while it is read: it is the queue
+        nxt = onp.flatnonzero(adjacent[node] & ~seen)
+        if len(nxt) == 0 and node == order[-1] and not seen.all():
+            nxt = onp.flatnonzero(~seen)[:1]                   # the queue is empty: the first unvisited node
+        seen[nxt] = True
+        order.extend(int(n) for n in nxt)
     return onp.array(order)
 
 
@@ -1303,9 +1300,8 @@ def config_to_json(config):
 
 
 def save_checkpoint(path, flat, opt, run, config, history):
-    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (which with
-    the step fix every random draw) and BLAS thread count, config, history; written
-    atomically, and SIGINT / SIGTERM wait until it is written."""
+    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (with the step they fix
+    every random draw), BLAS thread count, config, history; atomic, SIGINT / SIGTERM wait for it."""
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
               "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
               "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
@@ -1357,8 +1353,7 @@ def start_run(out_dir, config, run, resume):
 
 
 def history_until(history, step):
-    """The history rows (training and validation) of steps up to `step`, so that a
-    checkpoint's history always ends at its step."""
+    """The history rows (training and validation) up to `step`: a checkpoint's history ends at its step."""
     return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
 
 

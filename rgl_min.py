@@ -1200,14 +1200,15 @@ def group_connectivity(shape, touch, rng):
 
 # Table 4's orders: f(shape, touch [P, P] bool, rng) -> [P] ints. They read the ground truth
 # (poses or contacts), as the paper's ablation does; "stored" is the file's order. The data is y-up.
-ORDERS = {"stored": lambda shape, touch, rng: onp.arange(len(touch)),
+ORDERS = {"stored": lambda shape, touch, rng: onp.arange(len(shape["part_pcs"])),
           "top-down": lambda shape, touch, rng: onp.argsort(-shape["part_poses"][:, 1], kind="stable"),
           "bottom-up": lambda shape, touch, rng: onp.argsort(shape["part_poses"][:, 1], kind="stable"),
           "volume": lambda shape, touch, rng: onp.argsort(part_volumes(shape), kind="stable"),
           "group-connectivity": group_connectivity,
-          "part-connectivity": lambda shape, touch, rng: breadth_first(touch, int(rng.integers(len(touch)))),
+          "part-connectivity":
+              lambda shape, touch, rng: breadth_first(touch, int(rng.integers(len(shape["part_pcs"])))),
           "central-connectivity": lambda shape, touch, rng: breadth_first(touch, int(onp.argmax(touch.sum(1)))),
-          "random": lambda shape, touch, rng: rng.permutation(len(touch))}
+          "random": lambda shape, touch, rng: rng.permutation(len(shape["part_pcs"]))}
 
 
 def order_parts(shape, method="stored", seed=0):

@@ -1430,12 +1430,9 @@ N_PTS = 1000
 CHAIR_IDS = {"seat": 0, "back": 1, "leg": 2, "arm": 3, "stretcher": 4}
 TABLE_IDS = {"top": 0, "leg": 1, "pedestal/base": 2, "apron": 3, "stretcher": 4}
 LAMP_IDS = {"base": 0, "pole": 1, "arm": 2, "shade": 3, "bulb": 4}
-CONTACT_D2 = 1e-3       # squared-distance threshold of a contact
-SYM_THRESH = 0.025      # scaled mean-Chamfer threshold of a mirror symmetry
-GEO_TOL = 0.1           # relative box-size tolerance for geo_part_ids
 
 
-# -- primitives
+# -- primitives and their placement
 def sample_box(rng, size, n=N_PTS):
     """Surface of an axis-aligned box of full extents size (3,), centred at 0 -> (n, 3)."""
     s = onp.asarray(size, float)
@@ -1446,12 +1443,12 @@ def sample_box(rng, size, n=N_PTS):
     return pts
 
 
-def sample_cone(rng, r_bottom, r_top, height, n=N_PTS, cap_bottom=False, cap_top=False):
-    """Surface of a frustum along y, y in [-h/2, h/2], radius r_bottom at -h/2 -> (n, 3):
-    the lateral surface, and the bottom / top discs only when cap_* is True."""
-    r0, r1, h = float(r_bottom), float(r_top), float(height)
+def sample_cylinder(rng, radius, height, n=N_PTS, r_top=None, caps=(True, True)):
+    """Surface of a cylinder along y, y in [-h/2, h/2], centred at 0 -> (n, 3): the lateral surface
+    and the (bottom, top) discs where caps says so; with r_top a frustum, radius at -h/2, r_top at h/2."""
+    r0, r1, h = float(radius), float(radius if r_top is None else r_top), float(height)
     areas = onp.array([onp.pi * (r0 + r1) * onp.hypot(h, r0 - r1),
-                      onp.pi * r0 ** 2 * cap_bottom, onp.pi * r1 ** 2 * cap_top])
+                      onp.pi * r0 ** 2 * caps[0], onp.pi * r1 ** 2 * caps[1]])
     comp = rng.choice(3, n, p=areas / areas.sum())
     u, phi, w = rng.random(n), rng.uniform(0, 2 * onp.pi, n), rng.random(n)
     # inverse CDF of a density proportional to r(t)
@@ -1461,18 +1458,12 @@ def sample_cone(rng, r_bottom, r_top, height, n=N_PTS, cap_bottom=False, cap_top
     return onp.stack([rad * onp.cos(phi), y, rad * onp.sin(phi)], 1)
 
 
-def sample_cylinder(rng, radius, height, n=N_PTS, caps=True):
-    """Surface of a (closed by default) cylinder along y, centred at 0 -> (n, 3)."""
-    return sample_cone(rng, radius, radius, height, n, caps, caps)
-
-
 def sample_sphere(rng, radius, n=N_PTS):
     """Surface of a sphere centred at 0 -> (n, 3)."""
     g = rng.normal(size=(n, 3))
     return radius * g / onp.linalg.norm(g, axis=1, keepdims=True)
 
 
-# -- placement helpers
 def place(pts, t, R=None):
     """World points R @ p + t of local points (n, 3)."""
     return (pts if R is None else pts @ onp.asarray(R).T) + onp.asarray(t, float)
@@ -1484,23 +1475,18 @@ def rot(axis, angle):
     return Rotation.from_rotvec(a / onp.linalg.norm(a) * angle).as_matrix()
 
 
-def rot_y_to(d):
-    """(3, 3) minimal rotation taking +y to the direction d (3,)."""
-    d = onp.asarray(d, float) / onp.linalg.norm(d)
-    axis = onp.cross([0.0, 1.0, 0.0], d)
-    s = onp.linalg.norm(axis)
-    if s < 1e-12:
-        return onp.eye(3) if d[1] > 0 else onp.diag([1.0, -1.0, -1.0])
-    return rot(axis, onp.arctan2(s, d[1]))
-
-
 def segment(rng, p0, p1, thick, kind):
-    """Bar from p0 to p1 (end faces on them): kind 'box' (thick x thick section) or 'cyl'
-    (diameter thick) -> (N_PTS, 3) world points."""
+    """Bar from p0 to p1 (end faces on them), +y turned onto p1 - p0 by the minimal rotation: kind
+    'box' (thick x thick section) or 'cyl' (diameter thick) -> (N_PTS, 3) world points."""
     p0, p1 = onp.asarray(p0, float), onp.asarray(p1, float)
     L = onp.linalg.norm(p1 - p0)
     local = sample_box(rng, (thick, L, thick)) if kind == "box" else sample_cylinder(rng, thick / 2, L)
-    return place(local, (p0 + p1) / 2, rot_y_to(p1 - p0))
+    d = (p1 - p0) / L
+    axis = onp.cross([0.0, 1.0, 0.0], d)
+    s = onp.linalg.norm(axis)
+    if s < 1e-12:                                                  # along +y or -y
+        return place(local, (p0 + p1) / 2, onp.eye(3) if d[1] > 0 else onp.diag([1.0, -1.0, -1.0]))
+    return place(local, (p0 + p1) / 2, rot(axis, onp.arctan2(s, d[1])))
 
 
 def vary(rng, x, f=0.3):
@@ -1510,34 +1496,34 @@ def vary(rng, x, f=0.3):
 
 def legs(rng, hx, hz, H, thick, kind, splay):
     """Four legs with tops at (+-hx, H, +-hz), feet at y = 0 pushed outward by splay.
-    Returns (list of 4 point arrays, list of (top, foot)) in order (-,-), (-,+), (+,-), (+,+)."""
+    Returns ([(points, "leg")] * 4, [(top, foot)] * 4) in order (-,-), (-,+), (+,-), (+,+)."""
     ends = []
     for sx in (-1, 1):
         for sz in (-1, 1):
             top = onp.array([sx * hx, H, sz * hz])
             ends.append((top, top + onp.array([sx * splay, -H, sz * splay])))
-    return [segment(rng, a, b, thick, kind) for a, b in ends], ends
+    return [(segment(rng, a, b, thick, kind), "leg") for a, b in ends], ends
 
 
 def stretchers(rng, ends, n, frac, thick, kind):
-    """n (0-4) bars between legs at fraction frac of the leg height: two sides, front, back."""
+    """n (0-4) bars between legs at fraction frac of the leg height: two sides, front, back
+    -> [(points, "stretcher")] * n."""
     pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:n]
     at = [a + (b - a) * (1 - frac) for a, b in ends]            # leg axis point at that height
-    return [segment(rng, at[i], at[j], thick, kind) for i, j in pairs]
+    return [(segment(rng, at[i], at[j], thick, kind), "stretcher") for i, j in pairs]
 
 
-# -- categories
+# -- categories: each maker builds [(world points (N_PTS, 3), part name)] and returns
+# (list of the points, list of the names' ids in its *_IDS)
 def make_chair(rng):
     """Chair: seat, solid or slatted (2-4 slats + top rail) back, 4 legs, optional arms (+ supports)
-    and stretchers; 6-14 parts. Returns (list of (N_PTS, 3) world arrays, list of CHAIR_IDS)."""
+    and stretchers; 6-14 parts."""
     W, D, T, H = vary(rng, 0.5), vary(rng, 0.48), vary(rng, 0.05), vary(rng, 0.45)
     lt, kind = vary(rng, 0.045), ["box", "cyl"][rng.integers(2)]
-    parts = [place(sample_box(rng, (W, T, D)), (0, H + T / 2, 0))]
-    ids = [CHAIR_IDS["seat"]]
+    parts = [(place(sample_box(rng, (W, T, D)), (0, H + T / 2, 0)), "seat")]
     inset = lt / 2 + rng.uniform(0, 0.03)
-    leg_pts, ends = legs(rng, W / 2 - inset, D / 2 - inset, H, lt, kind, rng.uniform(0, 0.06))
-    parts += leg_pts
-    ids += [CHAIR_IDS["leg"]] * 4
+    leg_parts, ends = legs(rng, W / 2 - inset, D / 2 - inset, H, lt, kind, rng.uniform(0, 0.06))
+    parts += leg_parts
     BH, bt, tilt = vary(rng, 0.45), vary(rng, 0.04), rng.uniform(0, 0.3)
     pivot, Rb = onp.array([0, H + T, -D / 2 + bt / 2]), rot([1, 0, 0], -tilt)
     if rng.random() < 0.5:                                       # solid back
@@ -1547,8 +1533,7 @@ def make_chair(rng):
         xs = onp.linspace(-W / 2 + sw / 2, W / 2 - sw / 2, ns) * rng.uniform(0.6, 1.0)
         back = [sample_box(rng, (sw, BH - rh, bt)) + [x, (BH - rh) / 2, 0] for x in xs]
         back.append(sample_box(rng, (W, rh, bt)) + [0, BH - rh / 2, 0])
-    parts += [place(b, pivot, Rb) for b in back]
-    ids += [CHAIR_IDS["back"]] * len(back)
+    parts += [(place(b, pivot, Rb), "back") for b in back]
     if rng.random() < 0.4:                                       # arms reach into the back
         ah, aw, at = min(vary(rng, 0.22), 0.75 * BH), vary(rng, 0.05), vary(rng, 0.035)
         z0 = -D / 2 - (ah + at / 2) * onp.tan(tilt)
@@ -1556,79 +1541,70 @@ def make_chair(rng):
         support = rng.random() < 0.5
         for sx in (-1, 1):
             x = sx * (W / 2 - aw / 2)
-            parts.append(place(sample_box(rng, (aw, at, L)), (x, H + T + ah + at / 2, z0 + L / 2)))
+            parts.append((place(sample_box(rng, (aw, at, L)), (x, H + T + ah + at / 2, z0 + L / 2)), "arm"))
             if support:
-                parts.append(place(sample_box(rng, (aw, ah, aw)), (x, H + T + ah / 2, z0 + L - aw / 2)))
-        ids += [CHAIR_IDS["arm"]] * (4 if support else 2)
+                parts.append((place(sample_box(rng, (aw, ah, aw)), (x, H + T + ah / 2, z0 + L - aw / 2)), "arm"))
     if rng.random() < 0.5:
         n = min(int(rng.integers(2, 5)), 14 - len(parts))
         parts += stretchers(rng, ends, n, rng.uniform(0.15, 0.45), lt * rng.uniform(0.4, 0.7), kind)
-        ids += [CHAIR_IDS["stretcher"]] * n
-    return parts, ids
+    return [p for p, _ in parts], [CHAIR_IDS[name] for _, name in parts]
 
 
 def make_table(rng):
-    """Table: box or round top; 4 legs (optional aprons or stretchers) or pedestal + base.
-    Returns (list of (N_PTS, 3) world arrays, list of TABLE_IDS)."""
+    """Table: box or round top; 4 legs (optional aprons or stretchers) or pedestal + base."""
     H, T = vary(rng, 0.72), vary(rng, 0.04)
     if rng.random() < 0.35:                                      # round top
         R = vary(rng, 0.45)
-        parts, hx, hz = [place(sample_cylinder(rng, R, T), (0, H + T / 2, 0))], R * 0.6, R * 0.6
+        top, hx, hz = sample_cylinder(rng, R, T), R * 0.6, R * 0.6
     else:
         W, D = vary(rng, 1.0), vary(rng, 0.65)
         W, D = (D, W) if rng.random() < 0.5 else (W, D)          # long side along x or z
-        parts = [place(sample_box(rng, (W, T, D)), (0, H + T / 2, 0))]
+        top = sample_box(rng, (W, T, D))
         hx, hz = W / 2 - rng.uniform(0.03, 0.12), D / 2 - rng.uniform(0.03, 0.12)
-    ids = [TABLE_IDS["top"]]
+    parts = [(place(top, (0, H + T / 2, 0)), "top")]
     if rng.random() < 0.3:                                       # pedestal + base
         bt, pr = vary(rng, 0.04), vary(rng, 0.05)
         base = (sample_cylinder(rng, vary(rng, 0.25), bt) if rng.random() < 0.5
                 else sample_box(rng, (vary(rng, 0.5), bt, vary(rng, 0.5))))
-        parts += [place(base, (0, bt / 2, 0)), segment(rng, (0, bt, 0), (0, H, 0), 2 * pr, "cyl")]
-        return parts, ids + [TABLE_IDS["pedestal/base"]] * 2
-    lt, kind, apron = vary(rng, 0.05), ["box", "cyl"][rng.integers(2)], rng.random() < 0.4
-    leg_pts, ends = legs(rng, hx, hz, H, lt, kind, 0.0 if apron else rng.uniform(0, 0.05))
-    parts += leg_pts
-    ids += [TABLE_IDS["leg"]] * 4
-    if apron:
-        ah, at = vary(rng, 0.08), 0.02
-        for x, z, sx, sz in [(0, -hz, 2 * hx, at), (0, hz, 2 * hx, at), (-hx, 0, at, 2 * hz), (hx, 0, at, 2 * hz)]:
-            parts.append(place(sample_box(rng, (sx, ah, sz)), (x, H - ah / 2, z)))
-        ids += [TABLE_IDS["apron"]] * 4
-    elif rng.random() < 0.5:
-        n = int(rng.integers(2, 5))
-        parts += stretchers(rng, ends, n, rng.uniform(0.1, 0.4), lt * rng.uniform(0.4, 0.7), kind)
-        ids += [TABLE_IDS["stretcher"]] * n
-    return parts, ids
+        parts += [(place(base, (0, bt / 2, 0)), "pedestal/base"),
+                  (segment(rng, (0, bt, 0), (0, H, 0), 2 * pr, "cyl"), "pedestal/base")]
+    else:
+        lt, kind, apron = vary(rng, 0.05), ["box", "cyl"][rng.integers(2)], rng.random() < 0.4
+        leg_parts, ends = legs(rng, hx, hz, H, lt, kind, 0.0 if apron else rng.uniform(0, 0.05))
+        parts += leg_parts
+        if apron:
+            ah, at = vary(rng, 0.08), 0.02
+            for x, z, sx, sz in [(0, -hz, 2 * hx, at), (0, hz, 2 * hx, at), (-hx, 0, at, 2 * hz), (hx, 0, at, 2 * hz)]:
+                parts.append((place(sample_box(rng, (sx, ah, sz)), (x, H - ah / 2, z)), "apron"))
+        elif rng.random() < 0.5:
+            n = int(rng.integers(2, 5))
+            parts += stretchers(rng, ends, n, rng.uniform(0.1, 0.4), lt * rng.uniform(0.4, 0.7), kind)
+    return [p for p, _ in parts], [TABLE_IDS[name] for _, name in parts]
 
 
 def make_lamp(rng):
     """Lamp: base, pole, 0-3 angled arm segments, shade (frustum closed at its narrow end) at the
-    end, hanging down (or opening up, 30%) with a random tilt, optional bulb inside; 3-7 parts.
-    Returns (list of (N_PTS, 3) world arrays, list of LAMP_IDS)."""
+    end, hanging down (or opening up, 30%) with a random tilt, optional bulb inside; 3-7 parts."""
     bt, pr, br = vary(rng, 0.03), vary(rng, 0.012), vary(rng, 0.12)
     base = (sample_cylinder(rng, br, bt) if rng.random() < 0.6 else sample_box(rng, (2 * br, bt, 2 * br)))
     off = rng.uniform(0, 0.6 * br) * onp.array([onp.cos(a := rng.uniform(0, 2 * onp.pi)), 0, onp.sin(a)])
     end = onp.array([0, bt + vary(rng, 0.45), 0])                  # the pole may sit off-centre
-    parts = [place(base, off + [0, bt / 2, 0]), segment(rng, (0, bt, 0), end, 2 * pr, "cyl")]
-    ids = [LAMP_IDS["base"], LAMP_IDS["pole"]]
+    parts = [(place(base, off + [0, bt / 2, 0]), "base"), (segment(rng, (0, bt, 0), end, 2 * pr, "cyl"), "pole")]
     for _ in range(rng.choice(4, p=[0.3, 0.35, 0.25, 0.1])):
         th, ph = rng.uniform(0.5, 1.8), rng.uniform(0, 2 * onp.pi)
         new = end + vary(rng, 0.25) * onp.array([onp.sin(th) * onp.cos(ph), onp.cos(th), onp.sin(th) * onp.sin(ph)])
-        parts.append(segment(rng, end, new, 1.6 * pr, "cyl"))
-        ids.append(LAMP_IDS["arm"])
+        parts.append((segment(rng, end, new, 1.6 * pr, "cyl"), "arm"))
         end = new
     rb, sh = vary(rng, 0.12), vary(rng, 0.18)
     rt = rb * rng.uniform(0.2, 0.45)
     Rs = rot([onp.cos(a := rng.uniform(0, 2 * onp.pi)), 0, onp.sin(a)], rng.uniform(0, 0.4))
     Rs = Rs @ rot([1, 0, 0], onp.pi) if rng.random() < 0.3 else Rs        # uplighter: opening up
-    parts.append(place(sample_cone(rng, rb, rt, sh, cap_top=True) - [0, sh / 2, 0], end, Rs))
-    ids.append(LAMP_IDS["shade"])
+    shade = sample_cylinder(rng, rb, sh, r_top=rt, caps=(False, True))
+    parts.append((place(shade - [0, sh / 2, 0], end, Rs), "shade"))
     if rng.random() < 0.5:
         r = rt * rng.uniform(0.7, 1.0)
-        parts.append(place(sample_sphere(rng, r) - [0, r, 0], end, Rs))
-        ids.append(LAMP_IDS["bulb"])
-    return parts, ids
+        parts.append((place(sample_sphere(rng, r) - [0, r, 0], end, Rs), "bulb"))
+    return [p for p, _ in parts], [LAMP_IDS[name] for _, name in parts]
 
 
 MAKERS = {"Chair": make_chair, "Table": make_table, "Lamp": make_lamp}
@@ -1645,23 +1621,14 @@ def min_area_angle(xy, centre, span, steps):
     return th[onp.argmin(area), 0], area.min()
 
 
-def signed_frame(ax, local):
-    """Order axes (3, 3 columns) by decreasing variance of local (n, 3), sign each of the first two
-    so its largest |component| is positive, third = cross(first, second): right-handed."""
-    ax = ax[:, onp.argsort(-local.var(0), kind="stable")]
-    for k in range(2):
-        ax[:, k] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, k])), k])
-    ax[:, 2] = onp.cross(ax[:, 0], ax[:, 1])
-    return ax
-
-
 def canonicalize_part(world_pts):
     """World points (n, 3) -> (canonical points (n, 3) float64, pose (7,) = centre, quat wxyz).
 
     PCA axes by decreasing variance, then (deviation from plain PCA, so identical parts get equal
     box sizes) each axis pair is rotated in its plane towards the minimum-area box (a coarse +-45 deg
     step only if it shrinks the area by > 10%, e.g. square sections; then +-1 deg fine), axes
-    re-sorted by variance and signed (signed_frame), points centred on the box centre.
+    re-sorted by variance, the first two signed so that their largest |component| is positive, the
+    third their cross product (right-handed), points centred on the box centre.
     world = R(q) @ canon + c. Quaternion sign chosen with w >= 0."""
     mean = world_pts.mean(0)
     ax = onp.linalg.eigh(onp.cov((world_pts - mean).T))[1][:, ::-1].copy()
@@ -1674,7 +1641,10 @@ def canonicalize_part(world_pts):
             th = min_area_angle(xy, th, onp.pi / 180, 41)[0]
             ax[:, a], ax[:, b] = (onp.cos(th) * ax[:, a] + onp.sin(th) * ax[:, b],
                                   -onp.sin(th) * ax[:, a] + onp.cos(th) * ax[:, b])
-    ax = signed_frame(ax, (world_pts - mean) @ ax)
+    ax = ax[:, onp.argsort(-((world_pts - mean) @ ax).var(0), kind="stable")]
+    for k in range(2):
+        ax[:, k] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, k])), k])
+    ax[:, 2] = onp.cross(ax[:, 0], ax[:, 1])
     local = (world_pts - mean) @ ax
     mid = (local.min(0) + local.max(0)) / 2
     q = Rotation.from_matrix(ax).as_quat()[[3, 0, 1, 2]]
@@ -1689,7 +1659,7 @@ def part_sym(canon):
     q = canon / (canon.max(0) - canon.min(0)).max()
     tree = cKDTree(q)               # a mirror is an isometry: both Chamfer terms are equal
     return onp.array([2 * onp.mean(tree.query(q * onp.where(onp.arange(3) == k, -1, 1))[0] ** 2)
-                     < SYM_THRESH for k in range(3)], onp.float32)
+                     < 0.025 for k in range(3)], onp.float32)
 
 
 def geo_ids(canons, part_ids):
@@ -1698,13 +1668,11 @@ def geo_ids(canons, part_ids):
     sizes = [c.max(0) - c.min(0) for c in canons]
     reps, out = [], []
     for i, s in enumerate(sizes):
-        for g, r in enumerate(reps):
-            if part_ids[r] == part_ids[i] and onp.all(onp.abs(s - sizes[r]) < GEO_TOL * (s + sizes[r]) / 2):
-                out.append(g)
-                break
-        else:
+        g = next((k for k, r in enumerate(reps) if part_ids[r] == part_ids[i]       # the first group that fits,
+                  and onp.all(onp.abs(s - sizes[r]) < 0.1 * (s + sizes[r]) / 2)), len(reps))  # else a new one
+        if g == len(reps):
             reps.append(i)
-            out.append(len(reps) - 1)
+        out.append(g)
     return out
 
 
@@ -1717,9 +1685,9 @@ def contacts(world, canons):
         tree = cKDTree(world[i])
         for j in range(P):
             if j != i:
-                d, idx = tree.query(world[j], distance_upper_bound=onp.sqrt(CONTACT_D2))
+                d, idx = tree.query(world[j], distance_upper_bound=onp.sqrt(1e-3))
                 k = onp.argmin(d)
-                if d[k] ** 2 < CONTACT_D2:                       # d is inf beyond the bound
+                if d[k] ** 2 < 1e-3:                             # d is inf beyond the bound
                     out[i, j] = (1.0, *canons[i][idx[k]])
     return out
 
@@ -1746,42 +1714,33 @@ def shape_record(world_parts, part_ids):
     return rec, contacts(world, canons)
 
 
-# -- dataset + baseline
-def split_ids(rng, ids):
-    """Shuffle ids and split 70/10/20 (at least one val/test shape when there are >= 3)."""
-    ids, n = rng.permutation(ids), len(ids)
-    n_te = max(1, int(round(0.2 * n))) if n >= 3 else 0
-    n_va = max(1, int(round(0.1 * n))) if n >= 3 else 0
-    return {"train": onp.sort(ids[:n - n_te - n_va]), "val": onp.sort(ids[n - n_te - n_va:n - n_te]),
-            "test": onp.sort(ids[n - n_te:])}
-
-
+# -- the dataset
 DEFAULT_COUNTS = {"Chair": 64, "Table": 20, "Lamp": 20}   # about 10 MB on disk in all
-
-
-def save_npy(path, obj):
-    """np.save, written atomically (as the release's files: a dict becomes a pickle)."""
-    atomic_write(path, lambda f: onp.save(f, obj))
 
 
 def write_dataset(out_dir, seed=0, counts=None):
     """Write the prepared-PartNet layout for Chair / Table / Lamp under out_dir. Shape ids are
     unique ints across the dataset (0, 1, ... in category order); shape sid uses
-    default_rng([seed, sid]); splits use default_rng([seed, 7919, category index]).
+    default_rng([seed, sid]); a category's ids are shuffled by default_rng([seed, 7919, category
+    index]) and split 70/10/20 (at least one val and one test shape when there are >= 3).
     The same seed gives byte-identical files."""
     out = pathlib.Path(out_dir)
     for sub in ("shape_data", "contact_points"):
         (out / sub).mkdir(parents=True, exist_ok=True)
+
+    def save(name, obj):         # np.save, atomically (as the release's files: a dict becomes a pickle)
+        atomic_write(out / name, lambda f: onp.save(f, obj))
     sid = 0
     for ci, (cat, n) in enumerate((counts or DEFAULT_COUNTS).items()):
         for _ in range(n):
             rec, con = shape_record(*MAKERS[cat](onp.random.default_rng([seed, sid])))
-            save_npy(out / "shape_data" / f"{sid}_level3.npy", rec)
-            save_npy(out / "contact_points" / f"pairs_with_contact_points_{sid}_level3.npy", con)
+            save(f"shape_data/{sid}_level3.npy", rec)
+            save(f"contact_points/pairs_with_contact_points_{sid}_level3.npy", con)
             sid += 1
-        ids = onp.arange(sid - n, sid, dtype=onp.int64)
-        for name, split in split_ids(onp.random.default_rng([seed, 7919, ci]), ids).items():
-            save_npy(out / f"{cat}.{name}.npy", split)
+        ids = onp.random.default_rng([seed, 7919, ci]).permutation(onp.arange(sid - n, sid, dtype=onp.int64))
+        n_te, n_va = (max(1, int(round(f * n))) if n >= 3 else 0 for f in (0.2, 0.1))
+        for name, split in zip(("train", "val", "test"), onp.split(ids, [n - n_te - n_va, n - n_te])):
+            save(f"{cat}.{name}.npy", onp.sort(split))
 
 
 # ======================================================================================

@@ -1458,12 +1458,6 @@ def sample_cylinder(rng, radius, height, n=N_PTS, r_top=None, caps=(True, True))
     return onp.stack([rad * onp.cos(phi), y, rad * onp.sin(phi)], 1)
 
 
-def sample_sphere(rng, radius, n=N_PTS):
-    """Surface of a sphere centred at 0 -> (n, 3)."""
-    g = rng.normal(size=(n, 3))
-    return radius * g / onp.linalg.norm(g, axis=1, keepdims=True)
-
-
 def place(pts, t, R=None):
     """World points R @ p + t of local points (n, 3)."""
     return (pts if R is None else pts @ onp.asarray(R).T) + onp.asarray(t, float)
@@ -1484,9 +1478,9 @@ def segment(rng, p0, p1, thick, kind):
     d = (p1 - p0) / L
     axis = onp.cross([0.0, 1.0, 0.0], d)
     s = onp.linalg.norm(axis)
-    if s < 1e-12:                                                  # along +y or -y
-        return place(local, (p0 + p1) / 2, onp.eye(3) if d[1] > 0 else onp.diag([1.0, -1.0, -1.0]))
-    return place(local, (p0 + p1) / 2, rot(axis, onp.arctan2(s, d[1])))
+    sy = onp.sign(d[1])                                           # along +-y: the identity or a half-turn
+    R = rot(axis, onp.arctan2(s, d[1])) if s >= 1e-12 else onp.diag([1.0, sy, sy])
+    return place(local, (p0 + p1) / 2, R)
 
 
 def vary(rng, x, f=0.3):
@@ -1497,11 +1491,8 @@ def vary(rng, x, f=0.3):
 def legs(rng, hx, hz, H, thick, kind, splay):
     """Four legs with tops at (+-hx, H, +-hz), feet at y = 0 pushed outward by splay.
     Returns ([(points, "leg")] * 4, [(top, foot)] * 4) in order (-,-), (-,+), (+,-), (+,+)."""
-    ends = []
-    for sx in (-1, 1):
-        for sz in (-1, 1):
-            top = onp.array([sx * hx, H, sz * hz])
-            ends.append((top, top + onp.array([sx * splay, -H, sz * splay])))
+    ends = [(onp.array([sx * hx, H, sz * hz]), onp.array([sx * (hx + splay), 0.0, sz * (hz + splay)]))
+            for sx in (-1, 1) for sz in (-1, 1)]
     return [(segment(rng, a, b, thick, kind), "leg") for a, b in ends], ends
 
 
@@ -1513,11 +1504,9 @@ def stretchers(rng, ends, n, frac, thick, kind):
     return [(segment(rng, at[i], at[j], thick, kind), "stretcher") for i, j in pairs]
 
 
-# -- categories: each maker builds [(world points (N_PTS, 3), part name)] and returns
-# (list of the points, list of the names' ids in its *_IDS)
+# -- categories: a maker lists (world points (N_PTS, 3), part name), returns (points list, their *_IDS ids)
 def make_chair(rng):
-    """Chair: seat, solid or slatted (2-4 slats + top rail) back, 4 legs, optional arms (+ supports)
-    and stretchers; 6-14 parts."""
+    """Chair: seat, back (solid, or 2-4 slats + rail), 4 legs, optional arms (+ supports), stretchers; 6-14 parts."""
     W, D, T, H = vary(rng, 0.5), vary(rng, 0.48), vary(rng, 0.05), vary(rng, 0.45)
     lt, kind = vary(rng, 0.045), ["box", "cyl"][rng.integers(2)]
     parts = [(place(sample_box(rng, (W, T, D)), (0, H + T / 2, 0)), "seat")]
@@ -1601,9 +1590,9 @@ def make_lamp(rng):
     Rs = Rs @ rot([1, 0, 0], onp.pi) if rng.random() < 0.3 else Rs        # uplighter: opening up
     shade = sample_cylinder(rng, rb, sh, r_top=rt, caps=(False, True))
     parts.append((place(shade - [0, sh / 2, 0], end, Rs), "shade"))
-    if rng.random() < 0.5:
-        r = rt * rng.uniform(0.7, 1.0)
-        parts.append((place(sample_sphere(rng, r) - [0, r, 0], end, Rs), "bulb"))
+    if rng.random() < 0.5:                                       # bulb: a sphere's surface, normalised Gaussians
+        r, g = rt * rng.uniform(0.7, 1.0), rng.normal(size=(N_PTS, 3))
+        parts.append((place(r * g / onp.linalg.norm(g, axis=1, keepdims=True) - [0, r, 0], end, Rs), "bulb"))
     return [p for p, _ in parts], [LAMP_IDS[name] for _, name in parts]
 
 
@@ -1622,14 +1611,13 @@ def min_area_angle(xy, centre, span, steps):
 
 
 def canonicalize_part(world_pts):
-    """World points (n, 3) -> (canonical points (n, 3) float64, pose (7,) = centre, quat wxyz).
+    """World points (n, 3) -> (canonical points (n, 3) float64, pose (7,) = centre, quat wxyz): world = R(q) canon + c.
 
-    PCA axes by decreasing variance, then (deviation from plain PCA, so identical parts get equal
-    box sizes) each axis pair is rotated in its plane towards the minimum-area box (a coarse +-45 deg
-    step only if it shrinks the area by > 10%, e.g. square sections; then +-1 deg fine), axes
-    re-sorted by variance, the first two signed so that their largest |component| is positive, the
-    third their cross product (right-handed), points centred on the box centre.
-    world = R(q) @ canon + c. Quaternion sign chosen with w >= 0."""
+    PCA axes by decreasing variance, then (deviation from plain PCA, so identical parts get equal box sizes) each
+    axis pair rotated in its plane towards the minimum-area box (a coarse +-45 deg step only if it shrinks the area
+    by > 10%, e.g. square sections; then +-1 deg fine); axes re-sorted by variance, the first two signed so that
+    their largest |component| is positive, the third their cross product (right-handed); points centred on the box
+    centre; the quaternion's sign chosen with w >= 0."""
     mean = world_pts.mean(0)
     ax = onp.linalg.eigh(onp.cov((world_pts - mean).T))[1][:, ::-1].copy()
     for _ in range(2):

@@ -2398,7 +2398,7 @@ def timed(fn, repeats):
 
 
 def loop_chamfer(x, y):
-    """The same with one k-d tree per pair, in a Python loop (what batching replaces)."""
+    """chamfer with one k-d tree per pair, in a Python loop (what batching replaces)."""
     return np.stack([chamfer(x[k], y[k]) for k in range(len(x))])
 
 
@@ -2439,11 +2439,10 @@ def bench_step(config, B, P, N, mon, repeats):
     return timed(lambda: loss(params), repeats), timed(lambda: value_and_grad(loss)(params), repeats)
 
 
-def bench_paper_step(queue):
-    """The paper config's training step (B = 16, P = 20, N = 1000), in its own process."""
-    config = dataclasses.replace(Config(), mon=1)
-    fwd, both = bench_step(config, 16, 20, 1000, 1, 1)
-    queue.put((both, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+def bench_paper_step():
+    """The paper config's training step (B = 16, P = 20, N = 1000): (forward+backward timing, peak MB of its process)."""
+    fwd, both = bench_step(dataclasses.replace(Config(), mon=1), 16, 20, 1000, 1, 1)
+    return both, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_bench(repeats=3, paper=True):
@@ -2463,11 +2462,8 @@ def run_bench(repeats=3, paper=True):
     rows.append(("step time ~ P^a: fitted a (B=8, N=128, P = 4, 8, 16, 20)", f"{fit(1):.2f}"))
     rows.append(("step time ~ N^a: fitted a (B=8, P=8, N = 128, 1000)", f"{fit(2):.2f}"))
     if paper:
-        queue = multiprocessing.get_context("fork").Queue()
-        proc = multiprocessing.get_context("fork").Process(target=bench_paper_step, args=(queue,))
-        proc.start()
-        both, peak = queue.get()
-        proc.join()
+        with concurrent.futures.ProcessPoolExecutor(1, multiprocessing.get_context("fork")) as pool:
+            both, peak = pool.submit(bench_paper_step).result()
         rows.append((f"paper step B=16 P=20 N=1000 MoN=1 forward+backward (peak {peak:.0f} MB)", both))
     rows.append(("peak memory of this process (MB)", f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}"))
     return rows

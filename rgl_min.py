@@ -2476,10 +2476,9 @@ def bench_table(rows):
 
 # ======================================================================================
 # APPENDIX F  SPEED-UPS: primitives with hand-written gradients (not in the paper)
-# Each computes what the plain function that calls it reads as; the tests check the
-# gradients (check_grads) and the equality. Each casts its incoming gradient to its value's
-# dtype: autograd's VJPs of np.where, np.min and np.maximum turn float32 gradients into
-# float64, which would run the whole backward pass in float64.
+# Each computes what the plain function that calls it reads as; the tests check the gradients (check_grads)
+# and the equality. Each casts its incoming gradient to its value's dtype: autograd's VJPs of np.where,
+# np.min and np.maximum turn float32 gradients into float64, which would run the whole backward pass in float64.
 # ======================================================================================
 @primitive
 def take_rows(a, idx):
@@ -2488,12 +2487,11 @@ def take_rows(a, idx):
 
 
 def take_rows_vjp(ans, a, idx):
-    """Scatter-add the gradient back to the rows, as a sparse [len(a), idx.size] 0/1 matrix
-    times the gradient's rows (faster than np.add.at or one bincount per column)."""
+    """Scatter-add the gradient back to the rows, as a sparse [len(a), idx.size] 0/1 matrix times the gradient's
+    rows (faster than np.add.at or one bincount per column)."""
     n = idx.size
-    pick = lambda dt: scipy.sparse.csr_matrix((onp.ones(n, dt), idx.reshape(-1), onp.arange(n + 1)),
-                                              shape=(n, len(a))).T
-    return lambda g: pick(a.dtype) @ g.reshape(n, -1).astype(a.dtype, copy=False)
+    S = scipy.sparse.csr_matrix((onp.ones(n, a.dtype), idx.reshape(-1), onp.arange(n + 1)), shape=(n, len(a))).T
+    return lambda g: S @ g.reshape(n, -1).astype(a.dtype, copy=False)
 
 
 defvjp(take_rows, take_rows_vjp)
@@ -2506,8 +2504,7 @@ def max_pool(x):
 
 
 def max_pool_vjp(ans, x):
-    """The gradient goes to the maximal point (the first one where several tie), where
-    autograd's own np.max would build [..., N, C] masks of the ties."""
+    """The gradient goes to the maximal point (the first of ties); autograd's np.max would build [..., N, C] masks."""
     def vjp(g):
         out = onp.zeros_like(x)
         onp.put_along_axis(out, onp.argmax(x, axis=-2)[..., None, :], g[..., None, :], axis=-2)
@@ -2540,9 +2537,8 @@ defvjp_argnums(dense, dense_vjp)
 
 
 def dense_max(p, x):
-    """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of
-    each channel found untraced (argmax_points) and only those points' x W + b traced
-    (dense_at), so the [..., N, C] activations never enter autograd's graph."""
+    """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of each channel found
+    untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced."""
     N, D = x.shape[-2:]
     flat = np.reshape(x, (-1, D))                              # [K N, D]
     rows = argmax_points(getval(flat).reshape(-1, N, D), getval(p["W"]))   # [K, C]
@@ -2593,9 +2589,8 @@ def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
 
 @primitive
 def gru_step(W_ih, b_ih, W_hh, b_hh, x, h):
-    """gru_cell as one autograd primitive -> h' [B, H]. Its hand-written gradient
-    (gru_step_vjp, checked by check_grads in the tests) replaces the ~20 traced operations
-    of a step, which made the recurrence half of autograd's graph."""
+    """gru_cell as one autograd primitive -> h' [B, H]. Its hand-written gradient (gru_step_vjp, checked by
+    check_grads in the tests) replaces a step's ~20 traced operations (the recurrence was half of autograd's graph)."""
     return gru_gates(W_ih, b_ih, W_hh, b_hh, x, h)[-1]
 
 

@@ -1715,9 +1715,7 @@ def write_dataset(out_dir, seed=0, counts=None):
     out = pathlib.Path(out_dir)
     for sub in ("shape_data", "contact_points"):
         (out / sub).mkdir(parents=True, exist_ok=True)
-
-    def save(name, obj):         # np.save, atomically (as the release's files: a dict becomes a pickle)
-        atomic_write(out / name, lambda f: onp.save(f, obj))
+    save = lambda name, obj: atomic_write(out / name, lambda f: onp.save(f, obj))   # a dict: a pickle, as released
     sid = 0
     for ci, (cat, n) in enumerate((counts or DEFAULT_COUNTS).items()):
         for _ in range(n):
@@ -2402,30 +2400,13 @@ def loop_chamfer(x, y):
     return np.stack([chamfer(x[k], y[k]) for k in range(len(x))])
 
 
-def bench_chamfer(rows, repeats):
-    rng = onp.random.default_rng(0)
-    for N in (128, 1000, 4000, 16000):
-        x, y = rng.normal(size=(2, 1, N, 3)) * 0.3
-        if N <= 4000:       # the dense [N, N, 3] differences and their gradient need 16000^2 x 48 B = 12 GB
-            assert abs(float(chamfer(x, y)[0] - chamfer_reference(x, y)[0])) < 1e-9
-        for name, f in (("k-d tree", chamfer), ("brute force", chamfer_reference)):
-            if name == "brute force" and N > 4000:
-                rows.append((f"chamfer N={N} {name}", "skipped: the dense differences need 12 GB"))
-                continue
-            rows.append((f"chamfer N={N} {name} value", timed(lambda: f(x, y), repeats)))
-            rows.append((f"chamfer N={N} {name} value+grad", timed(lambda: grad(lambda a: np.sum(f(a, y)))(x), repeats)))
-    x, y = rng.normal(size=(2, 64, 128, 3)) * 0.3
-    assert onp.allclose(chamfer(x, y), loop_chamfer(x, y), atol=1e-9)
-    for name, f in (("batched, one tree", chamfer), ("loop of trees", loop_chamfer)):
-        rows.append((f"chamfer 64 pairs x 128 {name} value+grad", timed(lambda: grad(lambda a: np.sum(f(a, y)))(x), repeats)))
-
-
 def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
     geo = onp.concatenate([[0, 0], onp.arange(1, P - 1)])
     shapes = [{"part_pcs": rng.normal(size=(P, N, 3)) * 0.1, "sym": onp.zeros((P, 3)),
-               "part_poses": onp.concatenate([rng.normal(size=(P, 3)) * 0.2, quat_normalize(rng.normal(size=(P, 4)))], 1),
+               "part_poses": onp.concatenate([rng.normal(size=(P, 3)) * 0.2,
+                                              quat_normalize(rng.normal(size=(P, 4)))], 1),
                "part_ids": geo.copy(), "geo_part_ids": geo.copy(), "contact_points": onp.zeros((P, P, 4)),
                "shape_id": k} for k in range(B)]
     return make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
@@ -2440,16 +2421,30 @@ def bench_step(config, B, P, N, mon, repeats):
 
 
 def bench_paper_step():
-    """The paper config's training step (B = 16, P = 20, N = 1000): (forward+backward timing, peak MB of its process)."""
+    """The paper config's training step (B = 16, P = 20, N = 1000): (forward+backward time, peak MB of its process)."""
     fwd, both = bench_step(dataclasses.replace(Config(), mon=1), 16, 20, 1000, 1, 1)
     return both, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def run_bench(repeats=3, paper=True):
     """Every figure of the bench table: [(what, (median, min, max) seconds or a note)]."""
-    rows = []
-    bench_chamfer(rows, repeats)
-    tiny, grid = Config.tiny(), []
+    rows, rng = [], onp.random.default_rng(0)
+    value_grad = lambda f, x, y: lambda: grad(lambda a: np.sum(f(a, y)))(x)    # to time: f's value and gradient
+    for N in (128, 1000, 4000, 16000):          # Chamfer: the k-d tree against the dense reference
+        x, y = rng.normal(size=(2, 1, N, 3)) * 0.3
+        if N <= 4000:       # the dense [N, N, 3] differences and their gradient need 16000^2 x 48 B = 12 GB
+            assert abs(float(chamfer(x, y)[0] - chamfer_reference(x, y)[0])) < 1e-9
+        for name, f in (("k-d tree", chamfer), ("brute force", chamfer_reference)):
+            if name == "brute force" and N > 4000:
+                rows.append((f"chamfer N={N} {name}", "skipped: the dense differences need 12 GB"))
+                continue
+            rows.append((f"chamfer N={N} {name} value", timed(lambda: f(x, y), repeats)))
+            rows.append((f"chamfer N={N} {name} value+grad", timed(value_grad(f, x, y), repeats)))
+    x, y = rng.normal(size=(2, 64, 128, 3)) * 0.3        # ... and one batched tree against a loop of trees
+    assert onp.allclose(chamfer(x, y), loop_chamfer(x, y), atol=1e-9)
+    for name, f in (("batched, one tree", chamfer), ("loop of trees", loop_chamfer)):
+        rows.append((f"chamfer 64 pairs x 128 {name} value+grad", timed(value_grad(f, x, y), repeats)))
+    tiny, grid = Config.tiny(), []                       # the training step over a grid of sizes
     for B, P, N, mon in [(1, 8, 128, 1), (8, 8, 128, 1), (16, 8, 128, 1), (8, 4, 128, 1), (8, 16, 128, 1),
                          (8, 20, 128, 1), (8, 8, 1000, 1), (8, 8, 128, 5), (4, 13, 64, 1)]:
         fwd, both = bench_step(dataclasses.replace(tiny, n_points=N), B, P, N, mon, repeats)
@@ -2465,13 +2460,15 @@ def run_bench(repeats=3, paper=True):
         with concurrent.futures.ProcessPoolExecutor(1, multiprocessing.get_context("fork")) as pool:
             both, peak = pool.submit(bench_paper_step).result()
         rows.append((f"paper step B=16 P=20 N=1000 MoN=1 forward+backward (peak {peak:.0f} MB)", both))
-    rows.append(("peak memory of this process (MB)", f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}"))
+    mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rows.append(("peak memory of this process (MB)", f"{mb:.0f}"))
     return rows
 
 
 def bench_table(rows):
-    return "\n".join(["| what | median (s) | min | max |", "|---|---|---|---|"] + [
-        f"| {what} | " + (" | ".join(f"{t:.4f}" for t in r) if isinstance(r, tuple) else f"{r} | | ") + " |" for what, r in rows])
+    cells = lambda r: " | ".join(f"{t:.4f}" for t in r) if isinstance(r, tuple) else f"{r} | | "
+    return "\n".join(["| what | median (s) | min | max |", "|---|---|---|---|"]
+                     + [f"| {w} | {cells(r)} |" for w, r in rows])
 
 
 # ======================================================================================

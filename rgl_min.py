@@ -1497,8 +1497,7 @@ def legs(rng, hx, hz, H, thick, kind, splay):
 
 
 def stretchers(rng, ends, n, frac, thick, kind):
-    """n (0-4) bars between legs at fraction frac of the leg height: two sides, front, back
-    -> [(points, "stretcher")] * n."""
+    """n (0-4) bars between legs at fraction frac of the leg height (sides, front, back) -> [(pts, "stretcher")] * n."""
     pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:n]
     at = [a + (b - a) * (1 - frac) for a, b in ends]            # leg axis point at that height
     return [(segment(rng, at[i], at[j], thick, kind), "stretcher") for i, j in pairs]
@@ -1683,10 +1682,9 @@ def contacts(world, canons):
 def shape_record(world_parts, part_ids):
     """World parts (list of (n, 3)) + semantic ids -> (shape dict, contact (P, P, 4) float32).
 
-    Scale rule: the assembled shape's bounding box is centred at the origin and scaled so its
-    diagonal is 1. Parts are then canonicalised and sorted top-down by the y of their box centre
-    (highest first, stable). Dict: part_pcs (P, n, 3) f32, part_poses (P, 7) f32, part_ids list,
-    geo_part_ids list, sym (P, 3) f32."""
+    Scale rule: the assembled shape's bounding box is centred at the origin and scaled so its diagonal is 1. Parts
+    are then canonicalised and sorted top-down by the y of their box centre (highest first, stable). Dict: part_pcs
+    (P, n, 3) f32, part_poses (P, 7) f32, part_ids list, geo_part_ids list, sym (P, 3) f32."""
     allp = onp.concatenate(world_parts)
     lo, hi = allp.min(0), allp.max(0)
     world = [(onp.asarray(p, float) - (lo + hi) / 2) / onp.linalg.norm(hi - lo) for p in world_parts]
@@ -1707,11 +1705,10 @@ DEFAULT_COUNTS = {"Chair": 64, "Table": 20, "Lamp": 20}   # about 10 MB on disk 
 
 
 def write_dataset(out_dir, seed=0, counts=None):
-    """Write the prepared-PartNet layout for Chair / Table / Lamp under out_dir. Shape ids are
-    unique ints across the dataset (0, 1, ... in category order); shape sid uses
-    default_rng([seed, sid]); a category's ids are shuffled by default_rng([seed, 7919, category
-    index]) and split 70/10/20 (at least one val and one test shape when there are >= 3).
-    The same seed gives byte-identical files."""
+    """Write the prepared-PartNet layout for Chair / Table / Lamp under out_dir. Shape ids are unique ints across the
+    dataset (0, 1, ... in category order); shape sid uses default_rng([seed, sid]); a category's ids are shuffled by
+    default_rng([seed, 7919, category index]) and split 70/10/20 (at least one val and one test shape when there
+    are >= 3). The same seed gives byte-identical files."""
     out = pathlib.Path(out_dir)
     for sub in ("shape_data", "contact_points"):
         (out / sub).mkdir(parents=True, exist_ok=True)

@@ -137,10 +137,8 @@ class Config:
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: the same architecture with narrower layers and 64 points per
-        part, trained for 200 steps of 4 shapes (under a minute on 2 cores). Chosen on the
-        val split: lr 3e-3 (val PA 68 % against 62 % with the release's 1e-3 at 200 steps);
-        one noise sample per shape (mon = 1) as the min-of-N loss would double the time."""
+        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
+        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3); mon = 1."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
@@ -262,12 +260,9 @@ def valid_mean(values, mask, axis=-1):
 
 
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
-    """Eq. 14: the Chamfer distance d_c as written, from all pairwise squared distances.
-    x [..., N, 3], y [..., M, 3] -> [...].
-
-    d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2 in the paper.
+    """Eq. 14: d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2, from all pairwise distances.
+    x [..., N, 3], y [..., M, 3], masks x_valid [..., N], y_valid [..., M] (1 = real point) -> [...].
     NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
-    Masks x_valid [..., N], y_valid [..., M] (1 = real point) keep padded points out.
     Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
@@ -280,10 +275,8 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 
 
 def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14, the Chamfer distance used everywhere (x [..., N, 3], y [..., M, 3] -> [...]):
-    chamfer_reference's values, with each point's nearest neighbour found by one k-d tree
-    (nearest_valid) and the distances |x - y_nn|^2 traced by autograd. Same masks; every
-    pair needs a valid point on both sides. Tested equal to chamfer_reference."""
+    """Eq. 14, the Chamfer distance used everywhere: chamfer_reference's values, shapes and masks,
+    each point's nearest valid neighbour found by one k-d tree (nearest_valid), |x - y_nn|^2 traced."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -333,13 +326,8 @@ def relu(x):
     return x * (getval(x) > 0)
 
 
-def sigmoid(x):
-    return expit(x)
-
-
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], as the primitive dense (appendix F:
-    one 2-D matmul with a hand-written gradient, tested equal to np.matmul(x, W) + b)."""
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], run as the primitive dense (appendix F)."""
     return dense(p["W"], p["b"], x)
 
 
@@ -354,29 +342,25 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-
-    The last per-point layer and the max run as dense_max (appendix F, tested equal): the
-    same values, without the [B, P, N, 1024] activations in autograd's graph.
     NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
     prediction never depends on its batch-mates or on padding."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
-    pooled = dense_max(params[-2], per_point)                  # max_pool(relu(linear(params[-2], .))) [B, P, 1024]
+    # dense_max (appendix F) = max_pool(relu(linear(params[-2], .))), without the [B, P, N, 1024] activations
+    pooled = dense_max(params[-2], per_point)                  # [B, P, 1024]
     return relu(linear(params[-1], pooled))                    # [B, P, F]
 
 
 # ---- Eq. 1: edge messages e_ij -------------------------------------------------------
 def pair_mlp(layers, v, last_relu=True):
-    """An MLP on every concatenated pair [v_i; v_j]: [B, P, D] -> [B, P, P, out].
-
-    The first layer is split, W [v_i; v_j] = W_a v_i + W_b v_j, so the [B, P, P, 2D]
-    concatenation is never built."""
+    """An MLP on every concatenated pair [v_i; v_j]: [B, P, D] -> [B, P, P, out]. The first layer
+    is split, W [v_i; v_j] = W_a v_i + W_b v_j, so the [B, P, P, 2D] concatenation is never built."""
     D, first = v.shape[-1], layers[0]
     a = np.matmul(v, first["W"][:D])                           # [B, P, h]  (v_i part)
     b = np.matmul(v, first["W"][D:])                           # [B, P, h]  (v_j part)
     h = a[:, :, None, :] + b[:, None, :, :] + first["b"]       # [B, P, P, h]
-    if len(layers) == 1:
-        return relu(h) if last_relu else h
-    return mlp(layers[1:], relu(h), last_relu)
+    for p in layers[1:]:
+        h = linear(p, relu(h))
+    return relu(h) if last_relu else h
 
 
 def edge_messages(params, v):
@@ -393,15 +377,13 @@ def pose_features(params, poses):
 
 def relation_weights(params, feats):
     """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
-
     NOTE: the sigmoid is the release's (the paper names no squashing); the release feeds
     [f_j; f_i]. At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
-    return sigmoid(pair_mlp(params, feats, last_relu=False)[..., 0])
+    return expit(pair_mlp(params, feats, last_relu=False)[..., 0])                  # expit = sigmoid
 
 
 def aggregate_messages(e, w, valid):
     """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j.
-
     e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]. As in the release, j runs
     over every valid part, i itself included."""
     wv = w * valid[:, None, :]                                 # [B, P, P]
@@ -422,7 +404,6 @@ def graph_message(params, v, pose, valid, t):
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
     """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
-
     NOTE: the release puts the zeros first and the noise last; we follow the paper."""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
@@ -437,8 +418,7 @@ def gru_cell(p, x, h):
         n  = tanh(W_in x + b_in + r * (W_hn h + b_hn))
         h' = (1 - z) * n + z * h
     x [B, D], h [B, H] -> h' [B, H]: the new state is also the output.
-    They run as gru_step, one primitive with a hand-written gradient (appendix F), whose
-    forward pass is gru_gates: the same four lines in plain numpy (tested equal)."""
+    Run as gru_step (appendix F, a hand-written gradient), whose forward gru_gates is these lines."""
     return gru_step(p["W_ih"], p["b_ih"], p["W_hh"], p["b_hh"], x, h)
 
 
@@ -612,13 +592,11 @@ def sample_noise(rng, config, n_samples, batch):
 
 
 def mon_loss(params, batch, config, z, log=None):
-    """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples; per shape, the minimum
-    over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
-
+    """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples (run as one batch of S x B); per shape,
+    the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
     NOTE: the weights 1, 10, 1 are the release's (the paper gives none); the minimum is
     per shape as in the paper, the release takes the minimum of batch means.
-    All S samples run as one batch of S x B. If `log` is a dict, it receives the three
-    loss terms of the chosen samples (batch means, no gradient)."""
+    A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
     if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
@@ -656,12 +634,10 @@ def adam_step(x, g, state, config):
 
 
 def train_step(flat, unflatten, opt, batch, z, config):
-    """One training step of §4.2 on one batch: the min-of-N loss (Eq. 11) for the noise z
-    [S, B, Z], its gradient, one Adam step. flat [D] = the parameters, unflatten(flat) the
-    nested dict. -> (flat, opt, loss, log of L_t / L_r / L_s). A NaN or inf in the loss or
-    the gradient raises FloatingPointError naming which, with flat and opt left as they were.
-    The gradient is taken on the nested dict: through unflatten(flat), each parameter
-    array would cost the backward pass one np.add.at into the whole flat vector."""
+    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one
+    Adam step on flat [D] (unflatten(flat): the nested dict, differentiated as such, which is faster).
+    -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
+    FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
         loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
@@ -677,13 +653,10 @@ def train_step(flat, unflatten, opt, batch, z, config):
 
 def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
           on_step=None, log_every=10, val_every=100, save_every=None):
-    """The training loop: train_step on batches drawn from train_shapes; writes
-    out_dir/checkpoint.npz (and history) every save_every steps (default a tenth of the run)
-    and at the end. Each step draws its batch and noise from default_rng([seed, step]), so a
-    run that is interrupted (Ctrl-C or SIGTERM) and resumed ends with the same parameters as
-    one that was not; the validation after step s runs before step s + 1, so an interrupted
-    one is redone. on_step(step) is called after each step (tests use it to simulate
-    Ctrl-C). Returns (params, history)."""
+    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and
+    history) every save_every steps (default a tenth of the run) and at the end. Step s draws from
+    default_rng([seed, s]), so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as an uninterrupted
+    one; the validation after step s runs before step s + 1. on_step(step) after each step. -> (params, history)"""
     run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
@@ -703,15 +676,14 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 if "dropout" in config.release:
                     batch["gru_dropout"] = release_dropout(rng, config, batch)
                 try:
-                    new = train_step(flat, unflatten, opt, batch, z, config)
+                    new_flat, new_opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
                 except FloatingPointError as err:     # the update before this step led here: undo it
                     flat, opt = previous
                     save()
                     raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
                                              f"step {opt['step']}, before the update that led to it") from None
-                loss, log = new[2:]
                 history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
-                previous, (flat, opt) = (flat, opt), new[:2]           # after the row: save() trims
+                previous, flat, opt = (flat, opt), new_flat, new_opt   # after the row: save() trims
                 if (step + 1) % log_every == 0 or step + 1 == config.steps:
                     rate = (step + 1 - start) / (time.time() - t0)
                     print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
@@ -760,10 +732,9 @@ def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
 
 
 def contact_counts(pred, contact_points, valid, tau=0.01, mirrors=None):
-    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged contact pair (i, j) is kept
-    when |T_i(c_ij) - T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part
-    i's frame); both orders count. mirrors [M, 3]: candidate sign flips of each contact
-    point, the minimum over the M x M pairs of candidates counts (none: the point itself)."""
+    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged pair (i, j) is kept when |T_i(c_ij) -
+    T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part i's frame); both orders count.
+    mirrors [M, 3]: sign flips of each contact point, the minimum over the M x M pairs counts."""
     mirrors = onp.ones((1, 3)) if mirrors is None else mirrors
     pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]
     B, P, _, M, _ = pts.shape
@@ -781,27 +752,21 @@ def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
     return kept / onp.maximum(pairs, 1)
 
 
-RELEASE_MIRRORS = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
-
-
 def release_contact_counts(pred, contact_points, valid, tau=0.01):
-    """The release's CA counts (not the paper's Eq. 17): each contact point is replaced by
-    the five mirror candidates B-DGL's test code really tries (it means to mirror across each
-    axis, but its helper flips one point in place call after call): (x,y,z), (-x,y,z),
-    (-x,-y,z), (-x,-y,-z), (x,y,-z); the minimum over the 5 x 5 pairs counts."""
-    return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
+    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
+    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
+    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
+    return contact_counts(pred, contact_points, valid, tau, mirrors)
 
 
 def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
     """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
-
-    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N
-    points with only the query side masked, so a shape of n < max_parts parts has padded
-    points at the origin among the neighbours of both sides, and the value is n / max_parts
-    of a Chamfer that can use them (padded_to: the slots padded; B-DGL's test pads to
-    max_parts, the RGL-NET release's training to the batch's P). NOTE: in the release the
-    prediction's padded points sit at the network's translations of the padded slots;
-    here at the origin, as the ground truth's."""
+    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N points with
+    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
+    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
+    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P).
+    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
     if protocol != "release":
         return shape_loss(pred, gt, part_pcs, valid)
     B, P, N, _ = part_pcs.shape
@@ -887,10 +852,9 @@ def best_of(m, protocol, batch_size):
 
 
 def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
-    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
-    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
-    Batches of batch_size shapes (default 16). NOTE: the release protocol is B-DGL's test
-    code (RGL-NET ships none): batches of 4 and drop_last, a last partial batch is not scored."""
+    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
+    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
+    NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
     batch_size = batch_size or (4 if protocol == "release" else 16)
     stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
     if stop == 0:

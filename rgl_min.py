@@ -297,14 +297,11 @@ def one_way_chamfer(x, y, x_valid, idx):
 
 
 def nearest_valid(x, y, x_valid, y_valid):
-    """Both directions' nearest valid points in the same pair. Raw arrays x [K, N, 3],
-    y [K, M, 3] and their masks -> flat rows of y.reshape(-1, 3) nearest to each point of x
-    [K, N], and of x.reshape(-1, 3) nearest to each point of y [K, M] (0 at padded points).
-
-    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted
-    by k * 8R, x of pair k by (K + k) * 8R, where R bounds every coordinate; x's queries are
-    shifted into region k, y's into K + k. A pair spans at most 2 sqrt(3) R, so the gap
-    between regions (8R - 2R) is wider and each nearest point is in the query's region."""
+    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
+    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], and of x.reshape(-1, 3) to y [K, M].
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
+    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
+    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
     if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
         raise FloatingPointError("chamfer: points are NaN or inf")
     K, N = x.shape[:2]
@@ -529,8 +526,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 
 
 def shape_loss(pred, gt, part_pcs, valid):
-    """Eq. 15: L_s = d_c of the whole assembled prediction and the whole ground truth,
-    padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
+    """Eq. 15: L_s = d_c of the whole assembled prediction and ground truth, padded parts left out.
+    pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
     NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
     neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
     B, P, N, _ = part_pcs.shape
@@ -540,9 +537,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 
 
 def match_equivalent_parts(pred, gt, batch, n_points):
-    """Within each group of equivalent parts, pair predictions with ground truths by the
-    Hungarian algorithm on the Chamfer between placed parts (n_points points each).
-    No gradient flows through the assignment. Returns gt reordered to match: [B, P, 7].
+    """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
+    algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
     NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
     groups = batch["groups"]
     if not groups:
@@ -795,9 +791,8 @@ def predict_samples(params, batch, config, z):
 
 
 def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays.
-    As in the release's test code, equivalent parts are matched before SCD and PA (a leg
-    placed in another leg's place is right); CA uses the predictions alone."""
+    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays. As in the
+    release's test code, equivalent parts are matched before SCD and PA; CA uses the predictions alone."""
     S = len(poses)
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
@@ -873,9 +868,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
 
 
 def mean_pose_baseline(train_shapes, batch):
-    """The trivial predictor: part k gets the mean training pose at stored position k
-    (mean translation; mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised;
-    identity beyond the longest training shape). -> [B, P, 7]."""
+    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
+    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
     P = batch["part_pcs"].shape[1]
     poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
     poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
@@ -1771,25 +1765,22 @@ def is_variant(config):
 
 
 def share_release_modules(params):
-    """The release's sharing: one f_feat (iteration 2's) and one f_concat (iteration 1's) at
-    the top of the tree, used by every iteration; the other copies are removed."""
+    """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
     iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
     return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
 
 
 def release_dropout(rng, config, batch):
-    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (values 0 or
-    1 / 0.8): one per noise sample and iteration. The release applies LockedDropout, made
-    for [seq, batch, feature], to a [batch, seq, feature] input: its mask is shared by the
-    batch's shapes and differs from part to part; so here."""
+    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (0 or 1 / 0.8), one per
+    sample and iteration. Made for [seq, batch, feature] and given [batch, seq, feature] by the release,
+    its mask is shared by the batch's shapes and differs from part to part; so here."""
     shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
     return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
 
 
 def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
-    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose
-    features of each class of equivalent parts, and without gradient the part features of
-    the edge messages, are max-pooled into one. -> m [B, P, F]."""
+    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose features
+    and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
         return graph_message(p, v, pose, valid, t)
@@ -1799,15 +1790,11 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
 
 
 def table2_iterations(params, batch, config, z):
-    """forward with the Table 2 switches and the release switches (RELEASE_SWITCHES) of the
-    config (all off: forward itself, tested)
-    -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
-      directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
-      hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
-      noise_in_decoder: h_1 = 0 and z [B, P, Z], one z per part, goes to f_pose ("part-wise randomness");
-      graph=False: m_i = 0 (no graph learning);
-      sequential_first: the GRU runs before the graph, whose message is taken over the
-        GRU's outputs. NOTE: our reading of the paper's one-line description."""
+    """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
+    all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
+    noise_in_decoder: h_1 = 0, z [B, P, Z] (one per part, "part-wise randomness") goes to f_pose.
+    sequential_first: the GRU runs before the graph, whose message is taken over the GRU's outputs.
+    NOTE: sequential_first is our reading of the paper's one-line description."""
     pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
@@ -1842,8 +1829,7 @@ def last_hidden(a, b, valid):
 
 
 def init_dgl(rng, c):
-    """B-DGL: per iteration f_edge, a node update MLP([m; v]), f_feat, f_rel (and a second
-    relation MLP for the odd iterations), a pose decoder with per-part noise."""
+    """B-DGL: per iteration f_edge, node MLP([m; v]), f_feat, f_rel, f_rel2 (odd ones), f_pose (noise per part)."""
     F, dt = c.feat_dim, c.dtype
     return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
@@ -1862,11 +1848,9 @@ def pool_equivalent(x, geo, valid):
 
 
 def forward_dgl(params, batch, config, z):
-    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020), as
-    described for its release: 5 iterations of messages (Eqs. 1-3) and a node update
-    v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
-    without gradient, are max-pooled over equivalent parts and f_rel2 is used.
-    z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
+    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
+    5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
+    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
     pcs = batch["part_pcs"]
     v0 = pointnet(params["pointnet"], pcs)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
@@ -1887,12 +1871,11 @@ def init_global(rng, c):
 
 
 def forward_global(params, batch, config, z):
-    """B-Global as B-DGL released it (exps/Baseline-Global/models/model.py of
-    hyperplane-lab/Generative-3D-Part-Assembly): one PointNet (3-64-64-64-128-F, max over
-    every point of every part) gives a global feature g; [g; z] (z [B, 16] noise) goes
-    through F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose.
-    No per-part features. NOTE: padded parts' points are left out (the release's max also
-    sees the zeros of the slots up to 20); no BatchNorm, as everywhere here."""
+    """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
+    a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
+    F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose. No per-part features.
+    NOTE: padded parts' points are left out (the release's max also sees the zeros of the slots up to
+    20); no BatchNorm, as everywhere here."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
@@ -1910,17 +1893,13 @@ def init_lstm(rng, c):
 
 
 def forward_lstm(params, batch, config, z):
-    """B-LSTM as B-DGL released it (exps/Baseline-LSTM/models/model.py of
-    hyperplane-lab/Generative-3D-Part-Assembly), a PQ-NET-style sequence-to-sequence
-    model: a bidirectional GRU reads the part features v_i; its final states and the
-    noise, s = [h_fwd; h_bwd; z] (z [B, 16]), start a GRU decoder that, with teacher
-    forcing, reads 0, v_1, ..., v_{n-1} (no gradient) and emits a code per part (two
-    linear layers: the release's LeakyReLU(True) has slope 1); f_pose turns each code
-    into the part's pose. NOTE: the release has two GRU layers in both, but only the
-    first layers reach the output (the code is read off the decoder's first layer);
-    it flips a coin (p = 0.5, also at test) between teacher forcing and feeding back its
-    own codes, and drops 20 % of the decoder input: here one layer, always teacher
-    forcing, no dropout; the encoder skips padding (packed)."""
+    """B-LSTM as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-LSTM), a
+    PQ-NET-style sequence-to-sequence model: a bidirectional GRU reads the v_i; s = [h_fwd; h_bwd; z]
+    (z [B, 16]) starts a GRU decoder that, teacher-forced, reads 0, v_1, ..., v_{n-1} (no gradient) and
+    emits a code per part (two linear layers: the release's LeakyReLU(True) has slope 1) for f_pose.
+    NOTE: the release has two GRU layers in both (only the first reach the output), flips a coin
+    (p = 0.5, also at test) between teacher forcing and its own codes, and drops 20 % of the decoder
+    input: here one layer, always teacher forcing, no dropout; the encoder skips padding (packed)."""
     valid = batch["part_valids"]
     v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
     B, P, F = v.shape

@@ -4,14 +4,13 @@
 (Harish, Nagar, Raman; WACV 2022). Given the point clouds of a shape's parts, each in
 its own canonical frame, predict every part's pose so that the parts assemble.
 
-Pipeline. A shared PointNet encodes each part into v_i(0). Three iterations then refine
-every part's pose T_i: a graph over all part pairs exchanges edge messages e_ij (Eq. 1)
-weighted by relation weights w_ij computed from the current poses (Eqs. 2-3); a
-bidirectional GRU walks the parts in order, seeded with noise (Eqs. 4-8), so each
-placement knows the parts before and after it; its outputs become the new part features
-(Eq. 9) from which a decoder regresses each pose (Eq. 10). Training minimises
-Chamfer-based losses (Eqs. 11-15); evaluation counts placed parts and kept contacts
-(Eqs. 16-17) and the spread over noise samples (Eq. 18).
+Pipeline. A shared PointNet encodes each part into v_i(0). Three iterations then refine every part's
+pose T_i: a graph over all part pairs exchanges edge messages e_ij (Eq. 1) weighted by relation weights
+w_ij computed from the current poses (Eqs. 2-3); a bidirectional GRU walks the parts in order, seeded
+with noise (Eqs. 4-8), so each placement knows the parts before and after it; its outputs become the new
+part features (Eq. 9) from which a decoder regresses each pose (Eq. 10). Training minimises Chamfer-based
+losses (Eqs. 11-15); evaluation counts placed parts and kept contacts (Eqs. 16-17) and the spread over
+noise samples (Eq. 18).
 
 Contents (search for the banner text; Parts 1-3 are the whole paper method):
     PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
@@ -119,7 +118,7 @@ class Config:
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
     part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
-    release: tuple = ()                       # the release's reading: names of RELEASE_SWITCHES (appendix C); () = the paper's
+    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names (appendix C); () = paper
 
     def __post_init__(self):
         if self.model not in ("rgl", "dgl", "global", "lstm"):
@@ -408,7 +407,6 @@ def initial_hidden(z, hidden_size):
 
 def gru_cell(p, x, h):
     """Eqs. 5-8: f_hidden = f_out, one step of a GRU cell (PyTorch's nn.GRU, its layout).
-
     p = {"W_ih": [3H, D], "W_hh": [3H, H], "b_ih": [3H], "b_hh": [3H]}, gate rows r, z, n:
         r  = sigmoid(W_ir x + b_ir + W_hr h + b_hr)
         z  = sigmoid(W_iz x + b_iz + W_hz h + b_hz)
@@ -421,7 +419,6 @@ def gru_cell(p, x, h):
 
 def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
-
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
     both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one
@@ -453,7 +450,6 @@ def f_concat(params, a, b):
 
 def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
-
     v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise
     [B, P, Z] only for the variants that feed noise to the decoder (appendix C).
     NOTE: the instance one-hot input is the release's, not the paper's."""
@@ -491,7 +487,6 @@ def iteration(params, v, v0, pose, h1, batch, t):
 
 def forward(params, batch, config, z):
     """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
-
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts];
     z [B, Z] noise. Returns a list of n_iters arrays [B, P, 7]. A baseline or a Table 2
     variant in the config runs its own forward pass instead (appendix C)."""
@@ -1830,12 +1825,11 @@ def last_hidden(a, b, valid):
 
 def init_dgl(rng, c):
     """B-DGL: per iteration f_edge, node MLP([m; v]), f_feat, f_rel, f_rel2 (odd ones), f_pose (noise per part)."""
-    F, dt = c.feat_dim, c.dtype
+    F, dt, rel = c.feat_dim, c.dtype, (2 * c.feat_widths[-1],) + c.rel_widths + (1,)
     return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
-                       "f_rel": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
-                       "f_rel2": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
+                       "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
                       for _ in range(5)]}
 

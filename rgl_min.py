@@ -1868,8 +1868,7 @@ def forward_global(params, batch, config, z):
     """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
     a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
     F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose. No per-part features.
-    NOTE: padded parts' points are left out (the release's max also sees the zeros of the slots up to
-    20); no BatchNorm, as everywhere here."""
+    NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum

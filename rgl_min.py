@@ -379,9 +379,8 @@ def relation_weights(params, feats):
 
 
 def aggregate_messages(e, w, valid):
-    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j.
-    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]. As in the release, j runs
-    over every valid part, i itself included."""
+    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j, i included (as released).
+    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]."""
     wv = w * valid[:, None, :]                                 # [B, P, P]
     return np.einsum("bij,bijf->bif", wv, e) / (np.sum(wv, axis=2)[..., None] + 1e-6)
 
@@ -421,9 +420,8 @@ def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
-    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one
-    cell). A padded part leaves the state alone, as PyTorch's packed sequences do, so
-    each shape's backward walk starts at its own last part n.
+    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one cell). A padded
+    part leaves the state alone, as PyTorch's packed sequences do: each backward walk starts at its last part n.
     params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h1 [B, H]
     (or a pair (h_1, g_n), one per direction) -> a [B, P, H], b [B, P, H] (0 at padding)."""
     h, g = h1 if isinstance(h1, (tuple, list)) else (h1, h1)
@@ -487,9 +485,8 @@ def iteration(params, v, v0, pose, h1, batch, t):
 
 def forward(params, batch, config, z):
     """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
-    batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts];
-    z [B, Z] noise. Returns a list of n_iters arrays [B, P, 7]. A baseline or a Table 2
-    variant in the config runs its own forward pass instead (appendix C)."""
+    batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
+    -> a list of n_iters arrays [B, P, 7]. A baseline or Table 2 variant runs its own forward (appendix C)."""
     if config.model != "rgl" or is_variant(config):
         return VARIANT_FORWARD[config.model](params, batch, config, z)
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
@@ -574,8 +571,7 @@ def tile_batch(batch, n):
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; per part, [S, B, P, Z], for B-DGL and
-    Table 2's noise in the pose decoder (one independent z for every part)."""
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype; [S, B, P, Z], one z per part, for B-DGL and noise_in_decoder."""
     B, P = batch["part_pcs"].shape[:2]
     Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
     per_part = config.model == "dgl" or config.noise_in_decoder

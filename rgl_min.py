@@ -448,8 +448,7 @@ def f_concat(params, a, b):
 
 def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
-    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise
-    [B, P, Z] only for the variants that feed noise to the decoder (appendix C).
+    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z]: appendix C.
     NOTE: the instance one-hot input is the release's, not the paper's."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
@@ -1784,8 +1783,7 @@ def table2_iterations(params, batch, config, z):
     """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
     all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
     noise_in_decoder: h_1 = 0, z [B, P, Z] (one per part, "part-wise randomness") goes to f_pose.
-    sequential_first: the GRU runs before the graph, whose message is taken over the GRU's outputs.
-    NOTE: sequential_first is our reading of the paper's one-line description."""
+    NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
     pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None                                   # [B, P, Z]

@@ -125,9 +125,8 @@ class Config:
             raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
         if self.directions not in ("both", "forward", "backward"):
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
-        if not set(self.release) <= set(RELEASE_SWITCHES):
-            raise ValueError(f"Config: release switches {sorted(set(self.release) - set(RELEASE_SWITCHES))} are not "
-                             f"among {', '.join(RELEASE_SWITCHES)}")
+        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
+            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")

@@ -797,8 +797,7 @@ def sample_metrics(poses, batch, protocol, config):
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
     counts = release_contact_counts if protocol == "release" else contact_counts
     kept, pairs = counts(flat, tiled["contact_points"], valid)
-    return {k: v.reshape(S, -1) for k, v in
-            dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
+    return {k: v.reshape(S, -1) for k, v in dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
 
 
 def release_groups(batch):

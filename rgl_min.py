@@ -273,8 +273,8 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 
 
 def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14, the Chamfer distance used everywhere: chamfer_reference's values, shapes and masks,
-    each point's nearest valid neighbour found by one k-d tree (nearest_valid), |x - y_nn|^2 traced."""
+    """Eq. 14, the Chamfer distance used everywhere: chamfer_reference's values, shapes and masks (each
+    pair with valid points on both sides), nearest valid neighbours from one k-d tree (nearest_valid)."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -296,7 +296,7 @@ def one_way_chamfer(x, y, x_valid, idx):
 
 def nearest_valid(x, y, x_valid, y_valid):
     """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
-    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], and of x.reshape(-1, 3) to y [K, M].
+    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
     One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
     x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
     A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
@@ -638,10 +638,10 @@ def train_step(flat, unflatten, opt, batch, z, config):
 
 def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
           on_step=None, log_every=10, val_every=100, save_every=None):
-    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and
-    history) every save_every steps (default a tenth of the run) and at the end. Step s draws from
-    default_rng([seed, s]), so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as an uninterrupted
-    one; the validation after step s runs before step s + 1. on_step(step) after each step. -> (params, history)"""
+    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and history)
+    every save_every steps (default a tenth of the run) and at the end. Step s draws from default_rng([seed, s]),
+    so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; the validation after step s
+    runs before step s + 1 (an interrupted one is redone). on_step(step) after each step. -> (params, history)"""
     run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))

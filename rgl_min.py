@@ -4,14 +4,13 @@
 (Harish, Nagar, Raman; WACV 2022). Given the point clouds of a shape's parts, each in
 its own canonical frame, predict every part's pose so that the parts assemble.
 
-Pipeline. A shared PointNet encodes each part into v_i(0). Three iterations then refine
-every part's pose T_i: a graph over all part pairs exchanges edge messages e_ij (Eq. 1)
-weighted by relation weights w_ij computed from the current poses (Eqs. 2-3); a
-bidirectional GRU walks the parts in order, seeded with noise (Eqs. 4-8), so each
-placement knows the parts before and after it; its outputs become the new part features
-(Eq. 9) from which a decoder regresses each pose (Eq. 10). Training minimises
-Chamfer-based losses (Eqs. 11-15); evaluation counts placed parts and kept contacts
-(Eqs. 16-17) and the spread over noise samples (Eq. 18).
+Pipeline. A shared PointNet encodes each part into v_i(0). Three iterations then refine every part's
+pose T_i: a graph over all part pairs exchanges edge messages e_ij (Eq. 1) weighted by relation weights
+w_ij computed from the current poses (Eqs. 2-3); a bidirectional GRU walks the parts in order, seeded
+with noise (Eqs. 4-8), so each placement knows the parts before and after it; its outputs become the new
+part features (Eq. 9) from which a decoder regresses each pose (Eq. 10). Training minimises Chamfer-based
+losses (Eqs. 11-15); evaluation counts placed parts and kept contacts (Eqs. 16-17) and the spread over
+noise samples (Eq. 18).
 
 Contents (search for the banner text; Parts 1-3 are the whole paper method):
     PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
@@ -119,16 +118,15 @@ class Config:
     graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
     sequential_first: bool = False            # Table 2: the GRU before the graph message
     part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
-    release: tuple = ()                       # the release's reading: names of RELEASE_SWITCHES (appendix C); () = the paper's
+    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names (appendix C); () = paper
 
     def __post_init__(self):
         if self.model not in ("rgl", "dgl", "global", "lstm"):
             raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
         if self.directions not in ("both", "forward", "backward"):
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
-        if not set(self.release) <= set(RELEASE_SWITCHES):
-            raise ValueError(f"Config: release switches {sorted(set(self.release) - set(RELEASE_SWITCHES))} are not "
-                             f"among {', '.join(RELEASE_SWITCHES)}")
+        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
+            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
@@ -137,10 +135,8 @@ class Config:
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: the same architecture with narrower layers and 64 points per
-        part, trained for 200 steps of 4 shapes (under a minute on 2 cores). Chosen on the
-        val split: lr 3e-3 (val PA 68 % against 62 % with the release's 1e-3 at 200 steps);
-        one noise sample per shape (mon = 1) as the min-of-N loss would double the time."""
+        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
+        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3); mon = 1."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
@@ -262,12 +258,9 @@ def valid_mean(values, mask, axis=-1):
 
 
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
-    """Eq. 14: the Chamfer distance d_c as written, from all pairwise squared distances.
-    x [..., N, 3], y [..., M, 3] -> [...].
-
-    d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2 in the paper.
+    """Eq. 14: d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2, from all pairwise distances.
+    x [..., N, 3], y [..., M, 3], masks x_valid [..., N], y_valid [..., M] (1 = real point) -> [...].
     NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
-    Masks x_valid [..., N], y_valid [..., M] (1 = real point) keep padded points out.
     Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
@@ -280,10 +273,8 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 
 
 def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14, the Chamfer distance used everywhere (x [..., N, 3], y [..., M, 3] -> [...]):
-    chamfer_reference's values, with each point's nearest neighbour found by one k-d tree
-    (nearest_valid) and the distances |x - y_nn|^2 traced by autograd. Same masks; every
-    pair needs a valid point on both sides. Tested equal to chamfer_reference."""
+    """Eq. 14, the Chamfer distance used everywhere: chamfer_reference's values, shapes and masks (each
+    pair with valid points on both sides), nearest valid neighbours from one k-d tree (nearest_valid)."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -304,14 +295,11 @@ def one_way_chamfer(x, y, x_valid, idx):
 
 
 def nearest_valid(x, y, x_valid, y_valid):
-    """Both directions' nearest valid points in the same pair. Raw arrays x [K, N, 3],
-    y [K, M, 3] and their masks -> flat rows of y.reshape(-1, 3) nearest to each point of x
-    [K, N], and of x.reshape(-1, 3) nearest to each point of y [K, M] (0 at padded points).
-
-    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted
-    by k * 8R, x of pair k by (K + k) * 8R, where R bounds every coordinate; x's queries are
-    shifted into region k, y's into K + k. A pair spans at most 2 sqrt(3) R, so the gap
-    between regions (8R - 2R) is wider and each nearest point is in the query's region."""
+    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
+    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
+    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
+    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
     if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
         raise FloatingPointError("chamfer: points are NaN or inf")
     K, N = x.shape[:2]
@@ -333,13 +321,8 @@ def relu(x):
     return x * (getval(x) > 0)
 
 
-def sigmoid(x):
-    return expit(x)
-
-
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], as the primitive dense (appendix F:
-    one 2-D matmul with a hand-written gradient, tested equal to np.matmul(x, W) + b)."""
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], run as the primitive dense (appendix F)."""
     return dense(p["W"], p["b"], x)
 
 
@@ -354,29 +337,25 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-
-    The last per-point layer and the max run as dense_max (appendix F, tested equal): the
-    same values, without the [B, P, N, 1024] activations in autograd's graph.
     NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
     prediction never depends on its batch-mates or on padding."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
-    pooled = dense_max(params[-2], per_point)                  # max_pool(relu(linear(params[-2], .))) [B, P, 1024]
+    # dense_max (appendix F) = max_pool(relu(linear(params[-2], .))), without the [B, P, N, 1024] activations
+    pooled = dense_max(params[-2], per_point)                  # [B, P, 1024]
     return relu(linear(params[-1], pooled))                    # [B, P, F]
 
 
 # ---- Eq. 1: edge messages e_ij -------------------------------------------------------
 def pair_mlp(layers, v, last_relu=True):
-    """An MLP on every concatenated pair [v_i; v_j]: [B, P, D] -> [B, P, P, out].
-
-    The first layer is split, W [v_i; v_j] = W_a v_i + W_b v_j, so the [B, P, P, 2D]
-    concatenation is never built."""
+    """An MLP on every concatenated pair [v_i; v_j]: [B, P, D] -> [B, P, P, out]. The first layer
+    is split, W [v_i; v_j] = W_a v_i + W_b v_j, so the [B, P, P, 2D] concatenation is never built."""
     D, first = v.shape[-1], layers[0]
     a = np.matmul(v, first["W"][:D])                           # [B, P, h]  (v_i part)
     b = np.matmul(v, first["W"][D:])                           # [B, P, h]  (v_j part)
     h = a[:, :, None, :] + b[:, None, :, :] + first["b"]       # [B, P, P, h]
-    if len(layers) == 1:
-        return relu(h) if last_relu else h
-    return mlp(layers[1:], relu(h), last_relu)
+    for p in layers[1:]:
+        h = linear(p, relu(h))
+    return relu(h) if last_relu else h
 
 
 def edge_messages(params, v):
@@ -393,17 +372,14 @@ def pose_features(params, poses):
 
 def relation_weights(params, feats):
     """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
-
     NOTE: the sigmoid is the release's (the paper names no squashing); the release feeds
     [f_j; f_i]. At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
-    return sigmoid(pair_mlp(params, feats, last_relu=False)[..., 0])
+    return expit(pair_mlp(params, feats, last_relu=False)[..., 0])                  # expit = sigmoid
 
 
 def aggregate_messages(e, w, valid):
-    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j.
-
-    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]. As in the release, j runs
-    over every valid part, i itself included."""
+    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j, i included (as released).
+    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]."""
     wv = w * valid[:, None, :]                                 # [B, P, P]
     return np.einsum("bij,bijf->bif", wv, e) / (np.sum(wv, axis=2)[..., None] + 1e-6)
 
@@ -422,7 +398,6 @@ def graph_message(params, v, pose, valid, t):
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
     """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
-
     NOTE: the release puts the zeros first and the noise last; we follow the paper."""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
@@ -430,26 +405,22 @@ def initial_hidden(z, hidden_size):
 
 def gru_cell(p, x, h):
     """Eqs. 5-8: f_hidden = f_out, one step of a GRU cell (PyTorch's nn.GRU, its layout).
-
     p = {"W_ih": [3H, D], "W_hh": [3H, H], "b_ih": [3H], "b_hh": [3H]}, gate rows r, z, n:
         r  = sigmoid(W_ir x + b_ir + W_hr h + b_hr)
         z  = sigmoid(W_iz x + b_iz + W_hz h + b_hz)
         n  = tanh(W_in x + b_in + r * (W_hn h + b_hn))
         h' = (1 - z) * n + z * h
     x [B, D], h [B, H] -> h' [B, H]: the new state is also the output.
-    They run as gru_step, one primitive with a hand-written gradient (appendix F), whose
-    forward pass is gru_gates: the same four lines in plain numpy (tested equal)."""
+    Run as gru_step (appendix F, a hand-written gradient), whose forward gru_gates is these lines."""
     return gru_step(p["W_ih"], p["b_ih"], p["W_hh"], p["b_hh"], x, h)
 
 
 def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
-
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
-    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one
-    cell). A padded part leaves the state alone, as PyTorch's packed sequences do, so
-    each shape's backward walk starts at its own last part n.
+    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one cell). A padded
+    part leaves the state alone, as PyTorch's packed sequences do: each backward walk starts at its last part n.
     params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h1 [B, H]
     (or a pair (h_1, g_n), one per direction) -> a [B, P, H], b [B, P, H] (0 at padding)."""
     h, g = h1 if isinstance(h1, (tuple, list)) else (h1, h1)
@@ -476,9 +447,7 @@ def f_concat(params, a, b):
 
 def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
-
-    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise
-    [B, P, Z] only for the variants that feed noise to the decoder (appendix C).
+    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z]: appendix C.
     NOTE: the instance one-hot input is the release's, not the paper's."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
@@ -514,10 +483,8 @@ def iteration(params, v, v0, pose, h1, batch, t):
 
 def forward(params, batch, config, z):
     """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
-
-    batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts];
-    z [B, Z] noise. Returns a list of n_iters arrays [B, P, 7]. A baseline or a Table 2
-    variant in the config runs its own forward pass instead (appendix C)."""
+    batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
+    -> a list of n_iters arrays [B, P, 7]. A baseline or Table 2 variant runs its own forward (appendix C)."""
     if config.model != "rgl" or is_variant(config):
         return VARIANT_FORWARD[config.model](params, batch, config, z)
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
@@ -549,8 +516,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 
 
 def shape_loss(pred, gt, part_pcs, valid):
-    """Eq. 15: L_s = d_c of the whole assembled prediction and the whole ground truth,
-    padded parts left out. pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
+    """Eq. 15: L_s = d_c of the whole assembled prediction and ground truth, padded parts left out.
+    pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
     NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
     neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
     B, P, N, _ = part_pcs.shape
@@ -560,9 +527,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 
 
 def match_equivalent_parts(pred, gt, batch, n_points):
-    """Within each group of equivalent parts, pair predictions with ground truths by the
-    Hungarian algorithm on the Chamfer between placed parts (n_points points each).
-    No gradient flows through the assignment. Returns gt reordered to match: [B, P, 7].
+    """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
+    algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
     NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
     groups = batch["groups"]
     if not groups:
@@ -603,8 +569,7 @@ def tile_batch(batch, n):
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; per part, [S, B, P, Z], for B-DGL and
-    Table 2's noise in the pose decoder (one independent z for every part)."""
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype; [S, B, P, Z], one z per part, for B-DGL and noise_in_decoder."""
     B, P = batch["part_pcs"].shape[:2]
     Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
     per_part = config.model == "dgl" or config.noise_in_decoder
@@ -612,13 +577,11 @@ def sample_noise(rng, config, n_samples, batch):
 
 
 def mon_loss(params, batch, config, z, log=None):
-    """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples; per shape, the minimum
-    over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
-
+    """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples (run as one batch of S x B); per shape,
+    the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
     NOTE: the weights 1, 10, 1 are the release's (the paper gives none); the minimum is
     per shape as in the paper, the release takes the minimum of batch means.
-    All S samples run as one batch of S x B. If `log` is a dict, it receives the three
-    loss terms of the chosen samples (batch means, no gradient)."""
+    A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
     if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
@@ -656,12 +619,10 @@ def adam_step(x, g, state, config):
 
 
 def train_step(flat, unflatten, opt, batch, z, config):
-    """One training step of §4.2 on one batch: the min-of-N loss (Eq. 11) for the noise z
-    [S, B, Z], its gradient, one Adam step. flat [D] = the parameters, unflatten(flat) the
-    nested dict. -> (flat, opt, loss, log of L_t / L_r / L_s). A NaN or inf in the loss or
-    the gradient raises FloatingPointError naming which, with flat and opt left as they were.
-    The gradient is taken on the nested dict: through unflatten(flat), each parameter
-    array would cost the backward pass one np.add.at into the whole flat vector."""
+    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one
+    Adam step on flat [D] (unflatten(flat): the nested dict, differentiated as such, which is faster).
+    -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
+    FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
         loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
@@ -677,13 +638,10 @@ def train_step(flat, unflatten, opt, batch, z, config):
 
 def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
           on_step=None, log_every=10, val_every=100, save_every=None):
-    """The training loop: train_step on batches drawn from train_shapes; writes
-    out_dir/checkpoint.npz (and history) every save_every steps (default a tenth of the run)
-    and at the end. Each step draws its batch and noise from default_rng([seed, step]), so a
-    run that is interrupted (Ctrl-C or SIGTERM) and resumed ends with the same parameters as
-    one that was not; the validation after step s runs before step s + 1, so an interrupted
-    one is redone. on_step(step) is called after each step (tests use it to simulate
-    Ctrl-C). Returns (params, history)."""
+    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and history)
+    every save_every steps (default a tenth of the run) and at the end. Step s draws from default_rng([seed, s]),
+    so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; the validation after step s
+    runs before step s + 1 (an interrupted one is redone). on_step(step) after each step. -> (params, history)"""
     run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
@@ -703,15 +661,14 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 if "dropout" in config.release:
                     batch["gru_dropout"] = release_dropout(rng, config, batch)
                 try:
-                    new = train_step(flat, unflatten, opt, batch, z, config)
+                    new_flat, new_opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
                 except FloatingPointError as err:     # the update before this step led here: undo it
                     flat, opt = previous
                     save()
                     raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
                                              f"step {opt['step']}, before the update that led to it") from None
-                loss, log = new[2:]
                 history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
-                previous, (flat, opt) = (flat, opt), new[:2]           # after the row: save() trims
+                previous, flat, opt = (flat, opt), new_flat, new_opt   # after the row: save() trims
                 if (step + 1) % log_every == 0 or step + 1 == config.steps:
                     rate = (step + 1 - start) / (time.time() - t0)
                     print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
@@ -760,10 +717,9 @@ def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
 
 
 def contact_counts(pred, contact_points, valid, tau=0.01, mirrors=None):
-    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged contact pair (i, j) is kept
-    when |T_i(c_ij) - T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part
-    i's frame); both orders count. mirrors [M, 3]: candidate sign flips of each contact
-    point, the minimum over the M x M pairs of candidates counts (none: the point itself)."""
+    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged pair (i, j) is kept when |T_i(c_ij) -
+    T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part i's frame); both orders count.
+    mirrors [M, 3]: sign flips of each contact point, the minimum over the M x M pairs counts."""
     mirrors = onp.ones((1, 3)) if mirrors is None else mirrors
     pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]
     B, P, _, M, _ = pts.shape
@@ -781,27 +737,21 @@ def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
     return kept / onp.maximum(pairs, 1)
 
 
-RELEASE_MIRRORS = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
-
-
 def release_contact_counts(pred, contact_points, valid, tau=0.01):
-    """The release's CA counts (not the paper's Eq. 17): each contact point is replaced by
-    the five mirror candidates B-DGL's test code really tries (it means to mirror across each
-    axis, but its helper flips one point in place call after call): (x,y,z), (-x,y,z),
-    (-x,-y,z), (-x,-y,-z), (x,y,-z); the minimum over the 5 x 5 pairs counts."""
-    return contact_counts(pred, contact_points, valid, tau, RELEASE_MIRRORS)
+    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
+    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
+    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
+    return contact_counts(pred, contact_points, valid, tau, mirrors)
 
 
 def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
     """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
-
-    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N
-    points with only the query side masked, so a shape of n < max_parts parts has padded
-    points at the origin among the neighbours of both sides, and the value is n / max_parts
-    of a Chamfer that can use them (padded_to: the slots padded; B-DGL's test pads to
-    max_parts, the RGL-NET release's training to the batch's P). NOTE: in the release the
-    prediction's padded points sit at the network's translations of the padded slots;
-    here at the origin, as the ground truth's."""
+    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N points with
+    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
+    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
+    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P).
+    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
     if protocol != "release":
         return shape_loss(pred, gt, part_pcs, valid)
     B, P, N, _ = part_pcs.shape
@@ -830,9 +780,8 @@ def predict_samples(params, batch, config, z):
 
 
 def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays.
-    As in the release's test code, equivalent parts are matched before SCD and PA (a leg
-    placed in another leg's place is right); CA uses the predictions alone."""
+    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays. As in the
+    release's test code, equivalent parts are matched before SCD and PA; CA uses the predictions alone."""
     S = len(poses)
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
@@ -848,8 +797,7 @@ def sample_metrics(poses, batch, protocol, config):
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
     counts = release_contact_counts if protocol == "release" else contact_counts
     kept, pairs = counts(flat, tiled["contact_points"], valid)
-    return {k: v.reshape(S, -1) for k, v in
-            dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
+    return {k: v.reshape(S, -1) for k, v in dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
 
 
 def release_groups(batch):
@@ -887,10 +835,9 @@ def best_of(m, protocol, batch_size):
 
 
 def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
-    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single"
-    (the first sample). predict(batch) -> [B, P, 7] replaces the network (one sample).
-    Batches of batch_size shapes (default 16). NOTE: the release protocol is B-DGL's test
-    code (RGL-NET ships none): batches of 4 and drop_last, a last partial batch is not scored."""
+    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
+    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
+    NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
     batch_size = batch_size or (4 if protocol == "release" else 16)
     stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
     if stop == 0:
@@ -909,9 +856,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
 
 
 def mean_pose_baseline(train_shapes, batch):
-    """The trivial predictor: part k gets the mean training pose at stored position k
-    (mean translation; mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised;
-    identity beyond the longest training shape). -> [B, P, 7]."""
+    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
+    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
     P = batch["part_pcs"].shape[1]
     poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
     poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
@@ -1714,25 +1660,22 @@ def is_variant(config):
 
 
 def share_release_modules(params):
-    """The release's sharing: one f_feat (iteration 2's) and one f_concat (iteration 1's) at
-    the top of the tree, used by every iteration; the other copies are removed."""
+    """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
     iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
     return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
 
 
 def release_dropout(rng, config, batch):
-    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (values 0 or
-    1 / 0.8): one per noise sample and iteration. The release applies LockedDropout, made
-    for [seq, batch, feature], to a [batch, seq, feature] input: its mask is shared by the
-    batch's shapes and differs from part to part; so here."""
+    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (0 or 1 / 0.8), one per
+    sample and iteration. Made for [seq, batch, feature] and given [batch, seq, feature] by the release,
+    its mask is shared by the batch's shapes and differs from part to part; so here."""
     shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
     return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
 
 
 def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
-    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose
-    features of each class of equivalent parts, and without gradient the part features of
-    the edge messages, are max-pooled into one. -> m [B, P, F]."""
+    """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose features
+    and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
         return graph_message(p, v, pose, valid, t)
@@ -1742,15 +1685,10 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
 
 
 def table2_iterations(params, batch, config, z):
-    """forward with the Table 2 switches and the release switches (RELEASE_SWITCHES) of the
-    config (all off: forward itself, tested)
-    -> (poses after each iteration, the last iteration's GRU states [2, B, H]).
-      directions "forward" / "backward": only the top-to-bottom / bottom-to-top GRU (b or a = 0);
-      hidden_from_previous: h_1 of iteration t > 0 = the GRU states of iteration t - 1;
-      noise_in_decoder: h_1 = 0 and z [B, P, Z], one z per part, goes to f_pose ("part-wise randomness");
-      graph=False: m_i = 0 (no graph learning);
-      sequential_first: the GRU runs before the graph, whose message is taken over the
-        GRU's outputs. NOTE: our reading of the paper's one-line description."""
+    """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
+    all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
+    noise_in_decoder: h_1 = 0, z [B, P, Z] (one per part, "part-wise randomness") goes to f_pose.
+    NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
     pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
@@ -1785,14 +1723,12 @@ def last_hidden(a, b, valid):
 
 
 def init_dgl(rng, c):
-    """B-DGL: per iteration f_edge, a node update MLP([m; v]), f_feat, f_rel (and a second
-    relation MLP for the odd iterations), a pose decoder with per-part noise."""
-    F, dt = c.feat_dim, c.dtype
+    """B-DGL: per iteration f_edge, node MLP([m; v]), f_feat, f_rel, f_rel2 (odd ones), f_pose (noise per part)."""
+    F, dt, rel = c.feat_dim, c.dtype, (2 * c.feat_widths[-1],) + c.rel_widths + (1,)
     return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
-                       "f_rel": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
-                       "f_rel2": init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt),
+                       "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
                       for _ in range(5)]}
 
@@ -1805,11 +1741,9 @@ def pool_equivalent(x, geo, valid):
 
 
 def forward_dgl(params, batch, config, z):
-    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020), as
-    described for its release: 5 iterations of messages (Eqs. 1-3) and a node update
-    v = MLP([m; v]), no GRU; at odd iterations the pose features, and the part features
-    without gradient, are max-pooled over equivalent parts and f_rel2 is used.
-    z [B, P, part_noise_dim] is per-part noise for the pose decoder."""
+    """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
+    5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
+    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
     pcs = batch["part_pcs"]
     v0 = pointnet(params["pointnet"], pcs)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
@@ -1830,12 +1764,10 @@ def init_global(rng, c):
 
 
 def forward_global(params, batch, config, z):
-    """B-Global as B-DGL released it (exps/Baseline-Global/models/model.py of
-    hyperplane-lab/Generative-3D-Part-Assembly): one PointNet (3-64-64-64-128-F, max over
-    every point of every part) gives a global feature g; [g; z] (z [B, 16] noise) goes
-    through F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose.
-    No per-part features. NOTE: padded parts' points are left out (the release's max also
-    sees the zeros of the slots up to 20); no BatchNorm, as everywhere here."""
+    """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
+    a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
+    F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose. No per-part features.
+    NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
@@ -1853,17 +1785,13 @@ def init_lstm(rng, c):
 
 
 def forward_lstm(params, batch, config, z):
-    """B-LSTM as B-DGL released it (exps/Baseline-LSTM/models/model.py of
-    hyperplane-lab/Generative-3D-Part-Assembly), a PQ-NET-style sequence-to-sequence
-    model: a bidirectional GRU reads the part features v_i; its final states and the
-    noise, s = [h_fwd; h_bwd; z] (z [B, 16]), start a GRU decoder that, with teacher
-    forcing, reads 0, v_1, ..., v_{n-1} (no gradient) and emits a code per part (two
-    linear layers: the release's LeakyReLU(True) has slope 1); f_pose turns each code
-    into the part's pose. NOTE: the release has two GRU layers in both, but only the
-    first layers reach the output (the code is read off the decoder's first layer);
-    it flips a coin (p = 0.5, also at test) between teacher forcing and feeding back its
-    own codes, and drops 20 % of the decoder input: here one layer, always teacher
-    forcing, no dropout; the encoder skips padding (packed)."""
+    """B-LSTM as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-LSTM), a
+    PQ-NET-style sequence-to-sequence model: a bidirectional GRU reads the v_i; s = [h_fwd; h_bwd; z]
+    (z [B, 16]) starts a GRU decoder that, teacher-forced, reads 0, v_1, ..., v_{n-1} (no gradient) and
+    emits a code per part (two linear layers: the release's LeakyReLU(True) has slope 1) for f_pose.
+    NOTE: the release has two GRU layers in both (only the first reach the output), flips a coin
+    (p = 0.5, also at test) between teacher forcing and its own codes, and drops 20 % of the decoder
+    input: here one layer, always teacher forcing, no dropout; the encoder skips padding (packed)."""
     valid = batch["part_valids"]
     v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
     B, P, F = v.shape

@@ -2137,13 +2137,13 @@ def exp_missing(ex, res):
             "removed (drop_smallest_parts); PA counts the remaining parts."), claims
 
 
-def class_counts(pred, gt, batch, k, mirrors=None):
+def class_counts(pred, gt, batch, k, counts=contact_counts):
     """Eqs. 16-17 for the parts i of semantic class k: (parts right, parts, contacts kept, contacts).
     A contact (i, j) counts for the class of i, so one between two classes counts for both."""
     mine = (batch["part_ids"] == k) * batch["part_valids"]       # [B, P]
     contacts = batch["contact_points"].copy()
     contacts[..., 0] *= mine[:, :, None]
-    kept, pairs = contact_counts(pred, contacts, batch["part_valids"], mirrors=mirrors)
+    kept, pairs = counts(pred, contacts, batch["part_valids"])
     return part_correct(pred, gt, batch["part_pcs"], mine).sum(), mine.sum(), kept.sum(), pairs.sum()
 
 
@@ -2157,8 +2157,8 @@ def exp_subparts(ex, res):
             pred = predict_samples(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))[0]
             gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
             for k, n in names.items():
-                for metric, mirrors in (("CA", RELEASE_MIRRORS), ("CA, Eq. 17", None)):
-                    right, parts, kept, pairs = class_counts(pred, gt, batch, k, mirrors)
+                for metric, counts in (("CA", release_contact_counts), ("CA, Eq. 17", contact_counts)):
+                    right, parts, kept, pairs = class_counts(pred, gt, batch, k, counts)
                     per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
                 per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
     figure_lines(ex.root / "subparts.png", list(names.values()), {m: onp.array([per[m, n, "PA"] for n in names.values()]).T

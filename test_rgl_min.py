@@ -2105,9 +2105,9 @@ def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
     pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
                              R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
     gt = batch["part_poses"]
-    for mirrors in (None, R.RELEASE_MIRRORS):
-        per = onp.array([R.class_counts(pred, gt, batch, k, mirrors) for k in R.CHAIR_IDS.values()])
-        kept, pairs = R.contact_counts(pred, batch["contact_points"], batch["part_valids"], mirrors=mirrors)
+    for counts in (R.contact_counts, R.release_contact_counts):
+        per = onp.array([R.class_counts(pred, gt, batch, k, counts) for k in R.CHAIR_IDS.values()])
+        kept, pairs = counts(pred, batch["contact_points"], batch["part_valids"])
         assert per[:, 2].sum() == kept.sum() and per[:, 3].sum() == pairs.sum() > 0   # every contact once per end
         assert per[:, 0].sum() == R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"]).sum()
         assert per[:, 1].sum() == batch["part_valids"].sum()

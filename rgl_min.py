@@ -2709,14 +2709,6 @@ def scatter_parts(ax, title, parts, ids=None, frame=None):
     ax.set_title(title, fontsize=11)
 
 
-def laid_out(part_pcs):
-    """The input parts in their canonical frames, spread on a grid (x across, y down): [P, N, 3]."""
-    P, cell = len(part_pcs), (part_pcs.max(1) - part_pcs.min(1)).max() * 1.2
-    cols = int(onp.ceil(onp.sqrt(P)))
-    at = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell
-    return part_pcs + at[:, None, :]
-
-
 def plot_grid(path, rows, category=None):
     """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
     a category, a legend of its class names."""
@@ -2733,8 +2725,8 @@ def plot_grid(path, rows, category=None):
 
 
 def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
-    """Panels per shape: input parts (with steps: T(0)), prediction (with steps: T(t) after each
-    iteration t), ground truth; drawn: the same shapes with all their points, to draw."""
+    """Panels per shape: input parts in their canonical frames on a grid (with steps: T(0)), prediction
+    (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all their points."""
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
     poses = forward(params, batch, config, z)
@@ -2744,7 +2736,9 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     for b, s in enumerate(drawn or shapes):
         P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
         truth = transform(batch["part_poses"][b, :P], pcs)
-        panels = (([] if steps else [("input parts", laid_out(pcs), ids)])
+        cols, cell = int(onp.ceil(onp.sqrt(P))), (pcs.max(1) - pcs.min(1)).max() * 1.2
+        grid = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell  # x across, y down
+        panels = (([] if steps else [("input parts", pcs + grid[:, None, :], ids)])
                   + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown] + [("ground truth", truth, ids)])
         rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
@@ -2778,24 +2772,11 @@ def results_table(rows):
 DATA_SAMPLE = pathlib.Path(__file__).resolve().parent / "data_sample"
 
 
-def write_ply(path, parts):
-    """An ASCII PLY of points coloured per part: parts is a list of [N, 3] arrays."""
-    colours = onp.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
-                         [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]])
-    rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
-            for r, g, b in [colours[k % 10]] for x, y, z in pts]
-    head = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
-            + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
-    atomic_write(path, lambda f: f.write("\n".join(head + rows + [""]).encode()))
-
-
 # ---- explain: one shape through the equations; the relation weights of Eq. 3 ---------
-CLASS_NAMES = {"Chair": CHAIR_IDS, "Table": TABLE_IDS, "Lamp": LAMP_IDS}   # appendix B's ids
-
-
 def class_names(category, part_ids):
     """Each part's semantic class name as appendix B's generator names them ("class k" otherwise)."""
-    names = {v: k for k, v in CLASS_NAMES.get(category, {}).items()}
+    ids = {"Chair": CHAIR_IDS, "Table": TABLE_IDS, "Lamp": LAMP_IDS}.get(category, {})
+    names = {v: k for k, v in ids.items()}
     return [names.get(int(k), f"class {int(k)}") for k in part_ids]
 
 
@@ -2822,54 +2803,11 @@ def sym(name, dims, x):
     return f"{name} [{dims}] = [{', '.join(str(n) for n in onp.shape(x))}]"
 
 
-def head(eq, formula, function):
-    return f"{eq:<9}{formula:<62} {function}"
-
-
-def listing(label, items, width=100):
-    """label then the items, wrapped to width with an indent."""
+def listing(label, items):
+    """label then the items, wrapped to 96 characters (explain indents every line by 4 more)."""
     import textwrap
     text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
-    return [s.replace("~", " ") for s in textwrap.wrap(text, width, initial_indent=" " * 4, subsequent_indent=" " * 6)]
-
-
-def explain_model(params, batch, config, z, names):
-    """explain's lines for §3.1 and Eqs. 1-10 on one shape."""
-    v0, h1, its = walk(params, batch, config, z)
-    first, valid, n = its[0], batch["part_valids"], len(names)
-    bump = onp.zeros(first["r"].shape)
-    bump[:, n - 1] = 1.0
-    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
-    moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
-    noise = onp.flatnonzero(h1[0])
-    w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
-    c = lambda pose: "(" + ",".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
-    return [head("§3.1", "v_i(0) = PointNet(P_i)", "pointnet"),
-            "    " + sym("P_i", "B, P, N, 3", batch["part_pcs"]) + " -> " + sym("v_i(0)", "B, P, F", v0),
-            head("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages"),
-            "    " + sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"]),
-            head("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages"),
-            "    " + sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1",
-            head("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights"),
-            "    " + sym("T_i(t)", "B, P, 7", its[-1]["T"]) + " -> " + sym("f_i", "B, P, C", its[-1]["f"])
-            + " -> " + sym("w_ij", "B, P, P", its[-1]["w"]),
-            ] + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j) + [
-            head("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden"),
-            "    " + sym("z", "B, Z", z) + " -> " + sym("h_1", "B, H", h1) + ": entries "
-            + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)"),
-            head("Eqs. 5-8", "a_i = h_{i+1} = GRU(r_i, h_i), b_i = g_{i-1} = GRU(r_i, g_i)",
-                 "progressive_encoder, gru_cell"),
-            "    " + sym("r_i = [v_i; m_i]", "B, P, 2F", first["r"]) + " -> " + sym("a_i, b_i", "B, P, H", first["a"]),
-            f"    r_P changed (part {n} only): max |a_i change| = {moved(a2, first['a'])}",
-            f"    {'':21}max |b_i change| = {moved(b2, first['b'])}",
-            head("Eq. 9", "v_i(t+1) = f_concat([a_i; b_i])", "f_concat"),
-            "    " + sym("[a_i; b_i]", "B, P, 2H", np.concatenate([first["a"], first["b"]], -1))
-            + " -> " + sym("v_i(t+1)", "B, P, F", first["v_new"]),
-            head("Eq. 10", "T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t))", "pose_decoder"),
-            "    " + sym("T_i(t+1) = [c_i; q_i]", "B, P, 7", first["T_new"])
-            + f"; |q_i| = 1 to {onp.abs(onp.linalg.norm(its[-1]['T_new'][0, :n, 3:], axis=-1) - 1).max():.0e}",
-            f"    part 1 ({names[0]}): c_1 " + " -> ".join(c(s["T_new"]) for s in its)
-            + f"; truth c*_1 {c(batch['part_poses'])}"], [s["T_new"] for s in its]
+    return [s.replace("~", " ") for s in textwrap.wrap(text, 96, subsequent_indent="  ")]
 
 
 def contact_pairs(pred, batch):
@@ -2883,42 +2821,78 @@ def contact_pairs(pred, batch):
     return pairs, kept > 0
 
 
-def explain_losses(params, batch, config, zs, poses, names):
-    """explain's lines for Eqs. 11-18 on one shape, from the poses T(1..3) of the first noise sample."""
-    pcs, valid, gt, n = batch["part_pcs"], batch["part_valids"], batch["part_poses"], len(names)
+def explain_lines(params, batch, config, zs, names):
+    """explain's blocks for §3.1 and Eqs. 1-18 on shape 0, in the paper's order: each equation and the
+    function computing it, then what it makes (from the first noise sample zs[0], but Eqs. 11 and 18)."""
+    v0, h1, its = walk(params, batch, config, zs[0])
+    first, last, n = its[0], its[-1], len(names)
+    pcs, valid, poses = batch["part_pcs"], batch["part_valids"], [s["T_new"] for s in its]
+    bump = onp.zeros(first["r"].shape)
+    bump[:, n - 1] = 1.0
+    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
+    moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
+    noise = onp.flatnonzero(h1[0])
+    w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
+    c = lambda pose: "(" + ",".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
     each = onp.array([[float(x[0]) for x in assembly_losses([T], batch, config)] for T in poses])  # [iters, 3]
     weights = (config.w_trans, config.w_rot, config.w_shape)
-    target = match_equivalent_parts(poses[-1], gt, batch, config.match_points)
+    loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
+        + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
+    target = match_equivalent_parts(poses[-1], batch["part_poses"], batch, config.match_points)
     d, ok = placed_part_chamfer(poses[-1], target, pcs)[0], part_correct(poses[-1], target, pcs, valid)[0]
+    parts = [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n)]
     pairs, kept = contact_pairs(poses[-1], batch)
     pair = lambda ij: f"{ij[0] + 1}-{ij[1] + 1} {names[ij[0]]}-{names[ij[1]]}"
     samples = [float(mon_loss(params, batch, config, z[None])) for z in
                sample_noise(onp.random.default_rng(1), config, 10, batch)]
-    loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
-        + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
-    return [head("Eq. 11", "L_mon = min over the paper's N (our S) noise samples of the sum below", "mon_loss"),
-            "    " + sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs)):.4f}"
-            f"; this sample: {each.sum(0) @ weights:.4f}",
-            head("Eq. 12", "L_t = mean_i |c_i - c*_i|^2 (equivalent parts matched first)", "translation_loss"),
-            "    " + loss(0),
-            head("Eq. 13", "L_r = mean_i d_c(q_i(P_i), q*_i(P_i))", "rotation_loss"), "    " + loss(1),
-            head("Eq. 14", "d_c(X, Y) = mean_x min_y |x - y|^2 + mean_y min_x |x - y|^2", "chamfer"),
-            "    " + sym("X = T_1(P_1), Y = T*_1(P_1)", "N, 3", pcs[0, 0]) + f": d_c = {d[0]:.4f} (part 1, {names[0]})",
-            head("Eq. 15", "L_s = d_c(the whole prediction, the whole truth)", "shape_loss"),
-            "    " + sym("S*", "B, P*N, 3", transform(target, pcs).reshape(1, -1, 3)) + "; " + loss(2),
-            head("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy"),
-            ] + listing("counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if ok[i]]) \
-        + listing("not counted: ", [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n) if not ok[i]]) + [
-            f"    PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}",
-            head("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01",
-                 "connectivity_accuracy"),
-            ] + listing("kept: ", [pair(ij) for ij, k in zip(pairs, kept) if k]) \
-        + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k]) + [
-            f"    CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
-            f" of {len(pairs)} pairs (each counted in both orders)",
-            head("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability"),
-            f"    E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
-            f"{variability(onp.array(samples)[:, None])[0]:.4f}"]
+    blocks = [
+        ("§3.1", "v_i(0) = PointNet(P_i)", "pointnet",
+         [sym("P_i", "B, P, N, 3", pcs) + " -> " + sym("v_i(0)", "B, P, F", v0)]),
+        ("Eq. 1", "e_ij = f_edge([v_i; v_j])", "edge_messages",
+         [sym("v_i(t)", "B, P, F", first["v"]) + " -> " + sym("e_ij", "B, P, P, F", first["e"])]),
+        ("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages",
+         [sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1"]),
+        ("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights",
+         [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["f"]) + " -> "
+          + sym("w_ij", "B, P, P", last["w"])]
+         + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j)),
+        ("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden",
+         [sym("z", "B, Z", zs[0]) + " -> " + sym("h_1", "B, H", h1) + ": entries "
+          + (f"1-{noise.max() + 1} are noise z, the rest 0" if len(noise) else "all 0 (no noise)")]),
+        ("Eqs. 5-8", "a_i = h_{i+1} = GRU(r_i, h_i), b_i = g_{i-1} = GRU(r_i, g_i)", "progressive_encoder, gru_cell",
+         [sym("r_i = [v_i; m_i]", "B, P, 2F", first["r"]) + " -> " + sym("a_i, b_i", "B, P, H", first["a"]),
+          f"r_P changed (part {n} only): max |a_i change| = {moved(a2, first['a'])}",
+          f"{'':21}max |b_i change| = {moved(b2, first['b'])}"]),
+        ("Eq. 9", "v_i(t+1) = f_concat([a_i; b_i])", "f_concat",
+         [sym("[a_i; b_i]", "B, P, 2H", np.concatenate([first["a"], first["b"]], -1)) + " -> "
+          + sym("v_i(t+1)", "B, P, F", first["v_new"])]),
+        ("Eq. 10", "T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t))", "pose_decoder",
+         [sym("T_i(t+1) = [c_i; q_i]", "B, P, 7", first["T_new"])
+          + f"; |q_i| = 1 to {onp.abs(onp.linalg.norm(last['T_new'][0, :n, 3:], axis=-1) - 1).max():.0e}",
+          f"part 1 ({names[0]}): c_1 " + " -> ".join(c(T) for T in poses) + f"; truth c*_1 {c(batch['part_poses'])}"]),
+        ("Eq. 11", "L_mon = min over the paper's N (our S) noise samples of the sum below", "mon_loss",
+         [sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs)):.4f}"
+          f"; this sample: {each.sum(0) @ weights:.4f}"]),
+        ("Eq. 12", "L_t = mean_i |c_i - c*_i|^2 (equivalent parts matched first)", "translation_loss", [loss(0)]),
+        ("Eq. 13", "L_r = mean_i d_c(q_i(P_i), q*_i(P_i))", "rotation_loss", [loss(1)]),
+        ("Eq. 14", "d_c(X, Y) = mean_x min_y |x - y|^2 + mean_y min_x |x - y|^2", "chamfer",
+         [sym("X = T_1(P_1), Y = T*_1(P_1)", "N, 3", pcs[0, 0]) + f": d_c = {d[0]:.4f} (part 1, {names[0]})"]),
+        ("Eq. 15", "L_s = d_c(the whole prediction, the whole truth)", "shape_loss",
+         [sym("S*", "B, P*N, 3", transform(target, pcs).reshape(1, -1, 3)) + "; " + loss(2)]),
+        ("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy",
+         listing("counted: ", [p for p, k in zip(parts, ok) if k])
+         + listing("not counted: ", [p for p, k in zip(parts, ok) if not k])
+         + [f"PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}"]),
+        ("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01", "connectivity_accuracy",
+         listing("kept: ", [pair(ij) for ij, k in zip(pairs, kept) if k])
+         + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k])
+         + [f"CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
+            f" of {len(pairs)} pairs (each counted in both orders)"]),
+        ("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability",
+         [f"E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
+          f"{variability(onp.array(samples)[:, None])[0]:.4f}"])]
+    return [line for eq, formula, function, shown in blocks
+            for line in [f"{eq:<9}{formula:<62} {function}"] + ["    " + s for s in shown]]
 
 
 def plot_weights(path, params, shape, config, category, seed=0):
@@ -2960,21 +2934,6 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
     return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
 
 
-def chosen_shape(args, config):
-    """The shape --shape names (default: the first test shape), its points subsampled as in
-    training, and the split it is in. A DataError names the flag if there is no such shape."""
-    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
-    sid = int(ids["test"][0]) if args.shape is None else args.shape
-    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
-    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
-           f"({every.min()} to {every.max()})", sid)
-    shape, _ = load_shape(args.data_dir, sid)
-    expect(len(shape["part_ids"]) <= config.max_parts, f"--shape {sid}", "part_pcs",
-           f"at most max_parts = {config.max_parts} parts", len(shape["part_ids"]))
-    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)
-    return shape, split[0]
-
-
 def cmd_explain(args):
     if args.ckpt:
         expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
@@ -2986,34 +2945,35 @@ def cmd_explain(args):
         config, who = Config.tiny(), (f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), "
                                       "pass --ckpt for trained ones")
         params = init_params(config, args.seed)
-    shape, split = chosen_shape(args, config)
-    batch, names = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype), \
-        class_names(args.category, shape["part_ids"])
-    zs = sample_noise(onp.random.default_rng(args.seed), config, config.mon, batch)
-    C, n = config.feat_widths[-1], len(names)
-    model, poses = explain_model(params, batch, config, zs[0], names)
-    print("\n".join([f"explain: {args.category} shape {shape['shape_id']} ({split} split), {n} parts; {who}",
-                     f"sizes: B=1 P={n} N={config.n_points} F={config.feat_dim} H={config.hidden_dim} "
-                     f"Z={config.noise_dim} C={C} S={config.mon}; code's t = 0..{config.n_iters - 1} "
-                     f"is the paper's 1..{config.n_iters}"]
-                    + listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
-                    + model + explain_losses(params, batch, config, zs, poses, names)))
-    return 0
+    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
+    sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
+    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
+    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
+           f"({every.min()} to {every.max()})", sid)
+    shape, _ = load_shape(args.data_dir, sid)
+    names, c = class_names(args.category, shape["part_ids"]), config
+    expect(len(names) <= c.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {c.max_parts} parts",
+           len(names))
+    shape["part_pcs"] = subsample_points(shape["part_pcs"], c.n_points, args.seed + sid)      # as in training
+    batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
+    zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
+    print("\n".join([f"explain: {args.category} shape {sid} ({split[0]} split), {len(names)} parts; {who}",
+                     f"sizes: B=1 P={len(names)} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
+                     f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
+                    + ["    " + s for s in listing("parts i (appendix B's class names): ",
+                                                   [f"{i + 1} {n}" for i, n in enumerate(names)])]
+                    + explain_lines(params, batch, config, zs, names)))
 
 
 def run_config(args):
-    """Config.tiny() or the paper's Config, with the command line's overrides."""
+    """Config.tiny() or the paper's Config, with the command line's overrides (the parser stores
+    the Table 2 and 3 switches under their Config fields' names)."""
     base = Config.tiny() if args.tiny else Config()
-    changes = {k: getattr(args, k) for k in ("steps", "batch_size", "noise_dim", "mon", "model", "directions")
-               if getattr(args, k, None) is not None}
-    changes.update({k: v for k, v in [("hidden_from_previous", args.hidden_from_previous or None),
-                                      ("noise_in_decoder", args.noise_in_decoder or None),
-                                      ("graph", False if args.no_graph else None),
-                                      ("sequential_first", args.sequential_first or None),
-                                      ("w_trans", 0.0 if args.no_lt else None), ("w_rot", 0.0 if args.no_lr else None),
-                                      ("w_shape", 0.0 if args.no_ls else None),
-                                      ("release", tuple(RELEASE_SWITCHES) if args.recipe == "release" else None)]
-                    if v is not None})
+    fields = ("steps", "batch_size", "noise_dim", "mon", "model", "directions", "hidden_from_previous",
+              "noise_in_decoder", "graph", "sequential_first", "w_trans", "w_rot", "w_shape")
+    changes = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+    if args.recipe == "release":
+        changes["release"] = tuple(RELEASE_SWITCHES)
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
@@ -3043,8 +3003,7 @@ def cmd_train(args):
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume,
-                            save_every=args.save_every)
+    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
@@ -3069,7 +3028,6 @@ def cmd_train(args):
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     if warning := divergence(history, rows[0][1]["best"]["PA"]):
         print(warning, file=sys.stderr)
-    return 0
 
 
 def divergence(history, pa):
@@ -3091,7 +3049,6 @@ def cmd_eval(args):
     path = args.json or pathlib.Path(args.ckpt).with_name(f"eval_{args.category}_{args.split}_{args.protocol}.json")
     write_json(path, r)
     print(f"wrote {path}")
-    return 0
 
 
 def scored(r):
@@ -3111,7 +3068,6 @@ def cmd_plot(args):
     else:
         plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, drawn), args.category)
     print(f"wrote {out}")
-    return 0
 
 
 def cmd_make_data(args):
@@ -3127,14 +3083,20 @@ def cmd_make_data(args):
               f"{pa['single']['PA_pooled']:.1f}% (pooled)")
     size = sum(f.stat().st_size for f in pathlib.Path(args.out).rglob("*") if f.is_file())
     print(f"wrote {args.out}: {size / 2 ** 20:.1f} MB in {time.time() - t0:.0f} s")
-    return 0
 
 
 def cmd_export(args):
+    """The shape's assembled parts as an ASCII PLY, coloured per part as the figures' C0-C9."""
     shape, _ = load_shape(args.data_dir, args.shape)
-    write_ply(args.out, list(transform(shape["part_poses"], shape["part_pcs"])))
-    print(f"wrote {args.out}: {len(shape['part_pcs'])} parts")
-    return 0
+    parts = transform(shape["part_poses"], shape["part_pcs"])                          # [P, N, 3]
+    tab10 = "1f77b4 ff7f0e 2ca02c d62728 9467bd 8c564b e377c2 7f7f7f bcbd22 17becf"    # matplotlib's C0-C9
+    colours = [bytes.fromhex(c) for c in tab10.split()]
+    rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
+            for r, g, b in [colours[k % 10]] for x, y, z in pts]
+    header = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
+              + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
+    atomic_write(args.out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
+    print(f"wrote {args.out}: {len(parts)} parts")
 
 
 def cmd_bench(args):
@@ -3142,7 +3104,6 @@ def cmd_bench(args):
     print(bench_table(rows))
     if args.json:
         write_json(args.json, {what: r for what, r in rows})
-    return 0
 
 
 def cmd_experiments(args):
@@ -3151,7 +3112,6 @@ def cmd_experiments(args):
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
     path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers)
     print(f"wrote {path}")
-    return 0
 
 
 def at_least(low):
@@ -3190,13 +3150,15 @@ def parser():
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
                    help="Table 2: bidirectional GRU, or top-to-bottom / bottom-to-top only")
-    t.add_argument("--hidden-from-previous", action="store_true", help="Table 2: h_1 from the previous iteration")
-    t.add_argument("--noise-in-decoder", action="store_true", help="Table 2: noise in f_pose, not in h_1")
-    t.add_argument("--no-graph", action="store_true", help="Table 2: without graph learning (m_i = 0)")
-    t.add_argument("--sequential-first", action="store_true", help="Table 2: the GRU before the graph message")
-    t.add_argument("--no-lt", action="store_true", help="Table 3: without the translation loss L_t")
-    t.add_argument("--no-lr", action="store_true", help="Table 3: without the rotation loss L_r")
-    t.add_argument("--no-ls", action="store_true", help="Table 3: without the shape loss L_s")
+    for flag, field, value, text in [
+            ("--hidden-from-previous", "hidden_from_previous", True, "Table 2: h_1 from the previous iteration"),
+            ("--noise-in-decoder", "noise_in_decoder", True, "Table 2: noise in f_pose, not in h_1"),
+            ("--no-graph", "graph", False, "Table 2: without graph learning (m_i = 0)"),
+            ("--sequential-first", "sequential_first", True, "Table 2: the GRU before the graph message"),
+            ("--no-lt", "w_trans", 0.0, "Table 3: without the translation loss L_t"),
+            ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),
+            ("--no-ls", "w_shape", 0.0, "Table 3: without the shape loss L_s")]:
+        t.add_argument(flag, dest=field, action="store_const", const=value, help=text)   # a Config field's value
     t.add_argument("--recipe", default="paper", choices=("paper", "release"),
                    help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
@@ -3251,7 +3213,8 @@ def main(argv=None):
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
-            return run(args)
+            run(args)
+        return 0
     except (DataError, FloatingPointError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

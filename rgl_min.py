@@ -2798,18 +2798,6 @@ def walk(params, batch, config, z):
     return v0, h1, its
 
 
-def sym(name, dims, x):
-    """'name [B, P, F] = [1, 9, 64]': the paper's symbols, then the array's real shape."""
-    return f"{name} [{dims}] = [{', '.join(str(n) for n in onp.shape(x))}]"
-
-
-def listing(label, items):
-    """label then the items, wrapped to 96 characters (explain indents every line by 4 more)."""
-    import textwrap
-    text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
-    return [s.replace("~", " ") for s in textwrap.wrap(text, 96, subsequent_indent="  ")]
-
-
 def contact_pairs(pred, batch):
     """Connectivity (Eq. 17) pair by pair on shape 0: the flagged contact pairs (i, j), i < j, and which are kept."""
     cp, valid = batch["contact_points"][:1], batch["part_valids"][:1]
@@ -2822,13 +2810,20 @@ def contact_pairs(pred, batch):
 
 
 def explain_lines(params, batch, config, zs, names):
-    """explain's blocks for §3.1 and Eqs. 1-18 on shape 0, in the paper's order: each equation and the
-    function computing it, then what it makes (from the first noise sample zs[0], but Eqs. 11 and 18)."""
+    """explain's lines after its header: the parts, then a block per §3.1 and Eqs. 1-18 on shape 0 in the
+    paper's order: the equation and the function computing it, then, indented, what it makes (from the
+    first noise sample zs[0], but Eqs. 11 and 18)."""
+    import textwrap
+    # 'v_i [B, P, F] = [1, 9, 64]': the paper's symbols, then the array's real shape
+    sym = lambda name, dims, x: f"{name} [{dims}] = [{', '.join(str(k) for k in onp.shape(x))}]"
+
+    def listing(label, items):                                             # label then the items, wrapped
+        text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
+        return [s.replace("~", " ") for s in textwrap.wrap(text, 96, subsequent_indent="  ")]
     v0, h1, its = walk(params, batch, config, zs[0])
     first, last, n = its[0], its[-1], len(names)
     pcs, valid, poses = batch["part_pcs"], batch["part_valids"], [s["T_new"] for s in its]
-    bump = onp.zeros(first["r"].shape)
-    bump[:, n - 1] = 1.0
+    bump = onp.eye(first["r"].shape[1])[n - 1][:, None]                                # 1 on r_P's entries
     a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
     moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
     noise = onp.flatnonzero(h1[0])
@@ -2891,8 +2886,9 @@ def explain_lines(params, batch, config, zs, names):
         ("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability",
          [f"E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
           f"{variability(onp.array(samples)[:, None])[0]:.4f}"])]
-    return [line for eq, formula, function, shown in blocks
-            for line in [f"{eq:<9}{formula:<62} {function}"] + ["    " + s for s in shown]]
+    parts = listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
+    return ["    " + s for s in parts] + [line for eq, formula, function, shown in blocks
+                                         for line in [f"{eq:<9}{formula:<62} {function}"] + ["    " + s for s in shown]]
 
 
 def plot_weights(path, params, shape, config, category, seed=0):
@@ -2960,8 +2956,6 @@ def cmd_explain(args):
     print("\n".join([f"explain: {args.category} shape {sid} ({split[0]} split), {len(names)} parts; {who}",
                      f"sizes: B=1 P={len(names)} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
                      f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
-                    + ["    " + s for s in listing("parts i (appendix B's class names): ",
-                                                   [f"{i + 1} {n}" for i, n in enumerate(names)])]
                     + explain_lines(params, batch, config, zs, names)))
 
 

@@ -2909,11 +2909,10 @@ def plot_weights(path, params, shape, config, category, seed=0):
 
 
 def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
-    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on
-    each other and less influenced by the position of the chair back"), measured: the mean
-    w_ij (t = 1, 2 together; one noise sample) over the part pairs i != j of `shapes`, pooled,
-    between parts of the same semantic class, of different classes and, for chairs, leg-leg
-    and leg-back (i a leg, j a leg or a back part; appendix B's ids). -> {name: mean}."""
+    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
+    and less influenced by the position of the chair back"), measured: the mean w_ij (t = 1, 2 pooled; one
+    noise sample) over the part pairs i != j of `shapes` between parts of the same semantic class, of
+    different classes and, for chairs, leg-leg and leg-back (i a leg, j a leg or back; appendix B's ids). -> {name: mean}."""
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
@@ -2938,25 +2937,24 @@ def cmd_explain(args):
                "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
         who = f"trained weights from {args.ckpt}"
     else:
-        config, who = Config.tiny(), (f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), "
-                                      "pass --ckpt for trained ones")
+        config = Config.tiny()
         params = init_params(config, args.seed)
+        who = f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
     ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
     sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
     split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
     expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
            f"({every.min()} to {every.max()})", sid)
     shape, _ = load_shape(args.data_dir, sid)
-    names, c = class_names(args.category, shape["part_ids"]), config
-    expect(len(names) <= c.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {c.max_parts} parts",
-           len(names))
+    n, c = len(shape["part_ids"]), config
+    expect(n <= c.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {c.max_parts} parts", n)
     shape["part_pcs"] = subsample_points(shape["part_pcs"], c.n_points, args.seed + sid)      # as in training
     batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
-    print("\n".join([f"explain: {args.category} shape {sid} ({split[0]} split), {len(names)} parts; {who}",
-                     f"sizes: B=1 P={len(names)} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
+    print("\n".join([f"explain: {args.category} shape {sid} ({split[0]} split), {n} parts; {who}",
+                     f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
                      f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
-                    + explain_lines(params, batch, config, zs, names)))
+                    + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 
 def run_config(args):

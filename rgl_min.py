@@ -2911,8 +2911,8 @@ def plot_weights(path, params, shape, config, category, seed=0):
 def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
     """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
     and less influenced by the position of the chair back"), measured: the mean w_ij (t = 1, 2 pooled; one
-    noise sample) over the part pairs i != j of `shapes` between parts of the same semantic class, of
-    different classes and, for chairs, leg-leg and leg-back (i a leg, j a leg or back; appendix B's ids). -> {name: mean}."""
+    noise sample) over the part pairs i != j of `shapes` between parts of one semantic class, of two classes
+    and, for chairs, leg-leg and leg-back (i a leg, j a leg or back; appendix B's ids). -> {name: mean}."""
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)

@@ -3023,8 +3023,7 @@ def cmd_train(args):
 
 
 def divergence(history, pa):
-    """A warning if the mean training loss of the last tenth of the steps is above the first
-    tenth's (pa: the test PA to quote), else ''."""
+    """A warning if the mean training loss of the last tenth of the steps is above the first tenth's, else ''."""
     losses = [row[1] for row in history["train"]]
     n = max(1, len(losses) // 10)
     first, last = onp.mean(losses[:n]), onp.mean(losses[-n:])

@@ -2748,25 +2748,17 @@ def cmd_explain(args):
     if args.ckpt:
         expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
         params, _, _, config, _ = load_checkpoint(args.ckpt)
-        expect(config.model == "rgl" and not is_variant(config), args.ckpt, "config",
-               "RGL-NET as in the paper (explain walks its equations)", f"model {config.model}, a variant")
+        expect_plain_model(config, args.ckpt, "explain walks its equations")
         who = f"trained weights from {args.ckpt}"
     else:
         config = Config.tiny()
         params = init_params(config, args.seed)
         who = f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
-    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
-    sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
-    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
-    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
-           f"({every.min()} to {every.max()})", sid)
-    shape, _ = load_shape(args.data_dir, sid)
-    n, c = len(shape["part_ids"]), config
-    expect(n <= c.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {c.max_parts} parts", n)
-    shape["part_pcs"] = subsample_points(shape["part_pcs"], c.n_points, args.seed + sid)      # as in training
+    (shape, split, _), c = chosen_shape(args, config), config
+    sid, n = shape["shape_id"], len(shape["part_ids"])
     batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
-    print("\n".join([f"explain: {args.category} shape {sid} ({split[0]} split), {n} parts; {who}",
+    print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
                      f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
@@ -2863,16 +2855,40 @@ def scored(r):
         " (drop_last, as the release)" if r["protocol"] == "release" else "")
 
 
+def expect_plain_model(config, ckpt, why):
+    """A DataError unless the checkpoint's model is RGL-NET as in the paper (no baseline, variant or recipe)."""
+    expect(config.model == "rgl" and not is_variant(config), ckpt, "config", f"RGL-NET as in the paper ({why})",
+           f"model {config.model}, a variant")
+
+
+def chosen_shape(args, config):
+    """--shape (default: the first test shape) of --category in --data-dir, checked against config; ->
+    (shape with config.n_points points per part, subsampled as in training, its split, shape with all points)."""
+    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
+    sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
+    split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
+    expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
+           f"({every.min()} to {every.max()})", sid)
+    shape, _ = load_shape(args.data_dir, sid)
+    n, points = len(shape["part_ids"]), shape["part_pcs"].shape[1]
+    expect(n <= config.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {config.max_parts} parts", n)
+    expect(config.n_points <= points, f"--shape {sid}", "part_pcs", f"at least n_points = {config.n_points} "
+           "points per part", points)
+    drawn = dict(shape)
+    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)      # as in training
+    return shape, split[0], drawn
+
+
 def cmd_plot(args):
     params, _, _, config, _ = load_checkpoint(args.ckpt)
-    shape, _ = load_shape(args.data_dir, args.shape)
-    drawn = [dict(shape)]
-    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed)
+    if args.weights:
+        expect_plain_model(config, args.ckpt, "--weights walks its equations")
+    shape, _, drawn = chosen_shape(args, config)
     out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
     if args.weights:
         plot_weights(out, params, shape, config, args.category, args.seed)
     else:
-        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, drawn), args.category)
+        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category)
     print(f"wrote {out}")
 
 

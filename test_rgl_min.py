@@ -2121,3 +2121,21 @@ def test_recipe_settings_turn_back_the_named_switches():
     assert set(R.RELEASE_SWITCHES) - set(release("release, shared as the paper")) == {"shared"}
     assert set(R.RELEASE_SWITCHES) - set(release("release, training as the paper")) == {"matching", "shape_loss",
                                                                                          "mon_batch", "no_clip"}
+
+
+# ---- issue 9 (lean): plot and explain share chosen_shape's checks
+def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):
+    sid = micro_data[0]["shape_id"]
+    for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, graph=False)),
+                         ("points", dataclasses.replace(MICRO_TRAIN, n_points=5000))):   # parts have 1,000 points
+        flat = R.flatten(R.init_params(config))[0]
+        ckpt = tmp_path / f"{name}.npz"
+        R.save_checkpoint(ckpt, flat, R.adam_init(flat), {"seed": 0}, config, {"train": [], "val": []})
+        common = ["plot", "--ckpt", ckpt, "--data-dir", data_dir, "--shape", sid, "--out", tmp_path / "p.png"]
+        code, err = cli(common + (["--weights"] if name == "variant" else []), capsys)     # points: any plot
+        want = "RGL-NET as in the paper" if name == "variant" else "at least n_points = 5000 points per part"
+        assert code == 2 and want in err and "found" in err, err
+    ckpt = tmp_path / "variant.npz"
+    assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
+                   "--out", str(tmp_path / "v.png")]) == 0                   # a variant's progress is drawn
+    assert (tmp_path / "v.png").read_bytes()[:4] == b"\x89PNG"

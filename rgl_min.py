@@ -1023,7 +1023,7 @@ def as_array(raw, path, field, trailing):
     return a.astype("float64")
 
 
-SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": (), "sym": (3,)}
+SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_part_ids": ()}  # sym: not read
 
 
 def index_path(data_dir, category, split):
@@ -1070,8 +1070,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
 
 def load_shape(data_dir, shape_id, level=3):
     """One shape's record, validated, and whether its quaternions were renormalised. The record:
-    part_pcs [P, N, 3], part_poses [P, 7], part_ids [P], geo_part_ids [P], sym [P, 3],
-    contact_points [P, P, 4], shape_id."""
+    part_pcs [P, N, 3], part_poses [P, 7], part_ids [P], geo_part_ids [P], contact_points [P, P, 4], shape_id."""
     root = pathlib.Path(data_dir)
     path = root / "shape_data" / f"{shape_id}_level{level}.npy"
     contact_path = root / "contact_points" / f"pairs_with_contact_points_{shape_id}_level{level}.npy"
@@ -1100,8 +1099,6 @@ def load_shape(data_dir, shape_id, level=3):
     for k in ("part_ids", "geo_part_ids"):
         expect(onp.all(rec[k] == onp.round(rec[k])), path, k, "integer ids", f"{rec[k][:5]}")
         rec[k] = rec[k].astype(int)
-    expect(onp.all((rec["sym"] == 0) | (rec["sym"] == 1)), path, "sym", "flags in {0, 1}",
-           f"values {onp.unique(rec['sym'])[:5]}")
     rec["shape_id"] = int(shape_id)
     return rec, fixed
 
@@ -1200,7 +1197,7 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
 
     Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
     max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
-    geo_part_ids [B, P] (-1 when padded), sym [B, P, 3], contact_points [B, P, P, 4].
+    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
     groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
     shapes = [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
     P = max(len(s["part_pcs"]) for s in shapes)
@@ -1213,7 +1210,7 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
              "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
              "part_poses": field("part_poses", 0.0).astype(dtype),
              "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
-             "sym": field("sym", 0.0), "contact_points": onp.stack(contacts).astype(dtype),
+             "contact_points": onp.stack(contacts).astype(dtype),
              "shape_id": onp.array([s["shape_id"] for s in shapes])}
     batch["part_poses"][..., 3] += 1 - batch["part_valids"]      # identity quaternion at padding
     batch["groups"] = [(b, onp.flatnonzero(s["geo_part_ids"] == g)) for b, s in enumerate(shapes)
@@ -2284,7 +2281,7 @@ def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
     geo = onp.concatenate([[0, 0], onp.arange(1, P - 1)])
-    shapes = [{"part_pcs": rng.normal(size=(P, N, 3)) * 0.1, "sym": onp.zeros((P, 3)),
+    shapes = [{"part_pcs": rng.normal(size=(P, N, 3)) * 0.1,
                "part_poses": onp.concatenate([rng.normal(size=(P, 3)) * 0.2,
                                               quat_normalize(rng.normal(size=(P, 4)))], 1),
                "part_ids": geo.copy(), "geo_part_ids": geo.copy(), "contact_points": onp.zeros((P, P, 4)),

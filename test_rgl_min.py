@@ -894,7 +894,7 @@ def test_round_trip_gives_back_every_field(data_dir):
     assert len(shapes) >= 8
     for s in shapes[:3]:
         rec, contacts = generated(s["shape_id"])
-        for k in ("part_pcs", "part_poses", "sym"):
+        for k in ("part_pcs", "part_poses"):
             onp.testing.assert_array_equal(s[k], rec[k])
         assert list(s["part_ids"]) == rec["part_ids"] and list(s["geo_part_ids"]) == rec["geo_part_ids"]
         onp.testing.assert_array_equal(s["contact_points"], contacts)
@@ -1030,10 +1030,8 @@ def setter(key, fn):
     (lambda raw, con: con[:-1], r"'contact_points': expected shape"),
     (setter("part_pcs", lambda a: a[:, :0]), r"'part_pcs': expected shape \(P, N, 3\)"),
     (setter("geo_part_ids", lambda a: [g + 0.5 for g in a]), "'geo_part_ids': expected integer ids"),
-    (setter("sym", lambda a: a * 7), r"'sym': expected flags in \{0, 1\}"),
     (setter("part_ids", lambda a: [[1, 2]] + a[1:]), "'part_ids': expected an array"),
-    (lambda raw, con: {k: v for k, v in raw.items() if k != "sym"} and raw.pop("sym") is not None and con,
-     "'sym': expected the field to be present"),
+    (lambda raw, con: raw.pop("part_ids") is not None and con, "'part_ids': expected the field to be present"),
 ])
 def test_each_validation_error_names_file_and_field(data_dir, tmp_path, change, message):
     bad = broken_copy(data_dir, tmp_path, change)

@@ -136,7 +136,8 @@ class Config:
     @classmethod
     def tiny(cls, **changes):
         """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
-        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3); mon = 1."""
+        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
+        NOTE: mon = 1, one noise sample: Eq. 11's min-of-N would double the time (--mon turns it on)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
@@ -273,8 +274,9 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 
 
 def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14, the Chamfer distance used everywhere: chamfer_reference's values, shapes and masks (each
-    pair with valid points on both sides), nearest valid neighbours from one k-d tree (nearest_valid)."""
+    """Eq. 14, the Chamfer distance used everywhere: x [..., N, 3], y [..., M, 3] -> [...], the values and
+    masks of chamfer_reference (each pair needs valid points on both sides), with the nearest valid neighbours
+    found by one k-d tree (nearest_valid) and only the distances |x - y_nn|^2 traced by autograd."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -411,7 +413,7 @@ def gru_cell(p, x, h):
         n  = tanh(W_in x + b_in + r * (W_hn h + b_hn))
         h' = (1 - z) * n + z * h
     x [B, D], h [B, H] -> h' [B, H]: the new state is also the output.
-    Run as gru_step (appendix F, a hand-written gradient), whose forward gru_gates is these lines."""
+    Run as gru_step (appendix F, a hand-written gradient), whose forward gru_gates is these lines (tested equal)."""
     return gru_step(p["W_ih"], p["b_ih"], p["W_hh"], p["b_hh"], x, h)
 
 
@@ -447,7 +449,8 @@ def f_concat(params, a, b):
 
 def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
-    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z]: appendix C.
+    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z] only for
+    the variants that feed noise to the decoder (appendix C).
     NOTE: the instance one-hot input is the release's, not the paper's."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
@@ -619,8 +622,9 @@ def adam_step(x, g, state, config):
 
 
 def train_step(flat, unflatten, opt, batch, z, config):
-    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one
-    Adam step on flat [D] (unflatten(flat): the nested dict, differentiated as such, which is faster).
+    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one Adam step
+    on flat [D]. The gradient is taken on the nested dict unflatten(flat): through unflatten, each parameter
+    array would cost the backward pass one np.add.at into the whole flat vector.
     -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
     FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
@@ -1848,8 +1852,8 @@ SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
-    **{n: ({**MON, **({} if back is None else {"release": tuple(s for s in RELEASE_SWITCHES if s not in back)})}, "stored")
-       for n, back in RECIPES.items()}}
+    **{n: ({**MON, **({} if back is None else {"release": tuple(s for s in RELEASE_SWITCHES if s not in back)})},
+           "stored") for n, back in RECIPES.items()}}
 TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",))}
@@ -1865,6 +1869,7 @@ PROTOCOLS = ("paper", "release")
 RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sample per batch of 4
 NOISE_DIMS, FRACTIONS = (0, 16, 32, 64), (0.0, 0.2, 0.4, 0.6)
 VERDICTS = ("agrees", "disagrees", "cannot tell")
+RECIPE_VERDICTS = ("first ahead", "second ahead", "cannot tell")   # the paper claims nothing about the recipes
 
 
 # What every experiment shares: where, how long, which seeds and data, the base config.
@@ -1913,7 +1918,8 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
         out.append({p: sample_metrics(final, batch, p, config) for p in PROTOCOLS})
         if loss:
             lt, lr, ls = assembly_losses(poses, tiled, config)
-            out[-1]["paper"]["loss"] = (config.w_trans * lt + config.w_rot * lr + config.w_shape * ls).reshape(samples, -1)
+            loss_e = config.w_trans * lt + config.w_rot * lr + config.w_shape * ls          # [E x B]
+            out[-1]["paper"]["loss"] = loss_e.reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
 
 
@@ -1955,7 +1961,7 @@ def run_cells(jobs, workers):
 
 
 def mean_std(values, digits=1):
-    return f"{onp.nanmean(values):.{digits}f} ± {onp.nanstd(values):.{digits}f}"
+    return f"{onp.mean(values):.{digits}f} ± {onp.std(values):.{digits}f}"
 
 
 def figure(m, metric, protocol="release"):
@@ -1998,12 +2004,13 @@ def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
     return verdict, [what, category, metric, paper, f"{f(ma)} vs {f(mb)}", f"{f(lead)} [{f(lo)}, {f(hi)}]", verdict]
 
 
-def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS):
+def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS,
+                 lead="the paper's better setting is ahead here (positive: as in the paper"):
     """A table of paired comparisons, with the count of each verdict (the report's first table: the claims)."""
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
-    return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far the first setting is ahead here (positive: "
-            "ahead; for SCD, lower is better), with its 95 % paired bootstrap interval over the test shapes and seeds. "
-            f"{words[0]}: the interval is above 0; {words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
+    return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far {lead}; for SCD, lower is better), with its "
+            f"95 % paired bootstrap interval over the test shapes and seeds. {words[0]}: the interval is above 0; "
+            f"{words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
             markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"],
                      [c[1] for c in claims]))
 
@@ -2019,12 +2026,16 @@ def load_cell(ex, name, category, seed):
 
 
 def figure_lines(path, xs, series, xlabel, ylabel):
-    """A line plot with error bars (mean ± std over seeds): series is {label: [per-seed lists over xs]}."""
+    """A line plot with error bars (mean ± std over seeds): series is {label: [per-seed lists over xs]}.
+    Categories (xs of strings) get points side by side instead of lines."""
     fig, ax = pyplot().subplots(figsize=(5, 3.2))
-    for label, runs in series.items():
+    named = isinstance(xs[0], str)
+    for k, (label, runs) in enumerate(series.items()):
         runs = onp.array(runs)
-        ax.errorbar(xs, onp.nanmean(runs, 0), onp.nanstd(runs, 0), marker="o", capsize=3, label=label,
-                    ls="" if isinstance(xs[0], str) else "-")           # categories: points, not lines
+        at = onp.arange(len(xs)) + 0.15 * k if named else xs
+        ax.errorbar(at, runs.mean(0), runs.std(0), marker="o", capsize=3, label=label, ls="" if named else "-")
+    if named:
+        ax.set_xticks(onp.arange(len(xs)) + 0.15 * (len(series) - 1) / 2, xs)
     ax.set(xlabel=xlabel, ylabel=ylabel)
     ax.legend()
     fig.tight_layout()
@@ -2083,17 +2094,18 @@ def whole_shape(batch, points, rng):
 
 def exp_tables(key, ex, res, words=VERDICTS):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
-    (names, cats), (pairs, metrics) = TABLES[key], CLAIMS[key]
-    paper = lambda n, c: PAPER.get(key, {}).get((n, c), PAPER.get(key, {}).get(n, ("-",) * 3))
+    (names, cats), (pairs, metrics), ours = TABLES[key], CLAIMS[key], key not in PAPER   # ours: no paper numbers
+    paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
-    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ["{} / {} / {}".format(*paper(n, c))]
+    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ([] if ours else ["{} / {} / {}".format(*paper(n, c))])
             for n in names for c in cats]
-    claims = [claim_row(f"{key}: {a} vs {b}", c, m, [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
+    claims = [claim_row(f"{key}: {a} vs {b}", c, m, "no claim" if ours else
+                        [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
                         per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m), words)
               for a, b in pairs for c in cats for m in metrics]
-    head = ["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)", "paper SCD / PA / CA"]
-    return markdown(head, rows), claims
+    head = ["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)"]
+    return markdown(head + ([] if ours else ["paper SCD / PA / CA"]), rows), claims
 
 
 def exp_noise(ex, res):
@@ -2151,15 +2163,16 @@ def exp_subparts(ex, res):
         for seed in ex.seeds:
             params, config, test = load_cell(ex, model, "Chair", seed)
             batch = make_batch(test, max_parts=config.max_parts, dtype=config.dtype)
-            pred = predict_samples(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))[0]
+            z = sample_noise(onp.random.default_rng(seed), config, 1, batch)
+            pred = predict_samples(params, batch, config, z)[0]
             gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
             for k, n in names.items():
                 for metric, counts in (("CA", release_contact_counts), ("CA, Eq. 17", contact_counts)):
                     right, parts, kept, pairs = class_counts(pred, gt, batch, k, counts)
                     per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
                 per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
-    figure_lines(ex.root / "subparts.png", list(names.values()), {m: onp.array([per[m, n, "PA"] for n in names.values()]).T
-                                                                for m in models}, "class", "PA (%), one sample")
+    pa = {m: onp.array([per[m, n, "PA"] for n in names.values()]).T for m in models}       # [seeds, classes]
+    figure_lines(ex.root / "subparts.png", list(names.values()), pa, "class", "PA (%), one sample")
     rows = [[m, metric] + [mean_std(per[m, n, metric]) for n in names.values()]
             for m in models for metric in ("PA", "CA", "CA, Eq. 17")]
     return (markdown(["model", "metric (%)"] + list(names.values()), rows) + "\n\n![subparts](subparts.png)\n\n"
@@ -2204,12 +2217,13 @@ def exp_qualitative(ex, res):
 def exp_recipes(ex, res):
     """Paper reading vs release reading. The paper claims nothing about the release's reading,
     so its paired comparisons stay in this section, out of the claims table."""
-    table, rows = exp_tables("recipes", ex, res, ("first ahead", "second ahead", "cannot tell"))
+    table, rows = exp_tables("recipes", ex, res, RECIPE_VERDICTS)
     return (table + "\n\n#" + claims_table(rows, "Paired: each reading against the release recipe", "comparison",
-                                           ("first ahead", "second ahead", "cannot tell")) +
+                                           RECIPE_VERDICTS, "the first setting is ahead here (positive: ahead") +
             "\n\nThe release recipe is `train --recipe release` (RELEASE_SWITCHES, README); \"shared as the paper\" "
             "turns back f_feat and f_concat per iteration, \"training as the paper\" the switches of the loss and the "
-            "optimiser (matching, shape_loss, mon_batch, no_clip). The paper recipe is the RGL-NET cell."), []
+            "optimiser (matching, shape_loss, mon_batch, no_clip; dropout counts as the network's). The paper recipe "
+            "is the RGL-NET cell."), []
 
 
 SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
@@ -2698,8 +2712,8 @@ def explain_lines(params, batch, config, zs, names):
         ("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability",
          [f"E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
           f"{variability(onp.array(samples)[:, None])[0]:.4f}"])]
-    parts = listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
-    return ["    " + s for s in parts] + [line for eq, formula, function, shown in blocks
+    legend = listing("parts i (appendix B's class names): ", [f"{i + 1} {c}" for i, c in enumerate(names)])
+    return ["    " + s for s in legend] + [line for eq, formula, function, shown in blocks
                                          for line in [f"{eq:<9}{formula:<62} {function}"] + ["    " + s for s in shown]]
 
 
@@ -2751,8 +2765,8 @@ def cmd_explain(args):
         config = Config.tiny()
         params = init_params(config, args.seed)
         who = f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
-    (shape, split, _), c = chosen_shape(args, config), config
-    sid, n = shape["shape_id"], len(shape["part_ids"])
+    shape, split, _ = chosen_shape(args, config)
+    sid, n, c = shape["shape_id"], len(shape["part_ids"]), config
     batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
     print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",

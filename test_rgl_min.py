@@ -1085,7 +1085,7 @@ def hand_shape(sizes, geo):
     pcs = onp.stack([onp.array([[0, 0, 0], [s, s, s], [0, s, 0]]) for s in sizes], 0).astype(float)
     P = len(sizes)
     return {"part_pcs": pcs, "part_poses": onp.tile([0, 0, 0, 1, 0, 0, 0.], (P, 1)),
-            "part_ids": onp.zeros(P, int), "geo_part_ids": onp.array(geo), "sym": onp.zeros((P, 3)),
+            "part_ids": onp.zeros(P, int), "geo_part_ids": onp.array(geo),
             "contact_points": onp.zeros((P, P, 4)), "shape_id": 7}
 
 
@@ -1414,7 +1414,7 @@ def test_experiment_runner_writes_every_section(tmp_path):
         assert f"## {section}\n" in report
     assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
     assert "| release, training as the paper | Chair |" in report and "| comparison | category |" in report
-    assert "| paper recipe vs release recipe | Chair | PA | - vs - |" in report.replace("recipes: ", "")
+    assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
     assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
     assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
     noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
@@ -1872,7 +1872,7 @@ def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample()
     for seed in range(5):
         rng = onp.random.default_rng(seed)
         shape = {"part_pcs": rng.normal(size=(4, 16, 3)) * 0.2, "geo_part_ids": onp.array([1, 1, 1, 2]),
-                 "part_ids": onp.array([1, 1, 1, 2]), "sym": onp.zeros((4, 3)), "contact_points": onp.zeros((4, 4, 4)),
+                 "part_ids": onp.array([1, 1, 1, 2]), "contact_points": onp.zeros((4, 4, 4)),
                  "part_poses": onp.concatenate([0.02 * rng.normal(size=(4, 3)), random_quat(rng, (4,))], 1), "shape_id": 0}
         batch = R.make_batch([shape])
         gt = batch["part_poses"]
@@ -2137,3 +2137,12 @@ def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys
     assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
                    "--out", str(tmp_path / "v.png")]) == 0                   # a variant's progress is drawn
     assert (tmp_path / "v.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_part_sym_flags_mirror_planes_of_the_canonical_frame():
+    rng = onp.random.default_rng(9)
+    box = rng.uniform(-1, 1, size=(4000, 3)) * [0.5, 0.2, 0.1]                  # symmetric across x, y and z = 0
+    onp.testing.assert_array_equal(R.part_sym(box), [1, 1, 1])
+    u = rng.uniform(0, 1, size=(4000, 3))
+    wedge = onp.stack([u[:, 0], u[:, 0] * u[:, 1], (u[:, 2] - 0.5) * 0.1], 1)   # 0 <= y <= x: no x or y mirror
+    onp.testing.assert_array_equal(R.part_sym(wedge - (wedge.max(0) + wedge.min(0)) / 2), [0, 0, 1])

@@ -2663,7 +2663,6 @@ def explain_lines(params, batch, config, zs, names):
     d, ok = placed_part_chamfer(poses[-1], target, pcs)[0], part_correct(poses[-1], target, pcs, valid)[0]
     parts = [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n)]
     pairs, kept = contact_pairs(poses[-1], batch)
-    pair = lambda ij: f"{ij[0] + 1}-{ij[1] + 1} {names[ij[0]]}-{names[ij[1]]}"
     samples = [float(mon_loss(params, batch, config, z[None])) for z in
                sample_noise(onp.random.default_rng(1), config, 10, batch)]
     blocks = [
@@ -2705,7 +2704,7 @@ def explain_lines(params, batch, config, zs, names):
          + listing("not counted: ", [p for p, k in zip(parts, ok) if not k])
          + [f"PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}"]),
         ("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01", "connectivity_accuracy",
-         listing("kept: ", [pair(ij) for ij, k in zip(pairs, kept) if k])
+         listing("kept: ", [f"{i + 1}-{j + 1} {names[i]}-{names[j]}" for (i, j), k in zip(pairs, kept) if k])
          + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k])
          + [f"CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
             f" of {len(pairs)} pairs (each counted in both orders)"]),
@@ -2779,9 +2778,8 @@ def run_config(args):
     """Config.tiny() or the paper's Config, with the command line's overrides (the parser stores
     the Table 2 and 3 switches under their Config fields' names)."""
     base = Config.tiny() if args.tiny else Config()
-    fields = ("steps", "batch_size", "noise_dim", "mon", "model", "directions", "hidden_from_previous",
-              "noise_in_decoder", "graph", "sequential_first", "w_trans", "w_rot", "w_shape")
-    changes = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+    given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
+    changes = {k: v for k, v in given.items() if v is not None}
     if args.recipe == "release":
         changes["release"] = tuple(RELEASE_SWITCHES)
     try:
@@ -2885,9 +2883,8 @@ def chosen_shape(args, config):
     expect(n <= config.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {config.max_parts} parts", n)
     expect(config.n_points <= points, f"--shape {sid}", "part_pcs", f"at least n_points = {config.n_points} "
            "points per part", points)
-    drawn = dict(shape)
-    shape["part_pcs"] = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)      # as in training
-    return shape, split[0], drawn
+    pcs = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)      # as in training
+    return dict(shape, part_pcs=pcs), split[0], shape
 
 
 def cmd_plot(args):
@@ -2936,7 +2933,7 @@ def cmd_bench(args):
     rows = run_bench(args.repeats, not args.no_paper)
     print(bench_table(rows))
     if args.json:
-        write_json(args.json, {what: r for what, r in rows})
+        write_json(args.json, dict(rows))
 
 
 def cmd_experiments(args):

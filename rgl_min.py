@@ -1058,14 +1058,13 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
                 expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
                        f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
                 rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
+            renormed += fixed
+            shapes.append(rec)
         except DataError as err:
             if not skip_bad:
                 raise
             print(f"skipping bad shape: {err}")
             bad += 1
-            continue
-        renormed += fixed
-        shapes.append(rec)
     print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
           f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
                                             "(|norm - 1| <= 1e-3)" if renormed else ""))
@@ -1094,10 +1093,10 @@ def load_shape(data_dir, shape_id, level=3):
     expect(onp.all((flags == 0) | (flags == 1)), contact_path, "contact_points[..., 0]",
            "flags in {0, 1}", f"values {onp.unique(flags)[:5]}")
     norm = onp.linalg.norm(rec["part_poses"][:, 3:], axis=1)
-    worst = onp.abs(norm - 1).max()
-    expect(worst <= 1e-3, path, "part_poses", "unit quaternions (|norm - 1| <= 1e-3)",
-           f"a norm of {norm[onp.argmax(onp.abs(norm - 1))]:.6f}")
-    fixed = worst > 1e-6                                       # beyond float32 rounding
+    off = onp.abs(norm - 1)
+    expect(off.max() <= 1e-3, path, "part_poses", "unit quaternions (|norm - 1| <= 1e-3)",
+           f"a norm of {norm[off.argmax()]:.6f}")
+    fixed = off.max() > 1e-6                                   # beyond float32 rounding
     if fixed:
         rec["part_poses"][:, 3:] /= norm[:, None]
     for k in ("part_ids", "geo_part_ids"):

@@ -2465,8 +2465,7 @@ def argmax_points(x, W, block=1 << 24):
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
-    """gru_cell's four equations in plain numpy -> r, z, n, W_hn h + b_hn and h'.
-    x [B, D], h [B, H]; W_ih [3H, D], W_hh [3H, H] (gate rows r, z, n)."""
+    """gru_cell's four equations in plain numpy (its shapes, gate rows r, z, n) -> r, z, n, W_hn h + b_hn and h'."""
     x_r, x_z, x_n = onp.split(onp.matmul(x, W_ih.T) + b_ih, 3, axis=-1)
     h_r, h_z, h_n = onp.split(onp.matmul(h, W_hh.T) + b_hh, 3, axis=-1)
     r, z = expit(x_r + h_r), expit(x_z + h_z)

@@ -1184,11 +1184,6 @@ def drop_smallest_parts(shape, fraction):
     return select_parts(shape, onp.flatnonzero(~gone))
 
 
-def instance_index(geo_ids):
-    """Each part's index among the parts of its geo class, in order: [P] ints."""
-    return onp.array([int((geo_ids[:k] == g).sum()) for k, g in enumerate(geo_ids)])
-
-
 def pad_stack(arrays, P, fill):
     """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
     return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
@@ -1206,7 +1201,8 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     P = max(len(s["part_pcs"]) for s in shapes)
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
-    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)   # NOTE: the
+    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
+    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
     # release's one-hot of geo class 0 is all zero (release switch "matching")
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
              "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),

@@ -1058,14 +1058,13 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
                 expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
                        f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
                 rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
+            renormed += fixed
+            shapes.append(rec)
         except DataError as err:
             if not skip_bad:
                 raise
             print(f"skipping bad shape: {err}")
             bad += 1
-            continue
-        renormed += fixed
-        shapes.append(rec)
     print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
           f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
                                             "(|norm - 1| <= 1e-3)" if renormed else ""))
@@ -1094,10 +1093,10 @@ def load_shape(data_dir, shape_id, level=3):
     expect(onp.all((flags == 0) | (flags == 1)), contact_path, "contact_points[..., 0]",
            "flags in {0, 1}", f"values {onp.unique(flags)[:5]}")
     norm = onp.linalg.norm(rec["part_poses"][:, 3:], axis=1)
-    worst = onp.abs(norm - 1).max()
-    expect(worst <= 1e-3, path, "part_poses", "unit quaternions (|norm - 1| <= 1e-3)",
-           f"a norm of {norm[onp.argmax(onp.abs(norm - 1))]:.6f}")
-    fixed = worst > 1e-6                                       # beyond float32 rounding
+    off = onp.abs(norm - 1)
+    expect(off.max() <= 1e-3, path, "part_poses", "unit quaternions (|norm - 1| <= 1e-3)",
+           f"a norm of {norm[off.argmax()]:.6f}")
+    fixed = off.max() > 1e-6                                   # beyond float32 rounding
     if fixed:
         rec["part_poses"][:, 3:] /= norm[:, None]
     for k in ("part_ids", "geo_part_ids"):
@@ -1185,11 +1184,6 @@ def drop_smallest_parts(shape, fraction):
     return select_parts(shape, onp.flatnonzero(~gone))
 
 
-def instance_index(geo_ids):
-    """Each part's index among the parts of its geo class, in order: [P] ints."""
-    return onp.array([int((geo_ids[:k] == g).sum()) for k, g in enumerate(geo_ids)])
-
-
 def pad_stack(arrays, P, fill):
     """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
     return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
@@ -1207,7 +1201,8 @@ def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
     P = max(len(s["part_pcs"]) for s in shapes)
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
-    instance = pad_stack([instance_index(s["geo_part_ids"]) for s in shapes], P, max_parts)   # NOTE: the
+    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
+    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
     # release's one-hot of geo class 0 is all zero (release switch "matching")
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
              "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
@@ -2466,8 +2461,7 @@ def argmax_points(x, W, block=1 << 24):
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
-    """gru_cell's four equations in plain numpy -> r, z, n, W_hn h + b_hn and h'.
-    x [B, D], h [B, H]; W_ih [3H, D], W_hh [3H, H] (gate rows r, z, n)."""
+    """gru_cell's four equations in plain numpy (its shapes, gate rows r, z, n) -> r, z, n, W_hn h + b_hn and h'."""
     x_r, x_z, x_n = onp.split(onp.matmul(x, W_ih.T) + b_ih, 3, axis=-1)
     h_r, h_z, h_n = onp.split(onp.matmul(h, W_hh.T) + b_hh, 3, axis=-1)
     r, z = expit(x_r + h_r), expit(x_z + h_z)

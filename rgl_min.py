@@ -1680,9 +1680,12 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
         return graph_message(p, v, pose, valid, t)
-    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid))
-    feats = pool_equivalent(pose_features(p["f_feat"], pose), geo, valid)
-    return aggregate_messages(e, relation_weights(p[f_rel], feats), valid)
+    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
+    off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
+    pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
+    e = edge_messages(p["f_edge"], pool(getval(v)))                          # Eq. 1 on the pooled v_i
+    w = relation_weights(p[f_rel], pool(pose_features(p["f_feat"], pose)))  # Eq. 3 on the pooled f_i
+    return aggregate_messages(e, w, valid)                                   # Eq. 2
 
 
 def table2_iterations(params, batch, config, z):
@@ -1732,13 +1735,6 @@ def init_dgl(rng, c):
                        "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
                       for _ in range(5)]}
-
-
-def pool_equivalent(x, geo, valid):
-    """Max of x [B, P, C] over each part's class of equivalent parts (B-DGL's odd iterations)."""
-    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]
-    spread = np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None]   # [B, P, P, C]
-    return max_pool(spread)                                                # [B, P, C]
 
 
 def forward_dgl(params, batch, config, z):

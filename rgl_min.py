@@ -1389,8 +1389,7 @@ def segment(rng, p0, p1, thick, kind):
     local = sample_box(rng, (thick, L, thick)) if kind == "box" else sample_cylinder(rng, thick / 2, L)
     d = (p1 - p0) / L
     axis = onp.cross([0.0, 1.0, 0.0], d)
-    s = onp.linalg.norm(axis)
-    sy = onp.sign(d[1])                                           # along +-y: the identity or a half-turn
+    s, sy = onp.linalg.norm(axis), onp.sign(d[1])                 # along +-y (s = 0): the identity or a half-turn
     R = rot(axis, onp.arctan2(s, d[1])) if s >= 1e-12 else onp.diag([1.0, sy, sy])
     return place(local, (p0 + p1) / 2, R)
 
@@ -1578,16 +1577,14 @@ def geo_ids(canons, part_ids):
 def contacts(world, canons):
     """(P, P, 4) float32: [i, j] = (1, point of part i nearest part j, in i's canonical frame) when
     the squared distance < 1e-3, else all zeros (also the diagonal). One cKDTree per part."""
-    P = len(world)
+    P, trees = len(world), [cKDTree(w) for w in world]
     out = onp.zeros((P, P, 4), onp.float32)
-    for i in range(P):
-        tree = cKDTree(world[i])
-        for j in range(P):
-            if j != i:
-                d, idx = tree.query(world[j], distance_upper_bound=onp.sqrt(1e-3))
-                k = onp.argmin(d)
-                if d[k] ** 2 < 1e-3:                             # d is inf beyond the bound
-                    out[i, j] = (1.0, *canons[i][idx[k]])
+    for i, j in onp.ndindex(P, P):
+        if j != i:
+            d, idx = trees[i].query(world[j], distance_upper_bound=onp.sqrt(1e-3))
+            k = onp.argmin(d)
+            if d[k] ** 2 < 1e-3:                                 # d is inf beyond the bound
+                out[i, j] = (1.0, *canons[i][idx[k]])
     return out
 
 

@@ -1738,11 +1738,10 @@ def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
     node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
-    pcs = batch["part_pcs"]
-    v0 = pointnet(params["pointnet"], pcs)
-    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    v0 = pointnet(params["pointnet"], batch["part_pcs"])
+    v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2" if t % 2 else "f_rel")
+        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2")        # odd t pooled, with f_rel2
         v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)

@@ -1407,9 +1407,10 @@ def legs(rng, hx, hz, H, thick, kind, splay):
     return [(segment(rng, a, b, thick, kind), "leg") for a, b in ends], ends
 
 
-def stretchers(rng, ends, n, frac, thick, kind):
-    """n (0-4) bars between legs at fraction frac of the leg height (sides, front, back) -> [(pts, "stretcher")] * n."""
-    pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:n]
+def stretchers(rng, ends, fracs, leg_thick, kind, most=4):
+    """2-4 (at most `most`) (points, "stretcher") bars between legs (sides, front, back), height fraction in fracs."""
+    pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:min(int(rng.integers(2, 5)), most)]
+    frac, thick = rng.uniform(*fracs), leg_thick * rng.uniform(0.4, 0.7)
     at = [a + (b - a) * (1 - frac) for a, b in ends]            # leg axis point at that height
     return [(segment(rng, at[i], at[j], thick, kind), "stretcher") for i, j in pairs]
 
@@ -1444,8 +1445,7 @@ def make_chair(rng):
             if support:
                 parts.append((place(sample_box(rng, (aw, ah, aw)), (x, H + T + ah / 2, z0 + L - aw / 2)), "arm"))
     if rng.random() < 0.5:
-        n = min(int(rng.integers(2, 5)), 14 - len(parts))
-        parts += stretchers(rng, ends, n, rng.uniform(0.15, 0.45), lt * rng.uniform(0.4, 0.7), kind)
+        parts += stretchers(rng, ends, (0.15, 0.45), lt, kind, most=14 - len(parts))
     return [p for p, _ in parts], [CHAIR_IDS[name] for _, name in parts]
 
 
@@ -1476,8 +1476,7 @@ def make_table(rng):
             for x, z, sx, sz in [(0, -hz, 2 * hx, at), (0, hz, 2 * hx, at), (-hx, 0, at, 2 * hz), (hx, 0, at, 2 * hz)]:
                 parts.append((place(sample_box(rng, (sx, ah, sz)), (x, H - ah / 2, z)), "apron"))
         elif rng.random() < 0.5:
-            n = int(rng.integers(2, 5))
-            parts += stretchers(rng, ends, n, rng.uniform(0.1, 0.4), lt * rng.uniform(0.4, 0.7), kind)
+            parts += stretchers(rng, ends, (0.1, 0.4), lt, kind)
     return [p for p, _ in parts], [TABLE_IDS[name] for _, name in parts]
 
 
@@ -1643,7 +1642,7 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
     "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
     "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
-    "dropout": "LockedDropout(0.2) on the GRU input in training, its mask shared by the batch's shapes (release_dropout)",
+    "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
     "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
@@ -1659,8 +1658,8 @@ def is_variant(config):
 
 def share_release_modules(params):
     """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
-    iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
-    return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+    top = {"f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+    return {**params, **top, "iters": [{k: v for k, v in it.items() if k not in top} for it in params["iters"]]}
 
 
 def release_dropout(rng, config, batch):

@@ -1377,8 +1377,7 @@ def place(pts, t, R=None):
 
 def rot(axis, angle):
     """(3, 3) rotation by angle (rad) about an axis (3,)."""
-    a = onp.asarray(axis, float)
-    return Rotation.from_rotvec(a / onp.linalg.norm(a) * angle).as_matrix()
+    return Rotation.from_rotvec(onp.asarray(axis, float) / onp.linalg.norm(axis) * angle).as_matrix()
 
 
 def segment(rng, p0, p1, thick, kind):
@@ -1394,9 +1393,9 @@ def segment(rng, p0, p1, thick, kind):
     return place(local, (p0 + p1) / 2, R)
 
 
-def vary(rng, x, f=0.3):
-    """x times a uniform factor in [1 - f, 1 + f] (the +-30% proportion variation)."""
-    return x * rng.uniform(1 - f, 1 + f)
+def vary(rng, x):
+    """x times a uniform factor in [0.7, 1.3] (the +-30% proportion variation)."""
+    return x * rng.uniform(0.7, 1.3)
 
 
 def legs(rng, hx, hz, H, thick, kind, splay):
@@ -1687,11 +1686,10 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
 def table2_iterations(params, batch, config, z):
     """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
     all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
-    noise_in_decoder: h_1 = 0, z [B, P, Z] (one per part, "part-wise randomness") goes to f_pose.
     NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
     pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
+    noise = z if config.noise_in_decoder else None             # to f_pose: z [B, P, Z], "part-wise randomness"
     h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
     h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)

@@ -1520,7 +1520,6 @@ def min_area_angle(xy, centre, span, steps):
 
 def canonicalize_part(world_pts):
     """World points (n, 3) -> (canonical points (n, 3) float64, pose (7,) = centre, quat wxyz): world = R(q) canon + c.
-
     PCA axes by decreasing variance, then (deviation from plain PCA, so identical parts get equal box sizes) each
     axis pair rotated in its plane towards the minimum-area box (a coarse +-45 deg step only if it shrinks the area
     by > 10%, e.g. square sections; then +-1 deg fine); axes re-sorted by variance, the first two signed so that
@@ -1600,11 +1599,9 @@ def shape_record(world_parts, part_ids):
     world = [world[i] for i in order]
     canons = [can[i][0].astype(onp.float32) for i in order]
     ids = [int(part_ids[i]) for i in order]
-    rec = {"part_pcs": onp.stack(canons),
-           "part_poses": onp.stack([can[i][1] for i in order]).astype(onp.float32),
-           "part_ids": ids, "geo_part_ids": geo_ids(canons, ids),
-           "sym": onp.stack([part_sym(c) for c in canons])}
-    return rec, contacts(world, canons)
+    return ({"part_pcs": onp.stack(canons), "part_poses": onp.stack([can[i][1] for i in order]).astype(onp.float32),
+             "part_ids": ids, "geo_part_ids": geo_ids(canons, ids), "sym": onp.stack([part_sym(c) for c in canons])},
+            contacts(world, canons))
 
 
 # -- the dataset

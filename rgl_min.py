@@ -1553,8 +1553,7 @@ def part_sym(canon):
     let squat lamp shades pass), then chamfer_mean(part, mirror) < 0.025."""
     q = canon / (canon.max(0) - canon.min(0)).max()
     tree = cKDTree(q)               # a mirror is an isometry: both Chamfer terms are equal
-    return onp.array([2 * onp.mean(tree.query(q * onp.where(onp.arange(3) == k, -1, 1))[0] ** 2)
-                     < 0.025 for k in range(3)], onp.float32)
+    return onp.array([2 * onp.mean(tree.query(q * m)[0] ** 2) < 0.025 for m in 1 - 2 * onp.eye(3)], onp.float32)
 
 
 def geo_ids(canons, part_ids):
@@ -1587,7 +1586,6 @@ def contacts(world, canons):
 
 def shape_record(world_parts, part_ids):
     """World parts (list of (n, 3)) + semantic ids -> (shape dict, contact (P, P, 4) float32).
-
     Scale rule: the assembled shape's bounding box is centred at the origin and scaled so its diagonal is 1. Parts
     are then canonicalised and sorted top-down by the y of their box centre (highest first, stable). Dict: part_pcs
     (P, n, 3) f32, part_poses (P, 7) f32, part_ids list, geo_part_ids list, sym (P, 3) f32."""

@@ -1537,8 +1537,7 @@ def canonicalize_part(world_pts):
             ax[:, a], ax[:, b] = (onp.cos(th) * ax[:, a] + onp.sin(th) * ax[:, b],
                                   -onp.sin(th) * ax[:, a] + onp.cos(th) * ax[:, b])
     ax = ax[:, onp.argsort(-((world_pts - mean) @ ax).var(0), kind="stable")]
-    for k in range(2):
-        ax[:, k] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, k])), k])
+    ax[:, :2] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, :2]), 0), [0, 1]])    # each one's largest |component| > 0
     ax[:, 2] = onp.cross(ax[:, 0], ax[:, 1])
     local = (world_pts - mean) @ ax
     mid = (local.min(0) + local.max(0)) / 2

@@ -1372,8 +1372,7 @@ def place(pts, t, R=None):
 
 def rot(axis, angle):
     """(3, 3) rotation by angle (rad) about an axis (3,)."""
-    a = onp.asarray(axis, float)
-    return Rotation.from_rotvec(a / onp.linalg.norm(a) * angle).as_matrix()
+    return Rotation.from_rotvec(onp.asarray(axis, float) / onp.linalg.norm(axis) * angle).as_matrix()
 
 
 def segment(rng, p0, p1, thick, kind):
@@ -1384,15 +1383,14 @@ def segment(rng, p0, p1, thick, kind):
     local = sample_box(rng, (thick, L, thick)) if kind == "box" else sample_cylinder(rng, thick / 2, L)
     d = (p1 - p0) / L
     axis = onp.cross([0.0, 1.0, 0.0], d)
-    s = onp.linalg.norm(axis)
-    sy = onp.sign(d[1])                                           # along +-y: the identity or a half-turn
+    s, sy = onp.linalg.norm(axis), onp.sign(d[1])                 # along +-y (s = 0): the identity or a half-turn
     R = rot(axis, onp.arctan2(s, d[1])) if s >= 1e-12 else onp.diag([1.0, sy, sy])
     return place(local, (p0 + p1) / 2, R)
 
 
-def vary(rng, x, f=0.3):
-    """x times a uniform factor in [1 - f, 1 + f] (the +-30% proportion variation)."""
-    return x * rng.uniform(1 - f, 1 + f)
+def vary(rng, x):
+    """x times a uniform factor in [0.7, 1.3] (the +-30% proportion variation)."""
+    return x * rng.uniform(0.7, 1.3)
 
 
 def legs(rng, hx, hz, H, thick, kind, splay):
@@ -1403,9 +1401,10 @@ def legs(rng, hx, hz, H, thick, kind, splay):
     return [(segment(rng, a, b, thick, kind), "leg") for a, b in ends], ends
 
 
-def stretchers(rng, ends, n, frac, thick, kind):
-    """n (0-4) bars between legs at fraction frac of the leg height (sides, front, back) -> [(pts, "stretcher")] * n."""
-    pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:n]
+def stretchers(rng, ends, fracs, leg_thick, kind, most=4):
+    """2-4 (at most `most`) (points, "stretcher") bars between legs (sides, front, back), height fraction in fracs."""
+    pairs = [(0, 1), (2, 3), (1, 3), (0, 2)][:min(int(rng.integers(2, 5)), most)]
+    frac, thick = rng.uniform(*fracs), leg_thick * rng.uniform(0.4, 0.7)
     at = [a + (b - a) * (1 - frac) for a, b in ends]            # leg axis point at that height
     return [(segment(rng, at[i], at[j], thick, kind), "stretcher") for i, j in pairs]
 
@@ -1440,8 +1439,7 @@ def make_chair(rng):
             if support:
                 parts.append((place(sample_box(rng, (aw, ah, aw)), (x, H + T + ah / 2, z0 + L - aw / 2)), "arm"))
     if rng.random() < 0.5:
-        n = min(int(rng.integers(2, 5)), 14 - len(parts))
-        parts += stretchers(rng, ends, n, rng.uniform(0.15, 0.45), lt * rng.uniform(0.4, 0.7), kind)
+        parts += stretchers(rng, ends, (0.15, 0.45), lt, kind, most=14 - len(parts))
     return [p for p, _ in parts], [CHAIR_IDS[name] for _, name in parts]
 
 
@@ -1472,8 +1470,7 @@ def make_table(rng):
             for x, z, sx, sz in [(0, -hz, 2 * hx, at), (0, hz, 2 * hx, at), (-hx, 0, at, 2 * hz), (hx, 0, at, 2 * hz)]:
                 parts.append((place(sample_box(rng, (sx, ah, sz)), (x, H - ah / 2, z)), "apron"))
         elif rng.random() < 0.5:
-            n = int(rng.integers(2, 5))
-            parts += stretchers(rng, ends, n, rng.uniform(0.1, 0.4), lt * rng.uniform(0.4, 0.7), kind)
+            parts += stretchers(rng, ends, (0.1, 0.4), lt, kind)
     return [p for p, _ in parts], [TABLE_IDS[name] for _, name in parts]
 
 
@@ -1518,7 +1515,6 @@ def min_area_angle(xy, centre, span, steps):
 
 def canonicalize_part(world_pts):
     """World points (n, 3) -> (canonical points (n, 3) float64, pose (7,) = centre, quat wxyz): world = R(q) canon + c.
-
     PCA axes by decreasing variance, then (deviation from plain PCA, so identical parts get equal box sizes) each
     axis pair rotated in its plane towards the minimum-area box (a coarse +-45 deg step only if it shrinks the area
     by > 10%, e.g. square sections; then +-1 deg fine); axes re-sorted by variance, the first two signed so that
@@ -1536,8 +1532,7 @@ def canonicalize_part(world_pts):
             ax[:, a], ax[:, b] = (onp.cos(th) * ax[:, a] + onp.sin(th) * ax[:, b],
                                   -onp.sin(th) * ax[:, a] + onp.cos(th) * ax[:, b])
     ax = ax[:, onp.argsort(-((world_pts - mean) @ ax).var(0), kind="stable")]
-    for k in range(2):
-        ax[:, k] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, k])), k])
+    ax[:, :2] *= onp.sign(ax[onp.argmax(onp.abs(ax[:, :2]), 0), [0, 1]])    # each one's largest |component| > 0
     ax[:, 2] = onp.cross(ax[:, 0], ax[:, 1])
     local = (world_pts - mean) @ ax
     mid = (local.min(0) + local.max(0)) / 2
@@ -1552,8 +1547,7 @@ def part_sym(canon):
     let squat lamp shades pass), then chamfer_mean(part, mirror) < 0.025."""
     q = canon / (canon.max(0) - canon.min(0)).max()
     tree = cKDTree(q)               # a mirror is an isometry: both Chamfer terms are equal
-    return onp.array([2 * onp.mean(tree.query(q * onp.where(onp.arange(3) == k, -1, 1))[0] ** 2)
-                     < 0.025 for k in range(3)], onp.float32)
+    return onp.array([2 * onp.mean(tree.query(q * m)[0] ** 2) < 0.025 for m in 1 - 2 * onp.eye(3)], onp.float32)
 
 
 def geo_ids(canons, part_ids):
@@ -1573,22 +1567,19 @@ def geo_ids(canons, part_ids):
 def contacts(world, canons):
     """(P, P, 4) float32: [i, j] = (1, point of part i nearest part j, in i's canonical frame) when
     the squared distance < 1e-3, else all zeros (also the diagonal). One cKDTree per part."""
-    P = len(world)
+    P, trees = len(world), [cKDTree(w) for w in world]
     out = onp.zeros((P, P, 4), onp.float32)
-    for i in range(P):
-        tree = cKDTree(world[i])
-        for j in range(P):
-            if j != i:
-                d, idx = tree.query(world[j], distance_upper_bound=onp.sqrt(1e-3))
-                k = onp.argmin(d)
-                if d[k] ** 2 < 1e-3:                             # d is inf beyond the bound
-                    out[i, j] = (1.0, *canons[i][idx[k]])
+    for i, j in onp.ndindex(P, P):
+        if j != i:
+            d, idx = trees[i].query(world[j], distance_upper_bound=onp.sqrt(1e-3))
+            k = onp.argmin(d)
+            if d[k] ** 2 < 1e-3:                                 # d is inf beyond the bound
+                out[i, j] = (1.0, *canons[i][idx[k]])
     return out
 
 
 def shape_record(world_parts, part_ids):
     """World parts (list of (n, 3)) + semantic ids -> (shape dict, contact (P, P, 4) float32).
-
     Scale rule: the assembled shape's bounding box is centred at the origin and scaled so its diagonal is 1. Parts
     are then canonicalised and sorted top-down by the y of their box centre (highest first, stable). Dict: part_pcs
     (P, n, 3) f32, part_poses (P, 7) f32, part_ids list, geo_part_ids list, sym (P, 3) f32."""
@@ -1600,11 +1591,9 @@ def shape_record(world_parts, part_ids):
     world = [world[i] for i in order]
     canons = [can[i][0].astype(onp.float32) for i in order]
     ids = [int(part_ids[i]) for i in order]
-    rec = {"part_pcs": onp.stack(canons),
-           "part_poses": onp.stack([can[i][1] for i in order]).astype(onp.float32),
-           "part_ids": ids, "geo_part_ids": geo_ids(canons, ids),
-           "sym": onp.stack([part_sym(c) for c in canons])}
-    return rec, contacts(world, canons)
+    return ({"part_pcs": onp.stack(canons), "part_poses": onp.stack([can[i][1] for i in order]).astype(onp.float32),
+             "part_ids": ids, "geo_part_ids": geo_ids(canons, ids), "sym": onp.stack([part_sym(c) for c in canons])},
+            contacts(world, canons))
 
 
 # -- the dataset
@@ -1641,7 +1630,7 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
     "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
     "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
-    "dropout": "LockedDropout(0.2) on the GRU input in training, its mask shared by the batch's shapes (release_dropout)",
+    "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
     "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
@@ -1657,8 +1646,8 @@ def is_variant(config):
 
 def share_release_modules(params):
     """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
-    iters = [{k: v for k, v in it.items() if k not in ("f_feat", "f_concat")} for it in params["iters"]]
-    return {**params, "iters": iters, "f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+    top = {"f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
+    return {**params, **top, "iters": [{k: v for k, v in it.items() if k not in top} for it in params["iters"]]}
 
 
 def release_dropout(rng, config, batch):
@@ -1675,19 +1664,21 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
         return graph_message(p, v, pose, valid, t)
-    e = edge_messages(p["f_edge"], pool_equivalent(getval(v), geo, valid))
-    feats = pool_equivalent(pose_features(p["f_feat"], pose), geo, valid)
-    return aggregate_messages(e, relation_weights(p[f_rel], feats), valid)
+    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
+    off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
+    pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
+    e = edge_messages(p["f_edge"], pool(getval(v)))                          # Eq. 1 on the pooled v_i
+    w = relation_weights(p[f_rel], pool(pose_features(p["f_feat"], pose)))  # Eq. 3 on the pooled f_i
+    return aggregate_messages(e, w, valid)                                   # Eq. 2
 
 
 def table2_iterations(params, batch, config, z):
     """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
     all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
-    noise_in_decoder: h_1 = 0, z [B, P, Z] (one per part, "part-wise randomness") goes to f_pose.
     NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
     pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    noise = z if config.noise_in_decoder else None                                   # [B, P, Z]
+    noise = z if config.noise_in_decoder else None             # to f_pose: z [B, P, Z], "part-wise randomness"
     h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
     h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
@@ -1729,22 +1720,14 @@ def init_dgl(rng, c):
                       for _ in range(5)]}
 
 
-def pool_equivalent(x, geo, valid):
-    """Max of x [B, P, C] over each part's class of equivalent parts (B-DGL's odd iterations)."""
-    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]
-    spread = np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None]   # [B, P, P, C]
-    return max_pool(spread)                                                # [B, P, C]
-
-
 def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
     node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
-    pcs = batch["part_pcs"]
-    v0 = pointnet(params["pointnet"], pcs)
-    v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype), []
+    v0 = pointnet(params["pointnet"], batch["part_pcs"])
+    v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2" if t % 2 else "f_rel")
+        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2")        # odd t pooled, with f_rel2
         v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)

@@ -1055,9 +1055,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
                 too_big += 1
                 continue
             if n_points:
-                expect(n_points <= rec["part_pcs"].shape[1], f"shape {sid}", "part_pcs",
-                       f"at least n_points = {n_points} points per part", rec["part_pcs"].shape[1])
-                rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid))
+                rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid), f"shape {sid}")
             renormed += fixed
             shapes.append(rec)
         except DataError as err:
@@ -1106,8 +1104,11 @@ def load_shape(data_dir, shape_id, level=3):
     return rec, fixed
 
 
-def subsample_points(part_pcs, n_points, seed):
-    """n_points of each part's points without replacement: [P, N, 3] -> [P, n_points, 3]."""
+def subsample_points(part_pcs, n_points, seed, who):
+    """n_points of each part's points without replacement: [P, N, 3] -> [P, n_points, 3]; fewer than
+    n_points points are a DataError naming `who` (the shape, or the flag that chose it)."""
+    expect(n_points <= part_pcs.shape[1], who, "part_pcs", f"at least n_points = {n_points} points per part",
+           part_pcs.shape[1])
     rng = onp.random.default_rng(seed)
     idx = onp.stack([rng.choice(part_pcs.shape[1], n_points, replace=False) for _ in part_pcs])
     return onp.take_along_axis(part_pcs, idx[:, :, None], axis=1)
@@ -2856,11 +2857,9 @@ def chosen_shape(args, config):
     expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
            f"({every.min()} to {every.max()})", sid)
     shape, _ = load_shape(args.data_dir, sid)
-    n, points = len(shape["part_ids"]), shape["part_pcs"].shape[1]
+    n = len(shape["part_ids"])
     expect(n <= config.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {config.max_parts} parts", n)
-    expect(config.n_points <= points, f"--shape {sid}", "part_pcs", f"at least n_points = {config.n_points} "
-           "points per part", points)
-    pcs = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid)      # as in training
+    pcs = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid, f"--shape {sid}")   # as in training
     return dict(shape, part_pcs=pcs), split[0], shape
 
 

@@ -2023,7 +2023,8 @@ def figure_lines(path, xs, series, xlabel, ylabel):
 
 def markdown(head, rows):
     """A markdown table: head [columns], rows [[cells]]."""
-    return "\n".join("| " + " | ".join(map(str, r)) + " |" for r in [head, ["---"] * len(head)] + rows)
+    line = lambda r: "| " + " | ".join(map(str, r)) + " |"
+    return "\n".join([line(head), "|" + "---|" * len(head)] + [line(r) for r in rows])
 
 
 def tree_decoder(params, code):
@@ -2566,11 +2567,9 @@ def plot_losses(path, history):
 
 def results_table(rows):
     """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
-    lines = ["| model | SCD | PA (%) | PA pooled (%) | CA (%) |", "|---|---|---|---|---|"]
-    for name, r in rows:
-        m = r["best"]
-        lines.append(f"| {name} | {m['SCD']:.4f} | {m['PA_per_shape']:.1f} | {m['PA_pooled']:.1f} | {m['CA']:.1f} |")
-    return "\n".join(lines)
+    cells = lambda m: [f"{m['SCD']:.4f}", f"{m['PA_per_shape']:.1f}", f"{m['PA_pooled']:.1f}", f"{m['CA']:.1f}"]
+    head = ["model", "SCD", "PA (%)", "PA pooled (%)", "CA (%)"]
+    return markdown(head, [[name] + cells(r["best"]) for name, r in rows])
 
 
 DATA_SAMPLE = pathlib.Path(__file__).resolve().parent / "data_sample"

@@ -488,7 +488,7 @@ def forward(params, batch, config, z):
     """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
     -> a list of n_iters arrays [B, P, 7]. A baseline or Table 2 variant runs its own forward (appendix C)."""
-    if config.model != "rgl" or is_variant(config):
+    if not is_paper_model(config):
         return VARIANT_FORWARD[config.model](params, batch, config, z)
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
@@ -1645,6 +1645,11 @@ def is_variant(config):
             or not config.graph or config.sequential_first or bool(config.release))
 
 
+def is_paper_model(config):
+    """RGL-NET as in the paper: no baseline, no Table 2 or release switch (forward runs Eqs. 1-10 itself)."""
+    return config.model == "rgl" and not is_variant(config)
+
+
 def share_release_modules(params):
     """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
     top = {"f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
@@ -2799,9 +2804,8 @@ def cmd_train(args):
     release = r["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
-    plain = config.model == "rgl" and not is_variant(config)          # the w_ij of Eq. 3 as in the paper
-    weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in
-               (("trained", params), ("untrained", init_params(config, args.seed))) if plain}
+    weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in   # Eq. 3's w_ij
+               (("trained", params), ("untrained", init_params(config, args.seed))) if is_paper_model(config)}
     for n, w in weights.items():
         print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: "
               + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
@@ -2843,7 +2847,7 @@ def scored(r):
 
 def expect_plain_model(config, ckpt, why):
     """A DataError unless the checkpoint's model is RGL-NET as in the paper (no baseline, variant or recipe)."""
-    expect(config.model == "rgl" and not is_variant(config), ckpt, "config", f"RGL-NET as in the paper ({why})",
+    expect(is_paper_model(config), ckpt, "config", f"RGL-NET as in the paper ({why})",
            f"model {config.model}, a variant")
 
 

@@ -2131,14 +2131,14 @@ def exp_missing(ex, res):
             "removed (drop_smallest_parts); PA counts the remaining parts."), claims
 
 
-def class_counts(pred, gt, batch, k, counts=contact_counts):
-    """Eqs. 16-17 for the parts i of semantic class k: (parts right, parts, contacts kept, contacts).
-    A contact (i, j) counts for the class of i, so one between two classes counts for both."""
+def class_counts(pred, right, batch, k, counts=contact_counts):
+    """Eqs. 16-17 for the parts i of semantic class k, right [B, P] being part_correct's: (parts right,
+    parts, contacts kept, contacts). A contact (i, j) counts for the class of i (between two classes: both)."""
     mine = (batch["part_ids"] == k) * batch["part_valids"]       # [B, P]
     contacts = batch["contact_points"].copy()
     contacts[..., 0] *= mine[:, :, None]
     kept, pairs = counts(pred, contacts, batch["part_valids"])
-    return part_correct(pred, gt, batch["part_pcs"], mine).sum(), mine.sum(), kept.sum(), pairs.sum()
+    return (right * mine).sum(), mine.sum(), kept.sum(), pairs.sum()
 
 
 def exp_subparts(ex, res):
@@ -2151,9 +2151,10 @@ def exp_subparts(ex, res):
             z = sample_noise(onp.random.default_rng(seed), config, 1, batch)
             pred = predict_samples(params, batch, config, z)[0]
             gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
+            placed = part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])      # [B, P], once
             for k, n in names.items():
                 for metric, counts in (("CA", release_contact_counts), ("CA, Eq. 17", contact_counts)):
-                    right, parts, kept, pairs = class_counts(pred, gt, batch, k, counts)
+                    right, parts, kept, pairs = class_counts(pred, placed, batch, k, counts)
                     per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
                 per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
     pa = {m: onp.array([per[m, n, "PA"] for n in names.values()]).T for m in models}       # [seeds, classes]

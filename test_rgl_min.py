@@ -2103,13 +2103,15 @@ def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
     pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
                              R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
     gt = batch["part_poses"]
+    right = R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])
     for counts in (R.contact_counts, R.release_contact_counts):
-        per = onp.array([R.class_counts(pred, gt, batch, k, counts) for k in R.CHAIR_IDS.values()])
+        per = onp.array([R.class_counts(pred, right, batch, k, counts) for k in R.CHAIR_IDS.values()])
         kept, pairs = counts(pred, batch["contact_points"], batch["part_valids"])
         assert per[:, 2].sum() == kept.sum() and per[:, 3].sum() == pairs.sum() > 0   # every contact once per end
-        assert per[:, 0].sum() == R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"]).sum()
+        assert per[:, 0].sum() == right.sum()
         assert per[:, 1].sum() == batch["part_valids"].sum()
-    right, parts, kept, pairs = R.class_counts(gt, gt, batch, R.CHAIR_IDS["leg"])
+    perfect = R.part_correct(gt, gt, batch["part_pcs"], batch["part_valids"])
+    right, parts, kept, pairs = R.class_counts(gt, perfect, batch, R.CHAIR_IDS["leg"])
     assert right == parts > 0 and kept == pairs > 0                     # the ground truth places every leg right
 
 

@@ -241,6 +241,14 @@ def test_pointnet_is_a_shared_per_point_mlp_and_a_max():
 
 
 # ---------------------------------------------------------------- Eq. 1: edge messages
+def test_edge_messages_by_hand():
+    f_edge = [{"W": onp.array([[1.0], [-1.0]]), "b": onp.array([0.5])}]   # F = 1: e_ij = relu(v_i - v_j + 0.5)
+    v = onp.array([[[3.0], [1.0]]])                                     # [B, P, F] = [1, 2, 1]
+    # e_00 = relu(3 - 3 + 0.5) = 0.5    e_01 = relu(3 - 1 + 0.5) = 2.5
+    # e_10 = relu(1 - 3 + 0.5) = 0      e_11 = relu(1 - 1 + 0.5) = 0.5   ([v_i; v_j] is ordered)
+    onp.testing.assert_allclose(R.edge_messages(f_edge, v)[0, :, :, 0], [[0.5, 2.5], [0, 0.5]], atol=1e-12)
+
+
 def test_edge_message_is_f_edge_of_the_pair():
     rng = onp.random.default_rng(8)
     f_edge = R.init_params(MICRO, 1)["iters"][0]["f_edge"]
@@ -255,6 +263,21 @@ def test_edge_message_is_f_edge_of_the_pair():
 
 
 # ---------------------------------------------------------------- Eq. 2: attention-weighted message
+def test_message_on_three_parts_one_padded_by_hand():
+    e = onp.zeros((1, 3, 3, 1))                                         # F = 1, part 2 is padding
+    e[0, 0, :, 0], e[0, 1, :, 0] = [2, 4, 9], [6, 0, 9]
+    w = onp.array([[[1, 0.5, 0.7], [0.5, 0.5, 1], [1, 1, 1]]])          # w_ij
+    valid = onp.array([[1, 1, 0.]])
+    m = R.aggregate_messages(e, w, valid)[0, :2, 0]
+    # m_0 = (1*2 + 0.5*4) / (1 + 0.5) = 4 / 1.5 = 2.667   (j = 2 is padding: its 0.7*9 is left out)
+    # m_1 = (0.5*6 + 0.5*0) / (0.5 + 0.5) = 3 / 1 = 3
+    # The code follows the release's denominator sum_j w_ij + 1e-6: it moves m_0 by 2e-6.
+    onp.testing.assert_allclose(m, [4 / 1.5, 3], atol=1e-5)
+    onp.testing.assert_allclose(m, [4 / (1.5 + 1e-6), 3 / (1 + 1e-6)], atol=1e-12)
+    # With every weight 0 the + 1e-6 gives m = 0 / 1e-6 = 0, where 0 / 0 would be NaN.
+    onp.testing.assert_array_equal(R.aggregate_messages(e, 0 * w, valid), 0)
+
+
 def test_message_is_the_weighted_mean_over_valid_parts():
     rng = onp.random.default_rng(9)
     e, valid = rng.normal(size=(2, 4, 4, 5)), onp.array([[1, 1, 1, 1], [1, 1, 0, 0.]])
@@ -273,6 +296,21 @@ def test_message_is_the_weighted_mean_over_valid_parts():
 
 # ---------------------------------------------------------------- Eq. 3: relation weights
 def test_relation_weight_at_one_pair_by_hand():
+    f_feat = [{"W": onp.eye(7)[:, :2], "b": onp.zeros(2)}]              # f_i = relu(x_i, y_i) of T_i, C = 2
+    f_rel = [{"W": onp.array([[1.0], [0], [-1], [0]]), "b": onp.zeros(1)},   # h = relu(f_i[0] - f_j[0])
+             {"W": onp.array([[-2.0]]), "b": onp.array([1.0])}]               # -2 h + 1, then the sigmoid
+    pose = onp.array([[[1, 0, 0, 1, 0, 0, 0], [0, 5, 0, 1, 0, 0, 0.]]])      # T_0 at x = 1, T_1 at y = 5
+    feats = R.pose_features(f_feat, pose)
+    onp.testing.assert_allclose(feats, [[[1, 0], [0, 5]]], atol=1e-12)     # f_0 = (1, 0), f_1 = (0, 5)
+    w = R.relation_weights(f_rel, feats)[0]
+    # w_01 = sigmoid(-2 relu(1 - 0) + 1) = sigmoid(-1) = 0.2689
+    # w_10 = sigmoid(-2 relu(0 - 1) + 1) = sigmoid(1)  = 0.7311   ([f_i; f_j] is ordered: w_01 != w_10)
+    # w_00 = w_11 = sigmoid(-2 relu(0) + 1) = sigmoid(1)
+    s1 = 1 / (1 + onp.exp(-1))
+    onp.testing.assert_allclose(w, [[s1, 1 - s1], [s1, s1]], atol=1e-12)
+
+
+def test_relation_weights_are_the_mlp_of_each_pair_of_pose_features():
     rng = onp.random.default_rng(20)
     it = R.init_params(MICRO, 1)["iters"][1]
     pose = onp.concatenate([rng.normal(size=(1, 3, 3)), random_quat(rng, (1, 3))], -1)
@@ -307,10 +345,22 @@ def test_graph_message_weights_are_one_at_the_first_iteration():
 def test_initial_hidden_is_noise_then_zeros():
     z = onp.arange(6.0).reshape(2, 3)
     h = R.initial_hidden(z, 5)
+    # h_1 = [z; 0]: Z = 3 noise values first, then H - Z = 2 zeros (the release puts the zeros first)
     onp.testing.assert_array_equal(h, [[0, 1, 2, 0, 0], [3, 4, 5, 0, 0]])
 
 
 # ---------------------------------------------------------------- Eqs. 5-8: f_hidden = f_out, one GRU cell
+def test_one_gru_step_by_hand():
+    p = {"W_ih": onp.array([[1.0], [0], [1]]), "W_hh": onp.array([[-2.0], [0], [2]]),   # D = H = 1,
+         "b_ih": onp.array([0, onp.log(3), 0]), "b_hh": onp.array([0, 0, 1.0])}          # rows r, z, n
+    x, h = onp.array([[1.0]]), onp.array([[0.5]])
+    # r  = sigmoid(1*1 + 0 + (-2)*0.5 + 0) = sigmoid(0) = 0.5
+    # z  = sigmoid(0*1 + ln 3 + 0*0.5 + 0) = 1 / (1 + 1/3) = 0.75
+    # n  = tanh(1*1 + 0 + r * (2*0.5 + 1)) = tanh(1 + 0.5 * 2) = tanh(2) = 0.9640
+    # h' = (1 - z) n + z h = 0.25 * 0.9640 + 0.75 * 0.5 = 0.2410 + 0.375 = 0.6160
+    onp.testing.assert_allclose(R.gru_cell(p, x, h), [[0.25 * onp.tanh(2) + 0.375]], atol=1e-12)
+
+
 def test_gru_cell_matches_the_four_equations():
     rng = onp.random.default_rng(10)
     p = R.init_gru(rng, 5, 4, "float64")
@@ -331,7 +381,25 @@ def encoder_inputs(seed):
     return it, r, valid, rng.normal(size=(2, MICRO.hidden_dim)), rng.normal(size=(2, MICRO.hidden_dim))
 
 
+def sign_gru():
+    """A GRU with H = D = 1 whose step is h' = (sign(x) + h) / 2 for x = +-1: gates r and z at
+    sigmoid(0) = 0.5, n = tanh(20 x) = +-1 (to 1e-17), h' = (1 - z) n + z h = (n + h) / 2.
+    -> params of both directions, r [1, 3, 1] = parts (1, -1, padding), valid, h_1 = g_N = 0.5."""
+    gru = {"W_ih": onp.array([[0.0], [0], [20]]), "W_hh": onp.zeros((3, 1)), "b_ih": onp.zeros(3), "b_hh": onp.zeros(3)}
+    r, valid, h1 = onp.array([[[1.0], [-1], [1]]]), onp.array([[1, 1, 0.]]), onp.array([[0.5]])
+    return {"gru_fwd": gru, "gru_bwd": gru}, r, valid, h1
+
+
 # ---------------------------------------------------------------- Eqs. 5, 7: the forward recursion
+def test_forward_recursion_by_hand():
+    params, r, valid, h1 = sign_gru()
+    a, _ = R.progressive_encoder(params, r, valid, h1)
+    # a_1 = h_2 = (sign(r_1) + h_1) / 2 = (1 + 0.5) / 2 = 0.75
+    # a_2 = h_3 = (sign(r_2) + h_2) / 2 = (-1 + 0.75) / 2 = -0.125
+    # a_3 = 0: part 3 is padding
+    onp.testing.assert_allclose(a[0, :, 0], [0.75, -0.125, 0], atol=1e-12)
+
+
 def test_forward_recursion_gives_every_a_i():
     it, r, valid, h1, _ = encoder_inputs(11)
     a, b = R.progressive_encoder(it, r, valid, h1)
@@ -345,6 +413,16 @@ def test_forward_recursion_gives_every_a_i():
 
 
 # ---------------------------------------------------------------- Eqs. 6, 8: the backward recursion
+def test_backward_recursion_by_hand():
+    params, r, valid, h1 = sign_gru()
+    _, b = R.progressive_encoder(params, r, valid, h1)
+    # The backward walk starts at the last valid part, 2 (the padded part 3 is skipped), from g_N = 0.5:
+    # b_2 = g_1 = (sign(r_2) + g_N) / 2 = (-1 + 0.5) / 2 = -0.25
+    # b_1 = g_0 = (sign(r_1) + g_1) / 2 = (1 - 0.25) / 2 = 0.375
+    # (started at the padded part it would give b_2 = (-1 + 0.75) / 2 = -0.125)
+    onp.testing.assert_allclose(b[0, :, 0], [0.375, -0.25, 0], atol=1e-12)
+
+
 def test_backward_recursion_gives_every_b_i():
     it, r, valid, h1, gN = encoder_inputs(12)
     for start in (h1, (h1, gN)):                            # one h_1 = g_N, or one per direction
@@ -373,6 +451,14 @@ def test_progressive_encoder_padding_and_gradient():
 
 
 # ---------------------------------------------------------------- Eq. 9: f_concat
+def test_f_concat_by_hand():
+    p = {"W": onp.array([[1.0, -1], [3, 1]]), "b": onp.array([0, -2.0])}    # H = 1, F = 2: W [2H, F]
+    a, b = onp.array([[[1.0]]]), onp.array([[[2.0]]])
+    # v = [a; b] W + bias = [1*1 + 2*3 + 0, 1*(-1) + 2*1 - 2] = [7, -1]
+    # (one linear layer, no activation: the -1 stays; [b; a] would give [5, -3])
+    onp.testing.assert_allclose(R.f_concat(p, a, b), [[[7, -1]]], atol=1e-12)
+
+
 def test_f_concat_is_one_linear_layer_of_both_directions():
     rng = onp.random.default_rng(22)
     p = R.init_params(MICRO, 3)["iters"][0]["f_concat"]
@@ -384,6 +470,15 @@ def test_f_concat_is_one_linear_layer_of_both_directions():
 
 
 # ---------------------------------------------------------------- Eq. 10: f_pose
+def test_pose_output_by_hand():
+    trans, quat = onp.array([[0, onp.log(3) / 2, -20]]), onp.array([[-1.0, 3, 0, 4]])
+    # translation: tanh(0) = 0, tanh(ln(3) / 2) = (3 - 1) / (3 + 1) = 0.5, tanh(-20) = -1 (to 1e-17)
+    # quaternion: (-1, 3, 0, 4) + (1, 0, 0, 0) = (0, 3, 0, 4), |.| = 5 -> (0, 0.6, 0, 0.8)
+    onp.testing.assert_allclose(R.pose_output(trans, quat), [[0, 0.5, -1, 0, 0.6, 0, 0.8]], atol=1e-12)
+    # a zero layer output is the identity pose: tanh(0) = 0 and (0, 0, 0, 0) + (1, 0, 0, 0)
+    onp.testing.assert_array_equal(R.pose_output(onp.zeros((1, 3)), onp.zeros((1, 4))), R.identity_pose((1,)))
+
+
 def decoder_inputs(seed):
     rng = onp.random.default_rng(seed)
     it = R.init_params(MICRO, seed)["iters"][0]

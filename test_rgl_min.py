@@ -588,6 +588,30 @@ def test_padding_and_batch_independence():
 
 
 # ---------------------------------------------------------------- Eq. 11: min-of-N loss
+def test_min_of_n_by_hand(monkeypatch):
+    # A stand-in network that puts both parts of a shape at the translation z, unrotated: sample s of
+    # shape b is then off by exactly c = z[s, b] from the ground truth (both parts at 0), and
+    # L_t = c^2, L_r = 0, L_s = 2 c^2 (one point per part: each point is c from its nearest, both ways),
+    # so w_t L_t + w_r L_r + w_s L_s = 1 c^2 + 10 * 0 + 1 * 2 c^2 = 3 c^2.
+    at_z = lambda params, batch, config, z: [onp.concatenate([onp.repeat(z[:, None], 2, 1), onp.zeros((len(z), 2, 4))
+                                                              + [1, 0, 0, 0]], -1)]
+    monkeypatch.setattr(R, "forward", at_z)
+    batch = {"part_pcs": onp.zeros((2, 2, 1, 3)), "part_valids": onp.ones((2, 2)),
+             "part_poses": R.identity_pose((2, 2)), "groups": []}
+    c = onp.array([[0.3, 0.3], [0.1, 0.5], [0.5, 0.1]])                  # [S, B]: x offset of sample s, shape b
+    z = onp.stack([c, 0 * c, 0 * c], -1)                                  # [S, B, Z = 3]
+    config = dataclasses.replace(MICRO, w_trans=1.0, w_rot=10.0, w_shape=1.0)
+    # 3 c^2:      shape 0   shape 1   batch mean
+    #   sample 0   0.27      0.27      0.27
+    #   sample 1   0.03      0.75      0.39
+    #   sample 2   0.75      0.03      0.39
+    # Per shape the closest sample wins: sample 1 for shape 0, sample 2 for shape 1, L_mon = (0.03 + 0.03) / 2
+    # = 0.03. (The release's minimum of the batch means would pick sample 0 for both: 0.27.)
+    log = {}
+    assert abs(R.mon_loss(None, batch, config, z, log) - 0.03) < 1e-12
+    assert abs(log["L_t"] - 0.01) < 1e-12 and abs(log["L_s"] - 0.02) < 1e-12   # the winners' c = 0.1: c^2, 2 c^2
+
+
 def test_mon_loss_takes_the_per_shape_minimum():
     config = dataclasses.replace(MICRO, w_trans=2.0, w_rot=3.0, w_shape=0.5)
     rng = onp.random.default_rng(16)
@@ -610,6 +634,8 @@ def test_translation_loss_by_hand():
     pred[0, :, :3] = [[0.1, 0, 0], [0, 0.2, 0], [5, 5, 5]]        # the third part is padding
     pred[1, :, :3] = [[0.1, 0.1, 0.1], [0, 0, 0], [0, 0, 0]]
     valid = onp.array([[1, 1, 0], [1, 1, 1.]])
+    # |c - c*|^2: shape 0: 0.1^2 = 0.01 and 0.2^2 = 0.04; shape 1: 3 x 0.1^2 = 0.03, then 0 and 0.
+    # The mean over valid parts, as released (the paper's sum would give 0.05 and 0.03):
     onp.testing.assert_allclose(R.translation_loss(pred, gt, valid), [(0.01 + 0.04) / 2, 0.03 / 3])
     rev_check(lambda p: R.translation_loss(p, gt, valid), pred)
 
@@ -623,7 +649,8 @@ def test_rotation_loss_is_the_chamfer_of_the_rotated_parts():
     pred[0, 0, 3:] = [0, 0, 0, 1]                # 180 degrees about z: the same points, L_r = 0
     pred[0, 1, 3:] = [onp.cos(onp.pi / 4), 0, 0, onp.sin(onp.pi / 4)]  # 90 degrees: onto the y axis
     pred[0, :, :3] = 0.5                                               # L_r ignores translation
-    # one way: (-1,0,0) -> 1, (0,0,0) -> 0, (1,0,0) -> 1: mean 2/3, both ways 4/3; mean of parts
+    # one way: (-1,0,0) -> 1, (0,0,0) -> 0, (1,0,0) -> 1: mean 2/3, both ways 4/3; the mean of the
+    # parts, as released (the paper's sum over parts would give 0 + 4/3)
     onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.ones((1, 2))), [(0 + 4 / 3) / 2], atol=1e-12)
     onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.array([[1, 0.]])), [0], atol=1e-12)
     flipped = onp.concatenate([pred[..., :3], -pred[..., 3:]], -1)     # q and -q: one rotation
@@ -707,6 +734,22 @@ def test_chamfer_gradient():
 
 
 # ---------------------------------------------------------------- Eq. 15: shape loss
+def test_shape_loss_by_hand():
+    pcs = onp.zeros((1, 3, 1, 3))                     # one point per part, at its origin; part 2 is padding
+    valid = onp.array([[1, 1, 0.]])
+    gt, pred = R.identity_pose((1, 3)), R.identity_pose((1, 3))
+    gt[0, 1, 0] = 1                                   # ground truth: points at x = 0 and x = 1
+    pred[0, 1, 0], pred[0, 2, 0] = 2, 50              # prediction: x = 0 and x = 2 (and the padded part far away)
+    # pred -> gt: 0 -> 0: 0, 2 -> 1: 1, mean 0.5;  gt -> pred: 0 -> 0: 0, 1 -> 0 or 2: 1, mean 0.5
+    # L_s = 0.5 + 0.5 = 1 in the mean form (Eq. 14's sums would give 1 + 1 = 2); the padded part is left out
+    onp.testing.assert_allclose(R.shape_loss(pred, gt, pcs, valid), [1.0], atol=1e-12)
+    # L_s sees the whole shape, not which part is where: parts 0 and 1 exchanged cost nothing here,
+    # where L_t = (1^2 + 1^2) / 2 = 1
+    swapped = gt[:, [1, 0, 2]]
+    onp.testing.assert_allclose(R.shape_loss(swapped, gt, pcs, valid), [0], atol=1e-12)
+    onp.testing.assert_allclose(R.translation_loss(swapped, gt, valid), [1], atol=1e-12)
+
+
 def test_shape_loss_is_the_chamfer_of_the_assembled_valid_parts():
     rng = onp.random.default_rng(27)
     b = random_batch(rng, MICRO, [3, 2])
@@ -750,6 +793,21 @@ def test_assembly_losses_sum_the_iterations_after_matching():
     onp.testing.assert_allclose(ls, R.shape_loss(second, gt, pcs, valid), atol=1e-12)
 
 
+def test_one_adam_step_by_hand():
+    config = dataclasses.replace(MICRO, lr=0.1, weight_decay=0.01, clip_norm=1.0)
+    x, g = onp.array([1.0, 2, 3]), onp.array([3.0, -4, 0])
+    new, state = R.adam_step(x, g, R.adam_init(x), config)
+    # clip: |g| = 5 > clip_norm 1, so g = (3, -4, 0) / 5 = (0.6, -0.8, 0)
+    # then L2: g + 0.01 x = (0.61, -0.78, 0.03)
+    # step 1 from zero moments: m = 0.1 g, v = 0.001 g^2, unbiased m / 0.1 = g and v / 0.001 = g^2, so
+    # the update is lr g / (|g| + 1e-8) = lr sign(g) up to the epsilon: x - 0.1 (1, -1, 1) = (0.9, 2.1, 2.9)
+    # (the third weight has no loss gradient: the L2 term alone moves it a whole lr towards 0)
+    onp.testing.assert_allclose(new, [0.9, 2.1, 2.9], atol=1e-6)
+    onp.testing.assert_allclose(state["m"], [0.061, -0.078, 0.003], atol=1e-12)     # 0.1 g: clipped, then L2
+    onp.testing.assert_allclose(state["v"], [0.001 * 0.61 ** 2, 0.001 * 0.78 ** 2, 0.001 * 0.03 ** 2], atol=1e-15)
+    assert state["step"] == 1
+
+
 def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     rng = onp.random.default_rng(30)
     config = dataclasses.replace(MICRO, mon=2)
@@ -783,9 +841,11 @@ def two_parts():
 def test_part_accuracy_is_the_fraction_of_parts_placed_within_tau():
     pcs, gt, contacts, valid = two_parts()
     pred = gt.copy()
-    pred[:, 1, 0] += 0.2                     # part 1 moved by 0.2: Chamfer 0.0425 > 0.01
+    pred[:, 1, 0] += 0.2                     # part 1 moved by 0.2: in its frame, points at -0.3, -0.05, 0.45, 0.7
+    # nearest of -0.5, -0.25, 0.25, 0.5: (0.05^2 + 0.2^2 + 0.05^2 + 0.2^2) / 4 = 0.02125 each way, 0.0425 > 0.01
     onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid), [[1, 0], [1, 0]])
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])   # per shape
+    # per shape: 1 of 2 parts, 1 of 1 (the second shape's part 1 is padding); pooled it would be 2 of 3
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])
     pred[:, 1, 0] = 1.05                     # moved by 0.05: Chamfer 2 x 0.0025 = 0.005 < 0.01
     onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [1.0, 1.0])
     onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau=0.004), [0.5, 1.0])
@@ -808,7 +868,8 @@ def test_part_correct_matches_the_dense_chamfer():
 def test_connectivity_accuracy_by_hand():
     pcs, gt, contacts, valid = two_parts()
     pred = gt.copy()
-    pred[:, 1, 0] += 0.2                     # |0.2|^2 = 0.04 > 0.01, both orders
+    pred[:, 1, 0] += 0.2                     # T_0(c_01) = 0 + 0.5 = 0.5, T_1(c_10) = 1.2 - 0.5 = 0.7:
+    # |0.5 - 0.7|^2 = 0.04 > 0.01, in both orders (0, 1) and (1, 0)
     kept, pairs = R.contact_counts(pred, contacts, valid)
     onp.testing.assert_array_equal(kept, [0, 0])
     onp.testing.assert_array_equal(pairs, [2, 0])                      # padding has no contacts
@@ -886,6 +947,7 @@ def test_best_of_samples_per_shape_and_the_release_quirk():
 # ---------------------------------------------------------------- Eq. 18: variability V_E
 def test_variability_is_best_minus_worst_per_shape():
     values = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
+    # per shape (column): 1.0 - 0.0 = 1.0, 0.5 - 0.5 = 0, 0.6 - 0.2 = 0.4
     onp.testing.assert_allclose(R.variability(values), [1.0, 0.0, 0.4], atol=1e-12)
 
 

@@ -1,8 +1,16 @@
 """Tests for rgl_min. Run: python -m pytest -q
 
-The equation tests come first, one group per equation of the paper in its printed order
-(EQUATIONS below), each built from small hand-made inputs. The data, training and
-command-line tests follow, then the baselines and Table 2 variants, experiments, bench."""
+The paper first, in its order: config and poses, the §3.1 PointNet, then one group per equation as
+the paper prints them (EQUATIONS below: Eq. 1 to Eq. 18), with §4.2's matching and training step and
+§4.3's SCD where the paper describes them. Each equation's group opens with one case worked by hand,
+numbers small enough to check on paper and the arithmetic in a comment (which form a number follows
+where the code and the paper differ); then the function against a plain version (a loop over parts or
+points, reference_forward below, scipy), a property (symmetry, padding changes nothing) and a gradient
+check. A last group checks that the README and the docstrings number the equations as the paper does.
+
+Then what is not in the paper, each section titled by its subject: data (files, validation, part
+orders, batches), training and checkpoints, the command line, the baselines and Table 2 variants,
+the release reading, the experiments, speed-ups and the bench, explain and the relation weights."""
 import copy
 import dataclasses
 import inspect

@@ -1,8 +1,16 @@
 """Tests for rgl_min. Run: python -m pytest -q
 
-The equation tests come first, one group per equation of the paper in its printed order
-(EQUATIONS below), each built from small hand-made inputs. The data, training and
-command-line tests follow, then the baselines and Table 2 variants, experiments, bench."""
+The paper first, in its order: config and poses, the §3.1 PointNet, then one group per equation as
+the paper prints them (EQUATIONS below: Eq. 1 to Eq. 18), with §4.2's matching and training step and
+§4.3's SCD where the paper describes them. Each equation's group opens with one case worked by hand,
+numbers small enough to check on paper and the arithmetic in a comment (which form a number follows
+where the code and the paper differ); then the function against a plain version (a loop over parts or
+points, reference_forward below, scipy), a property (symmetry, padding changes nothing) and a gradient
+check. A last group checks that the README and the docstrings number the equations as the paper does.
+
+Then what is not in the paper, each section titled by its subject: data (files, validation, part
+orders, batches), training and checkpoints, the command line, the baselines and Table 2 variants,
+the release reading, the experiments, speed-ups and the bench, explain and the relation weights."""
 import copy
 import dataclasses
 import inspect
@@ -241,6 +249,14 @@ def test_pointnet_is_a_shared_per_point_mlp_and_a_max():
 
 
 # ---------------------------------------------------------------- Eq. 1: edge messages
+def test_edge_messages_by_hand():
+    f_edge = [{"W": onp.array([[1.0], [-1.0]]), "b": onp.array([0.5])}]   # F = 1: e_ij = relu(v_i - v_j + 0.5)
+    v = onp.array([[[3.0], [1.0]]])                                     # [B, P, F] = [1, 2, 1]
+    # e_00 = relu(3 - 3 + 0.5) = 0.5    e_01 = relu(3 - 1 + 0.5) = 2.5
+    # e_10 = relu(1 - 3 + 0.5) = 0      e_11 = relu(1 - 1 + 0.5) = 0.5   ([v_i; v_j] is ordered)
+    onp.testing.assert_allclose(R.edge_messages(f_edge, v)[0, :, :, 0], [[0.5, 2.5], [0, 0.5]], atol=1e-12)
+
+
 def test_edge_message_is_f_edge_of_the_pair():
     rng = onp.random.default_rng(8)
     f_edge = R.init_params(MICRO, 1)["iters"][0]["f_edge"]
@@ -255,6 +271,21 @@ def test_edge_message_is_f_edge_of_the_pair():
 
 
 # ---------------------------------------------------------------- Eq. 2: attention-weighted message
+def test_message_on_three_parts_one_padded_by_hand():
+    e = onp.zeros((1, 3, 3, 1))                                         # F = 1, part 2 is padding
+    e[0, 0, :, 0], e[0, 1, :, 0] = [2, 4, 9], [6, 0, 9]
+    w = onp.array([[[1, 0.5, 0.7], [0.5, 0.5, 1], [1, 1, 1]]])          # w_ij
+    valid = onp.array([[1, 1, 0.]])
+    m = R.aggregate_messages(e, w, valid)[0, :2, 0]
+    # m_0 = (1*2 + 0.5*4) / (1 + 0.5) = 4 / 1.5 = 2.667   (j = 2 is padding: its 0.7*9 is left out)
+    # m_1 = (0.5*6 + 0.5*0) / (0.5 + 0.5) = 3 / 1 = 3
+    # The code follows the release's denominator sum_j w_ij + 1e-6: it moves m_0 by 2e-6.
+    onp.testing.assert_allclose(m, [4 / 1.5, 3], atol=1e-5)
+    onp.testing.assert_allclose(m, [4 / (1.5 + 1e-6), 3 / (1 + 1e-6)], atol=1e-12)
+    # With every weight 0 the + 1e-6 gives m = 0 / 1e-6 = 0, where 0 / 0 would be NaN.
+    onp.testing.assert_array_equal(R.aggregate_messages(e, 0 * w, valid), 0)
+
+
 def test_message_is_the_weighted_mean_over_valid_parts():
     rng = onp.random.default_rng(9)
     e, valid = rng.normal(size=(2, 4, 4, 5)), onp.array([[1, 1, 1, 1], [1, 1, 0, 0.]])
@@ -273,6 +304,21 @@ def test_message_is_the_weighted_mean_over_valid_parts():
 
 # ---------------------------------------------------------------- Eq. 3: relation weights
 def test_relation_weight_at_one_pair_by_hand():
+    f_feat = [{"W": onp.eye(7)[:, :2], "b": onp.zeros(2)}]              # f_i = relu(x_i, y_i) of T_i, C = 2
+    f_rel = [{"W": onp.array([[1.0], [0], [-1], [0]]), "b": onp.zeros(1)},   # h = relu(f_i[0] - f_j[0])
+             {"W": onp.array([[-2.0]]), "b": onp.array([1.0])}]               # -2 h + 1, then the sigmoid
+    pose = onp.array([[[1, 0, 0, 1, 0, 0, 0], [0, 5, 0, 1, 0, 0, 0.]]])      # T_0 at x = 1, T_1 at y = 5
+    feats = R.pose_features(f_feat, pose)
+    onp.testing.assert_allclose(feats, [[[1, 0], [0, 5]]], atol=1e-12)     # f_0 = (1, 0), f_1 = (0, 5)
+    w = R.relation_weights(f_rel, feats)[0]
+    # w_01 = sigmoid(-2 relu(1 - 0) + 1) = sigmoid(-1) = 0.2689
+    # w_10 = sigmoid(-2 relu(0 - 1) + 1) = sigmoid(1)  = 0.7311   ([f_i; f_j] is ordered: w_01 != w_10)
+    # w_00 = w_11 = sigmoid(-2 relu(0) + 1) = sigmoid(1)
+    s1 = 1 / (1 + onp.exp(-1))
+    onp.testing.assert_allclose(w, [[s1, 1 - s1], [s1, s1]], atol=1e-12)
+
+
+def test_relation_weights_are_the_mlp_of_each_pair_of_pose_features():
     rng = onp.random.default_rng(20)
     it = R.init_params(MICRO, 1)["iters"][1]
     pose = onp.concatenate([rng.normal(size=(1, 3, 3)), random_quat(rng, (1, 3))], -1)
@@ -307,10 +353,22 @@ def test_graph_message_weights_are_one_at_the_first_iteration():
 def test_initial_hidden_is_noise_then_zeros():
     z = onp.arange(6.0).reshape(2, 3)
     h = R.initial_hidden(z, 5)
+    # h_1 = [z; 0]: Z = 3 noise values first, then H - Z = 2 zeros (the release puts the zeros first)
     onp.testing.assert_array_equal(h, [[0, 1, 2, 0, 0], [3, 4, 5, 0, 0]])
 
 
 # ---------------------------------------------------------------- Eqs. 5-8: f_hidden = f_out, one GRU cell
+def test_one_gru_step_by_hand():
+    p = {"W_ih": onp.array([[1.0], [0], [1]]), "W_hh": onp.array([[-2.0], [0], [2]]),   # D = H = 1,
+         "b_ih": onp.array([0, onp.log(3), 0]), "b_hh": onp.array([0, 0, 1.0])}          # rows r, z, n
+    x, h = onp.array([[1.0]]), onp.array([[0.5]])
+    # r  = sigmoid(1*1 + 0 + (-2)*0.5 + 0) = sigmoid(0) = 0.5
+    # z  = sigmoid(0*1 + ln 3 + 0*0.5 + 0) = 1 / (1 + 1/3) = 0.75
+    # n  = tanh(1*1 + 0 + r * (2*0.5 + 1)) = tanh(1 + 0.5 * 2) = tanh(2) = 0.9640
+    # h' = (1 - z) n + z h = 0.25 * 0.9640 + 0.75 * 0.5 = 0.2410 + 0.375 = 0.6160
+    onp.testing.assert_allclose(R.gru_cell(p, x, h), [[0.25 * onp.tanh(2) + 0.375]], atol=1e-12)
+
+
 def test_gru_cell_matches_the_four_equations():
     rng = onp.random.default_rng(10)
     p = R.init_gru(rng, 5, 4, "float64")
@@ -331,7 +389,25 @@ def encoder_inputs(seed):
     return it, r, valid, rng.normal(size=(2, MICRO.hidden_dim)), rng.normal(size=(2, MICRO.hidden_dim))
 
 
+def sign_gru():
+    """A GRU with H = D = 1 whose step is h' = (sign(x) + h) / 2 for x = +-1: gates r and z at
+    sigmoid(0) = 0.5, n = tanh(20 x) = +-1 (to 1e-17), h' = (1 - z) n + z h = (n + h) / 2.
+    -> params of both directions, r [1, 3, 1] = parts (1, -1, padding), valid, h_1 = g_N = 0.5."""
+    gru = {"W_ih": onp.array([[0.0], [0], [20]]), "W_hh": onp.zeros((3, 1)), "b_ih": onp.zeros(3), "b_hh": onp.zeros(3)}
+    r, valid, h1 = onp.array([[[1.0], [-1], [1]]]), onp.array([[1, 1, 0.]]), onp.array([[0.5]])
+    return {"gru_fwd": gru, "gru_bwd": gru}, r, valid, h1
+
+
 # ---------------------------------------------------------------- Eqs. 5, 7: the forward recursion
+def test_forward_recursion_by_hand():
+    params, r, valid, h1 = sign_gru()
+    a, _ = R.progressive_encoder(params, r, valid, h1)
+    # a_1 = h_2 = (sign(r_1) + h_1) / 2 = (1 + 0.5) / 2 = 0.75
+    # a_2 = h_3 = (sign(r_2) + h_2) / 2 = (-1 + 0.75) / 2 = -0.125
+    # a_3 = 0: part 3 is padding
+    onp.testing.assert_allclose(a[0, :, 0], [0.75, -0.125, 0], atol=1e-12)
+
+
 def test_forward_recursion_gives_every_a_i():
     it, r, valid, h1, _ = encoder_inputs(11)
     a, b = R.progressive_encoder(it, r, valid, h1)
@@ -345,6 +421,16 @@ def test_forward_recursion_gives_every_a_i():
 
 
 # ---------------------------------------------------------------- Eqs. 6, 8: the backward recursion
+def test_backward_recursion_by_hand():
+    params, r, valid, h1 = sign_gru()
+    _, b = R.progressive_encoder(params, r, valid, h1)
+    # The backward walk starts at the last valid part, 2 (the padded part 3 is skipped), from g_N = 0.5:
+    # b_2 = g_1 = (sign(r_2) + g_N) / 2 = (-1 + 0.5) / 2 = -0.25
+    # b_1 = g_0 = (sign(r_1) + g_1) / 2 = (1 - 0.25) / 2 = 0.375
+    # (started at the padded part it would give b_2 = (-1 + 0.75) / 2 = -0.125)
+    onp.testing.assert_allclose(b[0, :, 0], [0.375, -0.25, 0], atol=1e-12)
+
+
 def test_backward_recursion_gives_every_b_i():
     it, r, valid, h1, gN = encoder_inputs(12)
     for start in (h1, (h1, gN)):                            # one h_1 = g_N, or one per direction
@@ -373,6 +459,14 @@ def test_progressive_encoder_padding_and_gradient():
 
 
 # ---------------------------------------------------------------- Eq. 9: f_concat
+def test_f_concat_by_hand():
+    p = {"W": onp.array([[1.0, -1], [3, 1]]), "b": onp.array([0, -2.0])}    # H = 1, F = 2: W [2H, F]
+    a, b = onp.array([[[1.0]]]), onp.array([[[2.0]]])
+    # v = [a; b] W + bias = [1*1 + 2*3 + 0, 1*(-1) + 2*1 - 2] = [7, -1]
+    # (one linear layer, no activation: the -1 stays; [b; a] would give [5, -3])
+    onp.testing.assert_allclose(R.f_concat(p, a, b), [[[7, -1]]], atol=1e-12)
+
+
 def test_f_concat_is_one_linear_layer_of_both_directions():
     rng = onp.random.default_rng(22)
     p = R.init_params(MICRO, 3)["iters"][0]["f_concat"]
@@ -384,6 +478,15 @@ def test_f_concat_is_one_linear_layer_of_both_directions():
 
 
 # ---------------------------------------------------------------- Eq. 10: f_pose
+def test_pose_output_by_hand():
+    trans, quat = onp.array([[0, onp.log(3) / 2, -20]]), onp.array([[-1.0, 3, 0, 4]])
+    # translation: tanh(0) = 0, tanh(ln(3) / 2) = (3 - 1) / (3 + 1) = 0.5, tanh(-20) = -1 (to 1e-17)
+    # quaternion: (-1, 3, 0, 4) + (1, 0, 0, 0) = (0, 3, 0, 4), |.| = 5 -> (0, 0.6, 0, 0.8)
+    onp.testing.assert_allclose(R.pose_output(trans, quat), [[0, 0.5, -1, 0, 0.6, 0, 0.8]], atol=1e-12)
+    # a zero layer output is the identity pose: tanh(0) = 0 and (0, 0, 0, 0) + (1, 0, 0, 0)
+    onp.testing.assert_array_equal(R.pose_output(onp.zeros((1, 3)), onp.zeros((1, 4))), R.identity_pose((1,)))
+
+
 def decoder_inputs(seed):
     rng = onp.random.default_rng(seed)
     it = R.init_params(MICRO, seed)["iters"][0]
@@ -493,6 +596,30 @@ def test_padding_and_batch_independence():
 
 
 # ---------------------------------------------------------------- Eq. 11: min-of-N loss
+def test_min_of_n_by_hand(monkeypatch):
+    # A stand-in network that puts both parts of a shape at the translation z, unrotated: sample s of
+    # shape b is then off by exactly c = z[s, b] from the ground truth (both parts at 0), and
+    # L_t = c^2, L_r = 0, L_s = 2 c^2 (one point per part: each point is c from its nearest, both ways),
+    # so w_t L_t + w_r L_r + w_s L_s = 1 c^2 + 10 * 0 + 1 * 2 c^2 = 3 c^2.
+    at_z = lambda params, batch, config, z: [onp.concatenate([onp.repeat(z[:, None], 2, 1), onp.zeros((len(z), 2, 4))
+                                                              + [1, 0, 0, 0]], -1)]
+    monkeypatch.setattr(R, "forward", at_z)
+    batch = {"part_pcs": onp.zeros((2, 2, 1, 3)), "part_valids": onp.ones((2, 2)),
+             "part_poses": R.identity_pose((2, 2)), "groups": []}
+    c = onp.array([[0.3, 0.3], [0.1, 0.5], [0.5, 0.1]])                  # [S, B]: x offset of sample s, shape b
+    z = onp.stack([c, 0 * c, 0 * c], -1)                                  # [S, B, Z = 3]
+    config = dataclasses.replace(MICRO, w_trans=1.0, w_rot=10.0, w_shape=1.0)
+    # 3 c^2:      shape 0   shape 1   batch mean
+    #   sample 0   0.27      0.27      0.27
+    #   sample 1   0.03      0.75      0.39
+    #   sample 2   0.75      0.03      0.39
+    # Per shape the closest sample wins: sample 1 for shape 0, sample 2 for shape 1, L_mon = (0.03 + 0.03) / 2
+    # = 0.03. (The release's minimum of the batch means would pick sample 0 for both: 0.27.)
+    log = {}
+    assert abs(R.mon_loss(None, batch, config, z, log) - 0.03) < 1e-12
+    assert abs(log["L_t"] - 0.01) < 1e-12 and abs(log["L_s"] - 0.02) < 1e-12   # the winners' c = 0.1: c^2, 2 c^2
+
+
 def test_mon_loss_takes_the_per_shape_minimum():
     config = dataclasses.replace(MICRO, w_trans=2.0, w_rot=3.0, w_shape=0.5)
     rng = onp.random.default_rng(16)
@@ -515,6 +642,8 @@ def test_translation_loss_by_hand():
     pred[0, :, :3] = [[0.1, 0, 0], [0, 0.2, 0], [5, 5, 5]]        # the third part is padding
     pred[1, :, :3] = [[0.1, 0.1, 0.1], [0, 0, 0], [0, 0, 0]]
     valid = onp.array([[1, 1, 0], [1, 1, 1.]])
+    # |c - c*|^2: shape 0: 0.1^2 = 0.01 and 0.2^2 = 0.04; shape 1: 3 x 0.1^2 = 0.03, then 0 and 0.
+    # The mean over valid parts, as released (the paper's sum would give 0.05 and 0.03):
     onp.testing.assert_allclose(R.translation_loss(pred, gt, valid), [(0.01 + 0.04) / 2, 0.03 / 3])
     rev_check(lambda p: R.translation_loss(p, gt, valid), pred)
 
@@ -528,7 +657,8 @@ def test_rotation_loss_is_the_chamfer_of_the_rotated_parts():
     pred[0, 0, 3:] = [0, 0, 0, 1]                # 180 degrees about z: the same points, L_r = 0
     pred[0, 1, 3:] = [onp.cos(onp.pi / 4), 0, 0, onp.sin(onp.pi / 4)]  # 90 degrees: onto the y axis
     pred[0, :, :3] = 0.5                                               # L_r ignores translation
-    # one way: (-1,0,0) -> 1, (0,0,0) -> 0, (1,0,0) -> 1: mean 2/3, both ways 4/3; mean of parts
+    # one way: (-1,0,0) -> 1, (0,0,0) -> 0, (1,0,0) -> 1: mean 2/3, both ways 4/3; the mean of the
+    # parts, as released (the paper's sum over parts would give 0 + 4/3)
     onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.ones((1, 2))), [(0 + 4 / 3) / 2], atol=1e-12)
     onp.testing.assert_allclose(R.rotation_loss(pred, gt, pcs, onp.array([[1, 0.]])), [0], atol=1e-12)
     flipped = onp.concatenate([pred[..., :3], -pred[..., 3:]], -1)     # q and -q: one rotation
@@ -612,6 +742,22 @@ def test_chamfer_gradient():
 
 
 # ---------------------------------------------------------------- Eq. 15: shape loss
+def test_shape_loss_by_hand():
+    pcs = onp.zeros((1, 3, 1, 3))                     # one point per part, at its origin; part 2 is padding
+    valid = onp.array([[1, 1, 0.]])
+    gt, pred = R.identity_pose((1, 3)), R.identity_pose((1, 3))
+    gt[0, 1, 0] = 1                                   # ground truth: points at x = 0 and x = 1
+    pred[0, 1, 0], pred[0, 2, 0] = 2, 50              # prediction: x = 0 and x = 2 (and the padded part far away)
+    # pred -> gt: 0 -> 0: 0, 2 -> 1: 1, mean 0.5;  gt -> pred: 0 -> 0: 0, 1 -> 0 or 2: 1, mean 0.5
+    # L_s = 0.5 + 0.5 = 1 in the mean form (Eq. 14's sums would give 1 + 1 = 2); the padded part is left out
+    onp.testing.assert_allclose(R.shape_loss(pred, gt, pcs, valid), [1.0], atol=1e-12)
+    # L_s sees the whole shape, not which part is where: parts 0 and 1 exchanged cost nothing here,
+    # where L_t = (1^2 + 1^2) / 2 = 1
+    swapped = gt[:, [1, 0, 2]]
+    onp.testing.assert_allclose(R.shape_loss(swapped, gt, pcs, valid), [0], atol=1e-12)
+    onp.testing.assert_allclose(R.translation_loss(swapped, gt, valid), [1], atol=1e-12)
+
+
 def test_shape_loss_is_the_chamfer_of_the_assembled_valid_parts():
     rng = onp.random.default_rng(27)
     b = random_batch(rng, MICRO, [3, 2])
@@ -655,6 +801,21 @@ def test_assembly_losses_sum_the_iterations_after_matching():
     onp.testing.assert_allclose(ls, R.shape_loss(second, gt, pcs, valid), atol=1e-12)
 
 
+def test_one_adam_step_by_hand():
+    config = dataclasses.replace(MICRO, lr=0.1, weight_decay=0.01, clip_norm=1.0)
+    x, g = onp.array([1.0, 2, 3]), onp.array([3.0, -4, 0])
+    new, state = R.adam_step(x, g, R.adam_init(x), config)
+    # clip: |g| = 5 > clip_norm 1, so g = (3, -4, 0) / 5 = (0.6, -0.8, 0)
+    # then L2: g + 0.01 x = (0.61, -0.78, 0.03)
+    # step 1 from zero moments: m = 0.1 g, v = 0.001 g^2, unbiased m / 0.1 = g and v / 0.001 = g^2, so
+    # the update is lr g / (|g| + 1e-8) = lr sign(g) up to the epsilon: x - 0.1 (1, -1, 1) = (0.9, 2.1, 2.9)
+    # (the third weight has no loss gradient: the L2 term alone moves it a whole lr towards 0)
+    onp.testing.assert_allclose(new, [0.9, 2.1, 2.9], atol=1e-6)
+    onp.testing.assert_allclose(state["m"], [0.061, -0.078, 0.003], atol=1e-12)     # 0.1 g: clipped, then L2
+    onp.testing.assert_allclose(state["v"], [0.001 * 0.61 ** 2, 0.001 * 0.78 ** 2, 0.001 * 0.03 ** 2], atol=1e-15)
+    assert state["step"] == 1
+
+
 def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     rng = onp.random.default_rng(30)
     config = dataclasses.replace(MICRO, mon=2)
@@ -688,9 +849,11 @@ def two_parts():
 def test_part_accuracy_is_the_fraction_of_parts_placed_within_tau():
     pcs, gt, contacts, valid = two_parts()
     pred = gt.copy()
-    pred[:, 1, 0] += 0.2                     # part 1 moved by 0.2: Chamfer 0.0425 > 0.01
+    pred[:, 1, 0] += 0.2                     # part 1 moved by 0.2: in its frame, points at -0.3, -0.05, 0.45, 0.7
+    # nearest of -0.5, -0.25, 0.25, 0.5: (0.05^2 + 0.2^2 + 0.05^2 + 0.2^2) / 4 = 0.02125 each way, 0.0425 > 0.01
     onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid), [[1, 0], [1, 0]])
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])   # per shape
+    # per shape: 1 of 2 parts, 1 of 1 (the second shape's part 1 is padding); pooled it would be 2 of 3
+    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])
     pred[:, 1, 0] = 1.05                     # moved by 0.05: Chamfer 2 x 0.0025 = 0.005 < 0.01
     onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [1.0, 1.0])
     onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau=0.004), [0.5, 1.0])
@@ -713,7 +876,8 @@ def test_part_correct_matches_the_dense_chamfer():
 def test_connectivity_accuracy_by_hand():
     pcs, gt, contacts, valid = two_parts()
     pred = gt.copy()
-    pred[:, 1, 0] += 0.2                     # |0.2|^2 = 0.04 > 0.01, both orders
+    pred[:, 1, 0] += 0.2                     # T_0(c_01) = 0 + 0.5 = 0.5, T_1(c_10) = 1.2 - 0.5 = 0.7:
+    # |0.5 - 0.7|^2 = 0.04 > 0.01, in both orders (0, 1) and (1, 0)
     kept, pairs = R.contact_counts(pred, contacts, valid)
     onp.testing.assert_array_equal(kept, [0, 0])
     onp.testing.assert_array_equal(pairs, [2, 0])                      # padding has no contacts
@@ -791,6 +955,7 @@ def test_best_of_samples_per_shape_and_the_release_quirk():
 # ---------------------------------------------------------------- Eq. 18: variability V_E
 def test_variability_is_best_minus_worst_per_shape():
     values = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
+    # per shape (column): 1.0 - 0.0 = 1.0, 0.5 - 0.5 = 0, 0.6 - 0.2 = 0.4
     onp.testing.assert_allclose(R.variability(values), [1.0, 0.0, 0.4], atol=1e-12)
 
 

@@ -72,6 +72,7 @@ from autograd.misc import flatten
 from autograd.scipy.special import expit
 from autograd.tracer import getval
 import scipy.sparse
+import scipy.stats
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.transform import Rotation
@@ -1966,14 +1967,18 @@ def stack(dicts):
 
 
 def paired(a, b, stat, n=2000, seed=0):
-    """Paired bootstrap: a, b are per-seed lists of dicts of per-shape arrays [B] on the same shapes; stat
-    maps [..., B] -> [...]. -> (mean of stat(a), of stat(b), 95 % interval of their difference). Each of the
-    n resamples draws seeds with replacement, then shapes within each drawn seed, the same for a and b."""
+    """a ahead of b: a, b are per-seed lists of dicts of per-shape arrays [B] on the same shapes; stat maps
+    [..., B] -> [...]. -> (mean of stat(a), of stat(b), 95 % interval of their difference). The seed is the
+    unit of replication: a t interval over the seeds' paired differences (none from one seed), widened to a
+    paired bootstrap's where that is wider (n resamples: seeds with replacement, then shapes within each)."""
     rng, A, B = onp.random.default_rng(seed), stack(a), stack(b)
     S, n_shapes = next(iter(A.values())).shape
+    gap = stat(A) - stat(B)                                    # [S]: each seed's paired difference
+    half = scipy.stats.t.ppf(0.975, S - 1) * gap.std(ddof=1) / onp.sqrt(S) if S > 1 else onp.inf
     s, i = rng.integers(S, size=(n, S, 1)), rng.integers(n_shapes, size=(n, S, n_shapes))
     gaps = (stat({k: v[s, i] for k, v in A.items()}) - stat({k: v[s, i] for k, v in B.items()})).mean(-1)
     lo, hi = onp.percentile(gaps, [2.5, 97.5])
+    lo, hi = min(lo, gap.mean() - half), max(hi, gap.mean() + half)
     return float(stat(A).mean()), float(stat(B).mean()), float(lo), float(hi)
 
 
@@ -1993,7 +1998,8 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
     """A table of paired comparisons, with the count of each verdict (the report's first table: the claims)."""
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
     return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far {lead}; for SCD, lower is better), with its "
-            f"95 % paired bootstrap interval over the test shapes and seeds. {words[0]}: the interval is above 0; "
+            f"95 % paired interval (a t interval over the seeds, widened to a bootstrap over seeds and test shapes where "
+            f"that is wider). {words[0]}: the interval is above 0; "
             f"{words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
             markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"],
                      [c[1] for c in claims]))

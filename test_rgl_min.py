@@ -2042,11 +2042,23 @@ def test_paired_interval_removes_the_shape_spread():
 
 def test_claim_verdicts_and_the_scd_direction():
     stat = lambda m: m["scd"].mean(-1)
-    low, high = [{"scd": onp.full(5, 0.01)}], [{"scd": onp.full(5, 0.02)}]
+    low = [{"scd": onp.full(5, 0.01 + 0.001 * k)} for k in range(3)]     # 3 seeds, each 0.01 below
+    high = [{"scd": onp.full(5, 0.02 + 0.001 * k)} for k in range(3)]
     assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low, high, stat)[0] == "agrees"
     assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), high, low, stat)[0] == "disagrees"
-    assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}],
-                       [{"scd": onp.array([1.0, 0.0])}], stat)[0] == "cannot tell"
+    assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low[:1], high[:1], stat)[0] == "cannot tell"   # one seed
+    assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}] * 3,
+                       [{"scd": onp.array([1.0, 0.0])}] * 3, stat)[0] == "cannot tell"
+
+
+def test_paired_interval_is_at_least_the_t_interval_over_seeds():
+    # 5 seeds whose leads are 1, 3, -1, 2, 0 on identical shapes: the shapes add no spread, the seeds do.
+    # t interval: mean 1, sd = sqrt(10 / 4) = 1.581, t(0.975, 4) = 2.776: 1 -+ 2.776 x 1.581 / sqrt(5) = [-0.963, 2.963]
+    b = [{"x": onp.zeros(4)} for _ in range(5)]
+    a = [{"x": onp.full(4, d)} for d in (1.0, 3.0, -1.0, 2.0, 0.0)]
+    ma, mb, lo, hi = R.paired(a, b, lambda m: m["x"].mean(-1))
+    assert (ma, mb) == (1.0, 0.0)
+    assert lo == pytest.approx(-0.963, abs=1e-3) and hi == pytest.approx(2.963, abs=1e-3)
 
 
 def test_figure_is_summarise_vectorised():

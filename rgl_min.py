@@ -1998,8 +1998,8 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
     """A table of paired comparisons, with the count of each verdict (the report's first table: the claims)."""
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
     return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far {lead}; for SCD, lower is better), with its "
-            f"95 % paired interval (a t interval over the seeds, widened to a bootstrap over seeds and test shapes where "
-            f"that is wider). {words[0]}: the interval is above 0; "
+            f"95 % paired interval (a t interval over the seeds, widened to a bootstrap over seeds and test shapes "
+            f"where that is wider). {words[0]}: the interval is above 0; "
             f"{words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
             markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"],
                      [c[1] for c in claims]))

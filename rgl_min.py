@@ -2722,6 +2722,25 @@ def plot_weights(path, params, shape, config, category, seed=0):
     save_figure(fig, path)
 
 
+def attention_shares(w, ids, valid, legs=None, backs=None):
+    """The paper's intuition for Eq. 3 as Eq. 2 uses the weights (only their ratios matter there): per shape,
+    summed over its parts i that have other parts j of their own class and of another, the share of i's
+    weight that goes to its own class, sum_j w_ij [same] / sum_j w_ij (j != i), and the share uniform weights
+    would give; with class ids legs / backs, also each leg's normalised weight w_ij / sum_k w_ik to the other
+    legs and to the backs (their ratio: 1 for uniform weights). w [B, P, P], ids, valid [B, P] -> dict of [B]."""
+    other = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))          # [B, P, P]: valid j != i
+    same = (ids[:, :, None] == ids[:, None, :]) * other
+    wn = w * other / onp.maximum((w * other).sum(-1, keepdims=True), 1e-30)              # [B, P, P]: sum_j = 1
+    mixed = ((same.sum(-1) > 0) & ((other - same).sum(-1) > 0)) * valid                  # [B, P]: both kinds
+    out = {"share": ((wn * same).sum(-1) * mixed).sum(-1), "parts": mixed.sum(-1),
+           "uniform": (same.sum(-1) / onp.maximum(other.sum(-1), 1) * mixed).sum(-1)}
+    for name, k in (("leg_leg", legs), ("leg_back", backs)):
+        if legs is not None:
+            to = (ids[:, :, None] == legs) & (ids[:, None, :] == k) & (other > 0)          # [B, P, P]
+            out.update({name: (wn * to).sum((1, 2)), name + "_pairs": to.sum((1, 2))})
+    return out
+
+
 def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
     """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
     and less influenced by the position of the chair back"), measured: the mean w_ij (t = 1, 2 pooled; one

@@ -1524,6 +1524,25 @@ def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
         assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)
 
 
+def test_attention_shares_by_hand():
+    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 3 is padding.
+    # Leg 0's weights to parts 1, 2, 3 are 0.6, 0.2, 0.2 (self and padding left out): its own-class share
+    # is 0.6 / (0.6 + 0.2 + 0.2) = 0.6, uniform weights would give 1 / 3. Leg 1's are 0.2, 0.2, 0.6 to
+    # parts 0, 2, 3: share 0.2 / 1.0 = 0.2. Back and seat have no other part of their class: not counted.
+    ids, valid = onp.array([[2, 2, 1, 0, 9]]), onp.array([[1, 1, 1, 1, 0.]])
+    w = onp.full((1, 5, 5), 0.5)
+    w[0, 0, 1:4], w[0, 1, [0, 2, 3]] = [0.6, 0.2, 0.2], [0.2, 0.2, 0.6]
+    got = R.attention_shares(w, ids, valid, legs=2, backs=1)
+    assert got["parts"][0] == 2
+    assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
+    # leg -> leg: 0.6 (leg 0 to 1) + 0.2 (leg 1 to 0) over 2 pairs; leg -> back: 0.2 + 0.2 over 2 pairs
+    assert got["leg_leg"][0] == pytest.approx(0.8) and got["leg_leg_pairs"][0] == 2
+    assert got["leg_back"][0] == pytest.approx(0.4) and got["leg_back_pairs"][0] == 2
+    flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
+    assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
+    assert flat["leg_leg"][0] / 2 == pytest.approx(flat["leg_back"][0] / 2)
+
+
 def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
     moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]

@@ -1689,6 +1689,25 @@ def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
         assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)
 
 
+def test_attention_shares_by_hand():
+    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 3 is padding.
+    # Leg 0's weights to parts 1, 2, 3 are 0.6, 0.2, 0.2 (self and padding left out): its own-class share
+    # is 0.6 / (0.6 + 0.2 + 0.2) = 0.6, uniform weights would give 1 / 3. Leg 1's are 0.2, 0.2, 0.6 to
+    # parts 0, 2, 3: share 0.2 / 1.0 = 0.2. Back and seat have no other part of their class: not counted.
+    ids, valid = onp.array([[2, 2, 1, 0, 9]]), onp.array([[1, 1, 1, 1, 0.]])
+    w = onp.full((1, 5, 5), 0.5)
+    w[0, 0, 1:4], w[0, 1, [0, 2, 3]] = [0.6, 0.2, 0.2], [0.2, 0.2, 0.6]
+    got = R.attention_shares(w, ids, valid, legs=2, backs=1)
+    assert got["parts"][0] == 2
+    assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
+    # leg -> leg: 0.6 (leg 0 to 1) + 0.2 (leg 1 to 0) over 2 pairs; leg -> back: 0.2 + 0.2 over 2 pairs
+    assert got["leg_leg"][0] == pytest.approx(0.8) and got["leg_leg_pairs"][0] == 2
+    assert got["leg_back"][0] == pytest.approx(0.4) and got["leg_back_pairs"][0] == 2
+    flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
+    assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
+    assert flat["leg_leg"][0] / 2 == pytest.approx(flat["leg_back"][0] / 2)
+
+
 def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
     moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]
@@ -2207,11 +2226,23 @@ def test_paired_interval_removes_the_shape_spread():
 
 def test_claim_verdicts_and_the_scd_direction():
     stat = lambda m: m["scd"].mean(-1)
-    low, high = [{"scd": onp.full(5, 0.01)}], [{"scd": onp.full(5, 0.02)}]
+    low = [{"scd": onp.full(5, 0.01 + 0.001 * k)} for k in range(3)]     # 3 seeds, each 0.01 below
+    high = [{"scd": onp.full(5, 0.02 + 0.001 * k)} for k in range(3)]
     assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low, high, stat)[0] == "agrees"
     assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), high, low, stat)[0] == "disagrees"
-    assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}],
-                       [{"scd": onp.array([1.0, 0.0])}], stat)[0] == "cannot tell"
+    assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low[:1], high[:1], stat)[0] == "cannot tell"   # one seed
+    assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}] * 3,
+                       [{"scd": onp.array([1.0, 0.0])}] * 3, stat)[0] == "cannot tell"
+
+
+def test_paired_interval_is_at_least_the_t_interval_over_seeds():
+    # 5 seeds whose leads are 1, 3, -1, 2, 0 on identical shapes: the shapes add no spread, the seeds do.
+    # t interval: mean 1, sd = sqrt(10 / 4) = 1.581, t(0.975, 4) = 2.776: 1 -+ 2.776 x 1.581 / sqrt(5) = [-0.963, 2.963]
+    b = [{"x": onp.zeros(4)} for _ in range(5)]
+    a = [{"x": onp.full(4, d)} for d in (1.0, 3.0, -1.0, 2.0, 0.0)]
+    ma, mb, lo, hi = R.paired(a, b, lambda m: m["x"].mean(-1))
+    assert (ma, mb) == (1.0, 0.0)
+    assert lo == pytest.approx(-0.963, abs=1e-3) and hi == pytest.approx(2.963, abs=1e-3)
 
 
 def test_figure_is_summarise_vectorised():

@@ -563,6 +563,40 @@ def assembly_losses(poses, batch, config):
     return total
 
 
+# ---- Batches: padding, the instance one-hot of Eq. 10, the groups of equivalent parts ----
+def pad_stack(arrays, P, fill):
+    """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
+    return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
+                      for a in arrays])
+
+
+def make_batch(shapes, max_parts=20, dtype="float64"):
+    """Pad shapes (parts in the order given) to the batch's largest P -> the dict forward() takes plus
+    ground truth.
+
+    Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
+    max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
+    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
+    groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
+    P = max(len(s["part_pcs"]) for s in shapes)
+    field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
+    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
+    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
+    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
+    # release's one-hot of geo class 0 is all zero (release switch "matching")
+    batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
+             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
+             "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
+             "part_poses": field("part_poses", 0.0).astype(dtype),
+             "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
+             "contact_points": onp.stack(contacts).astype(dtype),
+             "shape_id": onp.array([s["shape_id"] for s in shapes])}
+    batch["part_poses"][..., 3] += 1 - batch["part_valids"]      # identity quaternion at padding
+    batch["groups"] = [(b, onp.flatnonzero(s["geo_part_ids"] == g)) for b, s in enumerate(shapes)
+                       for g in onp.unique(s["geo_part_ids"]) if (s["geo_part_ids"] == g).sum() > 1]
+    return batch
+
+
 def tile_batch(batch, n):
     """The batch repeated n times along B (for n noise samples at once)."""
     tiled = {k: onp.concatenate([v] * n) for k, v in batch.items() if isinstance(v, onp.ndarray)}
@@ -640,53 +674,37 @@ def train_step(flat, unflatten, opt, batch, z, config):
     return flat, opt, float(loss), log
 
 
-def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-          on_step=None, log_every=10, val_every=100, save_every=None):
-    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and history)
-    every save_every steps (default a tenth of the run) and at the end. Step s draws from default_rng([seed, s]),
-    so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; the validation after step s
-    runs before step s + 1 (an interrupted one is redone). on_step(step) after each step. -> (params, history)"""
-    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
-    ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
-    save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
-    start, t0, previous = opt["step"], time.time(), (flat, opt)
-    with on_stop_signals(stop_training):
-        try:
-            while True:
-                step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
-                if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
-                        row[0] != step for row in history["val"]):
-                    history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step]))
-                if step >= config.steps:
-                    break
-                pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
-                batch = make_batch([train_shapes[k] for k in pick], order, seed + step, config.max_parts, config.dtype)
-                z = sample_noise(rng, config, config.mon, batch)
-                if "dropout" in config.release:
-                    batch["gru_dropout"] = release_dropout(rng, config, batch)
-                try:
-                    new_flat, new_opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
-                except FloatingPointError as err:     # the update before this step led here: undo it
-                    flat, opt = previous
-                    save()
-                    raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
-                                             f"step {opt['step']}, before the update that led to it") from None
-                history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
-                previous, flat, opt = (flat, opt), new_flat, new_opt   # after the row: save() trims
-                if (step + 1) % log_every == 0 or step + 1 == config.steps:
-                    rate = (step + 1 - start) / (time.time() - t0)
-                    print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                          f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
-                if (step + 1) % save_every == 0:
-                    save()
-                if on_step:
-                    on_step(step + 1)
-        except KeyboardInterrupt:
-            save()
-            print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
-            raise
-    save()
-    return unflatten(flat), history
+def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_step=None, log_every=10,
+          val_every=100):
+    """The training loop of §4.2 up to config.steps, from state {"flat", "unflatten", "opt", "history"}
+    (updated in place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one
+    train_step; the validation after step s runs before step s + 1. order(shapes, seed) puts each
+    shape's parts in the order the GRU walks (None: as stored). after_step(state) after every step
+    (run_training, appendix A: checkpoints, resume, signals, rollback)."""
+    opt, history = state["opt"], state["history"]
+    start, t0 = opt["step"], time.time()
+    while True:
+        step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
+        if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
+                row[0] != step for row in history["val"]):
+            history["val"].append(validate(state["unflatten"](state["flat"]), val_shapes, config, [seed, step]))
+        if step >= config.steps:
+            return state
+        pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
+        shapes = [train_shapes[k] for k in pick]
+        batch = make_batch(order(shapes, seed + step) if order else shapes, config.max_parts, config.dtype)
+        z = sample_noise(rng, config, config.mon, batch)
+        if "dropout" in config.release:
+            batch["gru_dropout"] = release_dropout(rng, config, batch)
+        state["flat"], opt, loss, log = train_step(state["flat"], state["unflatten"], opt, batch, z, config)
+        state["opt"] = opt
+        history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
+        if after_step:
+            after_step(state)
+        if (step + 1) % log_every == 0 or step + 1 == config.steps:
+            rate = (step + 1 - start) / (time.time() - t0)
+            print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
+                  f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
 
 
 def validate(params, shapes, config, seed):
@@ -1165,6 +1183,11 @@ def order_parts(shape, method="stored", seed=0):
     return ORDERS[method](shape, shape["contact_points"][..., 0] > 0, onp.random.default_rng(seed))
 
 
+def in_order(shapes, order, seed):
+    """The shapes with each one's parts put in `order` (ORDERS) for the GRU to walk, shape k drawn with seed + k."""
+    return [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
+
+
 def select_parts(shape, keep):
     """The shape record restricted (and reordered) to the part indices `keep`."""
     return {**{k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")},
@@ -1183,39 +1206,6 @@ def drop_smallest_parts(shape, fraction):
             break
         gone |= geo == g
     return select_parts(shape, onp.flatnonzero(~gone))
-
-
-def pad_stack(arrays, P, fill):
-    """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
-    return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
-                      for a in arrays])
-
-
-def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
-    """Pad shapes to the batch's largest P -> the dict forward() takes plus ground truth.
-
-    Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
-    max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
-    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
-    groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
-    shapes = [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
-    P = max(len(s["part_pcs"]) for s in shapes)
-    field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
-    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
-    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
-    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
-    # release's one-hot of geo class 0 is all zero (release switch "matching")
-    batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
-             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
-             "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
-             "part_poses": field("part_poses", 0.0).astype(dtype),
-             "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
-             "contact_points": onp.stack(contacts).astype(dtype),
-             "shape_id": onp.array([s["shape_id"] for s in shapes])}
-    batch["part_poses"][..., 3] += 1 - batch["part_valids"]      # identity quaternion at padding
-    batch["groups"] = [(b, onp.flatnonzero(s["geo_part_ids"] == g)) for b, s in enumerate(shapes)
-                       for g in onp.unique(s["geo_part_ids"]) if (s["geo_part_ids"] == g).sum() > 1]
-    return batch
 
 
 # ---- Checkpoints: atomic writes, resume checks, SIGINT / SIGTERM ---------------------
@@ -1294,6 +1284,41 @@ def start_run(out_dir, config, run, resume):
     write_json(out / "config.json", dataclasses.asdict(config))
     flat, unflatten = flatten(params)
     return ckpt, flat, unflatten, opt or adam_init(flat), history
+
+
+def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
+                 on_step=None, log_every=10, val_every=100, save_every=None):
+    """train (Part 2) with its plumbing: writes out_dir/checkpoint.npz (and history) every save_every steps
+    (default a tenth of the run) and at the end; resume continues out_dir's checkpoint. Every draw of step s
+    comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not;
+    an interrupted validation is redone. A non-finite step leaves the checkpoint of the step before the update
+    that led to it. on_step(step) after each step. -> (params, history)"""
+    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
+    ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
+    state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
+    kept = [(flat, opt)] * 2                                   # the states before and after the last update
+    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
+
+    def after_step(state):
+        kept[:] = [kept[1], (state["flat"], state["opt"])]
+        if state["opt"]["step"] % save_every == 0:
+            save(*kept[1])
+        if on_step:
+            on_step(state["opt"]["step"])
+    arrange = None if order == "stored" else lambda shapes, s: in_order(shapes, order, s)
+    with on_stop_signals(stop_training):
+        try:
+            train(config, train_shapes, val_shapes, state, seed, arrange, after_step, log_every, val_every)
+        except FloatingPointError as err:                      # the update before this step led here: undo it
+            save(*kept[0])
+            raise FloatingPointError(f"step {kept[1][1]['step'] + 1}: {err}; {ckpt} holds the parameters after "
+                                     f"step {kept[0][1]['step']}, before the update that led to it") from None
+        except KeyboardInterrupt:
+            save(*kept[1])
+            print(f"interrupted at step {kept[1][1]['step']}: checkpoint written to {ckpt}; continue with --resume")
+            raise
+    save(*kept[1])
+    return unflatten(kept[1][0]), history
 
 
 def history_until(history, step):
@@ -1894,8 +1919,8 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
     sample_metrics, arrays [E, B]}; with loss, "paper" also holds each sample's Eq. 11 term."""
     rng, out = onp.random.default_rng(seed), []
     for k in range(0, len(shapes), batch_size):
-        batch = make_batch([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order,
-                           seed + k, config.max_parts, config.dtype)
+        batch = make_batch(in_order([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order, seed + k),
+                           config.max_parts, config.dtype)
         z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
         poses = forward(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
         final = poses[-1].reshape((samples, -1) + poses[-1].shape[1:])     # [E, B, P, 7]
@@ -1915,7 +1940,7 @@ def run_cell(job):
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0 = time.time()
-    params, _ = train(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
+    params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
                       seed, order, log_every=10 ** 9)
     t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
@@ -2794,7 +2819,7 @@ def cmd_train(args):
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
+    params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "

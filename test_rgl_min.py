@@ -1129,32 +1129,32 @@ MICRO_TRAIN = dataclasses.replace(MICRO, max_parts=20, batch_size=4, mon=2, step
 
 
 def test_thirty_steps_lower_the_loss(micro_data, tmp_path):
-    _, history = R.train(MICRO_TRAIN, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(MICRO_TRAIN, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert len(losses) == 30 and losses[-10:].mean() < 0.8 * losses[:10].mean()
 
 
 def test_checkpoint_round_trip_and_interrupted_resume(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=8)
-    whole, _ = R.train(config, micro_data, [], tmp_path / "a", seed=1, log_every=100)
+    whole, _ = R.run_training(config, micro_data, [], tmp_path / "a", seed=1, log_every=100)
 
     def stop(step):
         if step == 5:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, [], tmp_path / "b", seed=1, on_step=stop, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=1, on_step=stop, log_every=100)
     params, opt, _, saved, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 5 and saved == config and len(history["train"]) == 5
-    resumed, _ = R.train(config, micro_data, [], tmp_path / "b", seed=1, resume=True, log_every=100)
+    resumed, _ = R.run_training(config, micro_data, [], tmp_path / "b", seed=1, resume=True, log_every=100)
     for a, b in zip(R.flatten(whole)[0], R.flatten(resumed)[0]):
         assert a == b
     with pytest.raises(R.DataError, match="hidden_dim"):
-        R.train(dataclasses.replace(config, hidden_dim=9), micro_data, [], tmp_path / "b", resume=True)
+        R.run_training(dataclasses.replace(config, hidden_dim=9), micro_data, [], tmp_path / "b", resume=True)
 
 
 def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(micro_data, tmp_path, monkeypatch):
     config = dataclasses.replace(MICRO_TRAIN, steps=6)
-    whole, _ = R.train(config, micro_data, [], tmp_path / "a", seed=2, log_every=100)
+    whole, _ = R.run_training(config, micro_data, [], tmp_path / "a", seed=2, log_every=100)
     calls, real = [], R.mon_loss
 
     def interrupted(*args, **kw):
@@ -1164,13 +1164,13 @@ def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(micro_data, tmp_path, mo
         return real(*args, **kw)
     monkeypatch.setattr(R, "mon_loss", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, [], tmp_path / "b", seed=2, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=2, log_every=100)
     monkeypatch.setattr(R, "mon_loss", real)
     assert R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")[1]["step"] == 3
-    resumed, _ = R.train(config, micro_data, [], tmp_path / "b", seed=2, resume=True, log_every=100)
+    resumed, _ = R.run_training(config, micro_data, [], tmp_path / "b", seed=2, resume=True, log_every=100)
     onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
     with pytest.raises(R.DataError, match="seed"):
-        R.train(config, micro_data, [], tmp_path / "b", seed=3, resume=True, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=3, resume=True, log_every=100)
 
 
 def test_metrics_match_equivalent_parts_first(small_batch):
@@ -1185,7 +1185,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
     with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
-        R.train(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
+        R.run_training(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 0
 
 
@@ -1246,7 +1246,7 @@ def test_variant_forward_shapes_gradients_and_padding(name):
 @pytest.mark.parametrize("name", VARIANTS)
 def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, part_noise_dim=2, **VARIANTS[name])
-    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
 
@@ -1472,7 +1472,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert "UNTRAINED" in out
     check_explained(out, data_dir, R.Config.tiny())
     config = dataclasses.replace(MICRO_TRAIN, steps=3)
-    R.train(config, micro_data, [], tmp_path, log_every=100)
+    R.run_training(config, micro_data, [], tmp_path, log_every=100)
     capsys.readouterr()
     assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
                    "--shape", str(micro_data[0]["shape_id"])]) == 0
@@ -1592,7 +1592,7 @@ def test_crash_and_bomb_files_are_refused_quickly_and_skipped(data_dir, tmp_path
 def micro_run(tmp_path_factory, micro_data):
     """A finished 2-step MICRO run: its folder (checkpoint.npz, config.json)."""
     out = tmp_path_factory.mktemp("micro_run")
-    R.train(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
+    R.run_training(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
     return out
 
 
@@ -1634,7 +1634,7 @@ def write(path, fn):
     real(path, fn)
 R.atomic_write = write
 try:
-    R.train(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
+    R.run_training(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
 except KeyboardInterrupt:
     _, opt, _, _, history = R.load_checkpoint({str(tmp_path / "checkpoint.npz")!r})
     print("stopped", opt["step"], len(history["train"]))
@@ -1668,14 +1668,14 @@ def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
         if step == 5:
             raise SystemExit("killed")                        # no handler runs, as on kill -9
     with pytest.raises(SystemExit):
-        R.train(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
+        R.run_training(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
                 on_step=killed, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 4
 
 
 def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, monkeypatch):
     config, val = dataclasses.replace(MICRO_TRAIN, steps=4), micro_data[:2]
-    whole, whole_history = R.train(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
+    whole, whole_history = R.run_training(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
     real = R.validate
 
     def interrupted(*args):
@@ -1683,10 +1683,10 @@ def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, mon
         raise KeyboardInterrupt
     monkeypatch.setattr(R, "validate", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
+        R.run_training(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
     _, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 2 and history["val"] == [] and len(history["train"]) == 2
-    resumed, resumed_history = R.train(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
+    resumed, resumed_history = R.run_training(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
                                        log_every=100)
     onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
     assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
@@ -1704,7 +1704,7 @@ def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, 
 
 def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(micro_data, tmp_path, monkeypatch):
     config = dataclasses.replace(MICRO_TRAIN, steps=6)
-    two, _ = R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
+    two, _ = R.run_training(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
     calls, real = [], R.value_and_grad
 
     def overflowing(f):
@@ -1717,7 +1717,7 @@ def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(mic
     monkeypatch.setattr(R, "value_and_grad", overflowing)
     with pytest.raises(FloatingPointError, match=r"step 4: the gradient went non-finite \(loss 1.7e\+37\); "
                                                  r".*checkpoint.npz holds the parameters after step 2,"):
-        R.train(config, micro_data, [], tmp_path / "b", log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", log_every=100)
     params, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 2 and [row[0] for row in history["train"]] == [1, 2]
     onp.testing.assert_array_equal(R.flatten(params)[0], R.flatten(two)[0])
@@ -1726,9 +1726,9 @@ def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(mic
 def test_a_resume_with_another_blas_thread_count_warns(micro_data, tmp_path, monkeypatch, capsys):
     config = dataclasses.replace(MICRO_TRAIN, steps=1)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
-    R.train(config, micro_data, [], tmp_path, log_every=100)
+    R.run_training(config, micro_data, [], tmp_path, log_every=100)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
-    R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
+    R.run_training(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
     assert ("was written with 1 BLAS threads (OPENBLAS_NUM_THREADS), this run has 2 (OPENBLAS_NUM_THREADS)"
             in capsys.readouterr().out)
 
@@ -1829,7 +1829,7 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
 
 
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):
-    _, history = R.train(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
+    _, history = R.run_training(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
                         r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
@@ -2019,7 +2019,7 @@ def test_release_adam_does_not_clip():
 def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, release=tuple(R.RELEASE_SWITCHES))
     assert R.run_config(R.parser().parse_args(["train", "--recipe", "release"])).release == tuple(R.RELEASE_SWITCHES)
-    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
     batch, params = release_batch(), R.init_params(config, 0)

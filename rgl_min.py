@@ -276,7 +276,8 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 def chamfer(x, y, x_valid=None, y_valid=None):
     """Eq. 14, the Chamfer distance used everywhere: x [..., N, 3], y [..., M, 3] -> [...], the values and
     masks of chamfer_reference (each pair needs valid points on both sides), with the nearest valid neighbours
-    found by one k-d tree (nearest_valid) and only the distances |x - y_nn|^2 traced by autograd."""
+    found by a k-d tree and only the distances |x - y_nn|^2 traced by autograd. Fast path: nearest_valid
+    (appendix F) puts every pair in one tree; its plain twin nearest_valid_loop builds one per pair (tested equal)."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -294,27 +295,6 @@ def one_way_chamfer(x, y, x_valid, idx):
     to x [K, N, 3] (nearest_valid); y [K, M, 3] -> [K]."""
     near = take_rows(np.reshape(y, (-1, 3)), idx)              # [K, N, 3] nearest points (appendix F)
     return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
-
-
-def nearest_valid(x, y, x_valid, y_valid):
-    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
-    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
-    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
-    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
-    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
-    if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
-        raise FloatingPointError("chamfer: points are NaN or inf")
-    K, N = x.shape[:2]
-    shift = onp.zeros((2 * K, 1, 3))
-    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
-    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
-    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
-    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
-    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
-                      workers=-1 if len(keep) > 50000 else 1)
-    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
-    rows[keep] = keep[j]                                       # into [x rows; y rows]
-    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
 
 
 # ---- §3.1 PointNet encoder: v_i(0) ---------------------------------------------------
@@ -2474,6 +2454,39 @@ def argmax_points(x, W, block=1 << 24):
     step = max(1, block // (N * W.shape[1]))
     idx = [onp.argmax(onp.matmul(W.T, x[s:s + step].swapaxes(1, 2)), axis=-1) for s in range(0, K, step)]
     return onp.concatenate(idx) + N * onp.arange(K)[:, None]
+
+
+def nearest_valid(x, y, x_valid, y_valid):
+    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
+    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
+    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
+    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
+    if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
+        raise FloatingPointError("chamfer: points are NaN or inf")
+    K, N = x.shape[:2]
+    shift = onp.zeros((2 * K, 1, 3))
+    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
+    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
+    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
+    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
+    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                      workers=-1 if len(keep) > 50000 else 1)
+    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
+    rows[keep] = keep[j]                                       # into [x rows; y rows]
+    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
+
+
+def nearest_valid_loop(x, y, x_valid, y_valid):
+    """nearest_valid written plainly: one cKDTree per pair and direction, in a Python loop (tested equal)."""
+    K, N, M = x.shape[0], x.shape[1], y.shape[1]
+    to_y, to_x = onp.zeros((K, N), int), onp.zeros((K, M), int)
+    for k in range(K):
+        xs, ys = onp.flatnonzero(x_valid[k]), onp.flatnonzero(y_valid[k])
+        if len(xs):
+            to_y[k, xs] = k * M + ys[cKDTree(y[k, ys]).query(x[k, xs])[1]]
+            to_x[k, ys] = k * N + xs[cKDTree(x[k, xs]).query(y[k, ys])[1]]
+    return to_y, to_x
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):

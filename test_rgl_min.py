@@ -586,6 +586,16 @@ def test_chamfer_reference_equals_the_tree_chamfer_with_masks():
             f(x, y, xv, yv)
 
 
+def test_nearest_valid_in_one_tree_equals_one_tree_per_pair():
+    rng = onp.random.default_rng(27)
+    x, y = rng.normal(size=(5, 11, 3)) * 40, rng.normal(size=(5, 7, 3))   # far-apart scales: the regions must hold
+    xv, yv = (rng.uniform(size=(5, 11)) < 0.7) * 1.0, (rng.uniform(size=(5, 7)) < 0.7) * 1.0
+    xv[:, 0] = yv[:, 0] = 1
+    xv[3] = yv[3] = 0                                                 # a pair with no valid point at all
+    for fast, plain in zip(R.nearest_valid(x, y, xv, yv), R.nearest_valid_loop(x, y, xv, yv)):
+        onp.testing.assert_array_equal(fast, plain)
+
+
 def test_chamfer_zero_symmetric_and_masked():
     rng = onp.random.default_rng(5)
     x, y = rng.normal(size=(4, 20, 3)), rng.normal(size=(4, 15, 3))

@@ -83,6 +83,10 @@ from scipy.spatial.transform import Rotation
 # ======================================================================================
 
 # ---- Config and parameters -----------------------------------------------------------
+class DataError(ValueError):
+    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Every setting of the network; the defaults are the paper's sizes."""
@@ -110,28 +114,11 @@ class Config:
     weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
     match_points: int = 100                   # points per part for matching equivalent parts, as released
-    # Not the paper's network: the Table 1 baselines and the Table 2 variants (appendix C).
-    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
-    directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
-    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
-    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
-    graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
-    sequential_first: bool = False            # Table 2: the GRU before the graph message
-    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
-    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names (appendix C); () = paper
 
     def __post_init__(self):
-        if self.model not in ("rgl", "dgl", "global", "lstm"):
-            raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
-        if self.directions not in ("both", "forward", "backward"):
-            raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
-        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
-            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
-        if self.model != "rgl" and is_variant(self):
-            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
     @classmethod
     def tiny(cls, **changes):
@@ -142,6 +129,31 @@ class Config:
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
         return cls(**{**small, **changes})
+
+    # What a run calls, the paper's. The Config users see (appendix C) adds the fields of the Table 1
+    # baselines, the Table 2 variants and the release's reading, and chooses their functions here.
+    def init_network(self, rng):
+        """The weights after the PointNet's: {"iters": [one dict per iteration]}."""
+        return {"iters": [init_iteration(rng, self, t) for t in range(self.n_iters)]}
+
+    def network(self, params, batch, z):
+        """The poses after each iteration (forward)."""
+        return forward(params, batch, self, z)
+
+    def noise_shape(self, B, P):
+        """One noise sample: z [B, Z], one per shape (Eq. 4)."""
+        return (B, self.noise_dim)
+
+    def training_batch(self, rng, batch):
+        """A training step's batch (the release adds its dropout masks)."""
+        return batch
+
+    def losses(self, poses, batch, S):
+        """L_t, L_r, L_s of the S x B shapes of batch (S noise samples of B shapes) -> 3 x [S B]."""
+        return assembly_losses(poses, batch, self)
+
+    def optimiser_step(self, x, g, state):
+        return adam_step(x, g, state, self)
 
 
 def init_linear(rng, n_in, n_out, dtype):
@@ -163,14 +175,15 @@ def init_gru(rng, n_in, hidden, dtype):
     return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
 
 
-def init_iteration(rng, c, t):
-    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0).
+def init_iteration(rng, c, t, extra_inputs=0):
+    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
+    widens f_pose's input (a variant's noise, appendix C).
     NOTE: every iteration has its own f_feat and f_concat; the release shares one of each."""
     F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
     it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
           "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
           "f_concat": init_linear(rng, 2 * H, F, dt),
-          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.noise_dim * c.noise_in_decoder, c)}
+          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + extra_inputs, c)}
     if t > 0:
         it["f_feat"] = init_mlp(rng, (7,) + c.feat_widths, dt)
         it["f_rel"] = init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt)
@@ -185,15 +198,11 @@ def init_pose_head(rng, n_in, c):
 
 
 def init_params(config, seed=0):
-    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]}
-    for RGL-NET; the baselines' own layouts for config.model in dgl, global, lstm."""
+    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]} for RGL-NET
+    (config.init_network: the baselines' and the release's own layouts, appendix C)."""
     rng, c = onp.random.default_rng(seed), config
     params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
-    if c.model == "rgl":
-        params["iters"] = [init_iteration(rng, c, t) for t in range(c.n_iters)]
-    else:
-        params.update(BASELINE_INITS[c.model](rng, c))
-    return share_release_modules(params) if "shared" in c.release else params
+    return {**params, **config.init_network(rng)}
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
@@ -467,9 +476,7 @@ def iteration(params, v, v0, pose, h1, batch, t):
 def forward(params, batch, config, z):
     """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
-    -> a list of n_iters arrays [B, P, 7]. A baseline or Table 2 variant runs its own forward (appendix C)."""
-    if not is_paper_model(config):
-        return VARIANT_FORWARD[config.model](params, batch, config, z)
+    -> a list of n_iters arrays [B, P, 7]. A run calls config.network (a baseline or variant: its own, appendix C)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
     # NOTE: one z per shape, drawn once and reused by every iteration, as in the release.
@@ -532,13 +539,11 @@ def assembly_losses(poses, batch, config):
     """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
     NOTE: the sum over iterations is the release's; the paper does not say."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
-    total, target, rel = [0.0, 0.0, 0.0], gt, config.release
-    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
-    for pred in poses:       # NOTE: "matching" (appendix C): the release permutes gt in place, iteration to iteration
-        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
-        ls = (shape_chamfer(pred, target, pcs, valid, "release", config.max_parts, pcs.shape[1])
-              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))      # NOTE: "shape_loss"
-        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid), ls)
+    total = [0.0, 0.0, 0.0]
+    for pred in poses:
+        target = match_equivalent_parts(pred, gt, batch, config.match_points)
+        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid),
+                 shape_loss(pred, target, pcs, valid))
         total = [a + b for a, b in zip(total, terms)]
     return total
 
@@ -578,19 +583,16 @@ def make_batch(shapes, max_parts=20, dtype="float64"):
 
 
 def tile_batch(batch, n):
-    """The batch repeated n times along B (for n noise samples at once)."""
-    tiled = {k: onp.concatenate([v] * n) for k, v in batch.items() if isinstance(v, onp.ndarray)}
+    """The batch repeated n times along B (for n noise samples at once); what is not an array passes as it is."""
+    tiled = {k: onp.concatenate([v] * n) if isinstance(v, onp.ndarray) else v for k, v in batch.items()}
     B = len(batch["part_pcs"])
     tiled["groups"] = [(b + s * B, idx) for s in range(n) for b, idx in batch["groups"]]
     return tiled
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; [S, B, P, Z], one z per part, for B-DGL and noise_in_decoder."""
-    B, P = batch["part_pcs"].shape[:2]
-    Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
-    per_part = config.model == "dgl" or config.noise_in_decoder
-    return rng.normal(size=(n_samples, B) + (P,) * per_part + (Z,)).astype(config.dtype)
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype (config.noise_shape: a baseline's or variant's own)."""
+    return rng.normal(size=(n_samples,) + config.noise_shape(*batch["part_pcs"].shape[:2])).astype(config.dtype)
 
 
 def mon_loss(params, batch, config, z, log=None):
@@ -601,13 +603,9 @@ def mon_loss(params, batch, config, z, log=None):
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
-    if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
-        tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
-    poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))
-    lt, lr, ls = assembly_losses(poses, tiled, config)
+    poses = config.network(params, tiled, np.reshape(z, (S * B,) + z.shape[2:]))       # [S B, P, 7] each
+    lt, lr, ls = config.losses(poses, tiled, S)                                         # [S B] each
     total = np.reshape(config.w_trans * lt + config.w_rot * lr + config.w_shape * ls, (S, B))
-    if "mon_batch" in config.release:         # NOTE: the release's MoN, the minimum of batch means (appendix C)
-        total = np.mean(total, axis=1, keepdims=True)
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
         log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"), (lt, lr, ls))})
@@ -623,9 +621,8 @@ def adam_init(flat):
 def adam_step(x, g, state, config):
     """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
     clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
-    NOTE: the clipping is ours (the release has none)."""
-    if "no_clip" not in config.release:
-        g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    NOTE: paper: no clipping; here: the gradient's norm clipped to clip_norm (the release has none)."""
+    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
     g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
     t = state["step"] + 1
     m = 0.9 * state["m"] + 0.1 * g
@@ -650,7 +647,7 @@ def train_step(flat, unflatten, opt, batch, z, config):
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")
-    flat, opt = adam_step(flat, g, opt, config)
+    flat, opt = config.optimiser_step(flat, g, opt)
     return flat, opt, float(loss), log
 
 
@@ -674,8 +671,7 @@ def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_ste
         shapes = [train_shapes[k] for k in pick]
         batch = make_batch(order(shapes, seed + step) if order else shapes, config.max_parts, config.dtype)
         z = sample_noise(rng, config, config.mon, batch)
-        if "dropout" in config.release:
-            batch["gru_dropout"] = release_dropout(rng, config, batch)
+        batch = config.training_batch(rng, batch)
         state["flat"], opt, loss, log = train_step(state["flat"], state["unflatten"], opt, batch, z, config)
         state["opt"] = opt
         history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
@@ -739,34 +735,6 @@ def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
     return kept / onp.maximum(pairs, 1)
 
 
-def release_contact_counts(pred, contact_points, valid, tau=0.01):
-    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
-    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
-    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
-    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
-    return contact_counts(pred, contact_points, valid, tau, mirrors)
-
-
-def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
-    """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
-    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N points with
-    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
-    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
-    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P).
-    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
-    if protocol != "release":
-        return shape_loss(pred, gt, part_pcs, valid)
-    B, P, N, _ = part_pcs.shape
-    n, dt = valid.sum(1), part_pcs.dtype
-    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
-                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
-    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
-    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
-    x, y = whole(pred), whole(gt)
-    to_y, to_x = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), near, near)
-    return (one_way_chamfer(x, y, query, to_y) + one_way_chamfer(y, x, query, to_x)) * n / max_parts
-
-
 def variability(values):
     """Eq. 18: V_E = max minus min over the E samples, per shape: values [E, B] -> [B].
     The paper applies it to the loss, and so does the noise experiment (appendix D)."""
@@ -777,71 +745,51 @@ def variability(values):
 def predict_samples(params, batch, config, z):
     """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
     S, B = z.shape[:2]
-    poses = forward(params, tile_batch(batch, S), config, z.reshape((S * B,) + z.shape[2:]))[-1]
+    poses = config.network(params, tile_batch(batch, S), z.reshape((S * B,) + z.shape[2:]))[-1]
     return poses.reshape((S, B) + poses.shape[1:])
 
 
+def matched_truth(poses, batch, config):
+    """The ground truth with equivalent parts matched to each sample's prediction: [S, B, P, 7] -> [S B, P, 7].
+    NOTE: paper: PA and SCD of the prediction as it is; here: equivalent parts matched first, as the release's test."""
+    tiled = tile_batch(batch, len(poses))
+    return match_equivalent_parts(poses.reshape((-1,) + poses.shape[2:]), tiled["part_poses"], tiled, config.match_points)
+
+
 def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays. As in the
-    release's test code, equivalent parts are matched before SCD and PA; CA uses the predictions alone."""
-    S = len(poses)
+    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays, scored as
+    SCORING[protocol] says (CA uses the predictions alone)."""
+    S, score = len(poses), SCORING[protocol]
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
     pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    if protocol == "release":                 # NOTE: the release's matching permutes the ground
-        gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}   # truth in place:
-        for pose in poses:                    # sample s starts from sample s - 1's permuted one
-            gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
-        gt = onp.concatenate(gts[1:])
-    else:
-        gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
-    scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
+    gt = score["truth"](poses, batch, config)
+    scd = score["scd"](flat, gt, pcs, valid, config)
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
-    counts = release_contact_counts if protocol == "release" else contact_counts
-    kept, pairs = counts(flat, tiled["contact_points"], valid)
+    kept, pairs = score["contacts"](flat, tiled["contact_points"], valid)
     return {k: v.reshape(S, -1) for k, v in dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
-
-
-def release_groups(batch):
-    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
-    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
-    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
-    kept, count = [], {}
-    for b, idx in batch["groups"]:
-        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
-            kept.append((b, idx))
-            count[b] = count.get(b, 0) + 1
-    return kept
 
 
 def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    # SCD: under the release protocol every batch has one size (drop_last), so this mean is its mean of batch means
-    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
+    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if SCORING[protocol]["pooled_pa"] else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
 
 
 def best_of(m, protocol, batch_size):
-    """Best of the S samples per shape and per metric (min SCD, max PA, max CA). The
-    release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
-    best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
-            "pairs": m["pairs"][0], "kept": m["kept"].max(0)}
-    if protocol == "release":
-        S, B = m["kept"].shape
-        chunks = [slice(k, k + batch_size) for k in range(0, B, batch_size)]
-        best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
-    return best
+    """Best of the S samples per shape and per metric (min SCD, max PA, max CA; SCORING[protocol]["best_kept"])."""
+    return {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
+            "pairs": m["pairs"][0], "kept": SCORING[protocol]["best_kept"](m["kept"], batch_size)}
 
 
 def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
-    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
-    NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
-    batch_size = batch_size or (4 if protocol == "release" else 16)
-    stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
+    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default: the protocol's)."""
+    batch_size = batch_size or SCORING[protocol]["batch_size"]
+    stop = len(shapes) - len(shapes) % batch_size if SCORING[protocol]["drop_last"] else len(shapes)
     if stop == 0:
         raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
@@ -855,6 +803,13 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
             "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
             "batch_size": batch_size, "protocol": protocol}
+
+
+# How evaluate scores, by protocol: the paper's here (Eqs. 16, 17, SCD = d_c, the best of E per shape);
+# appendix C adds the release's test code, SCORING["release"].
+SCORING = {"paper": {"batch_size": 16, "drop_last": False, "truth": matched_truth, "pooled_pa": False,
+                     "scd": lambda pred, gt, pcs, valid, config: shape_loss(pred, gt, pcs, valid),
+                     "contacts": contact_counts, "best_kept": lambda kept, batch_size: kept.max(0)}}
 
 
 def mean_pose_baseline(train_shapes, batch):
@@ -875,10 +830,6 @@ def mean_pose_baseline(train_shapes, batch):
 #   <data_dir>/<Category>.<split>.npy, shape_data/<id>_level<L>.npy (a pickled dict),
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
-class DataError(ValueError):
-    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
-
-
 NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
 
 
@@ -1635,13 +1586,63 @@ def write_dataset(out_dir, seed=0, counts=None):
 RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
     "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
-    "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
+    "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
-    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
+    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (release_shape_chamfer)",
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
 }
+PaperConfig = Config
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(PaperConfig):
+    """The Config users, config.json and checkpoints see: Part 1's paper fields, then the Table 1 baselines',
+    the Table 2 variants' and the release's, and the functions a run calls for them."""
+    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
+    directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
+    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
+    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
+    graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
+    sequential_first: bool = False            # Table 2: the GRU before the graph message
+    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
+    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names; () = paper
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.model not in ("rgl", "dgl", "global", "lstm"):
+            raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
+        if self.directions not in ("both", "forward", "backward"):
+            raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
+        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
+            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
+        if self.model != "rgl" and is_variant(self):
+            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
+
+    def init_network(self, rng):
+        if self.model != "rgl":
+            return BASELINE_INITS[self.model](rng, self)
+        its = {"iters": [init_iteration(rng, self, t, self.noise_dim * self.noise_in_decoder) for t in range(self.n_iters)]}
+        return share_release_modules(its) if "shared" in self.release else its
+
+    def network(self, params, batch, z):
+        return (forward if is_paper_model(self) else VARIANT_FORWARD[self.model])(params, batch, self, z)
+
+    def noise_shape(self, B, P):
+        """z [B, Z]; [B, P, Z], one z per part, for B-DGL and noise_in_decoder; the baselines' width part_noise_dim."""
+        per_part = self.model == "dgl" or self.noise_in_decoder
+        return (B,) + (P,) * per_part + (self.noise_dim if self.model == "rgl" else self.part_noise_dim,)
+
+    def training_batch(self, rng, batch):
+        return {**batch, "gru_dropout": list(release_dropout(rng, self, batch))} if "dropout" in self.release else batch
+
+    def losses(self, poses, batch, S):
+        return release_losses(poses, batch, self, S) if self.release else assembly_losses(poses, batch, self)
+
+    def optimiser_step(self, x, g, state):
+        no_clip = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
+        return adam_step(x, g, state, no_clip)
 
 
 def is_variant(config):
@@ -1653,6 +1654,83 @@ def is_variant(config):
 def is_paper_model(config):
     """RGL-NET as in the paper: no baseline, no Table 2 or release switch (forward runs Eqs. 1-10 itself)."""
     return config.model == "rgl" and not is_variant(config)
+
+
+def release_losses(poses, batch, config, S):
+    """assembly_losses as the release's train.py computes them, switch by switch. "matching": release_groups,
+    the ground truth permuted in place from iteration to iteration; "shape_loss": release_shape_chamfer padded to
+    the batch's P; "mon_batch": each of the S x B shapes' losses replaced by its sample's batch mean, so that
+    Eq. 11's per-shape minimum picks one sample for the whole batch (the minimum of batch means) -> 3 x [S B]."""
+    gt, pcs, valid, rel = batch["part_poses"], batch["part_pcs"], batch["part_valids"], config.release
+    total, target = [0.0, 0.0, 0.0], gt
+    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
+    for pred in poses:
+        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
+        ls = (release_shape_chamfer(pred, target, pcs, valid, config.max_parts, pcs.shape[1])
+              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))
+        total = [a + b for a, b in zip(total, (translation_loss(pred, target, valid),
+                                                rotation_loss(pred, target, pcs, valid), ls))]
+    batch_mean = lambda x: np.reshape(np.mean(np.reshape(x, (S, -1)), axis=1, keepdims=True) + 0 * np.reshape(x, (S, -1)), (-1,))
+    return [batch_mean(x) for x in total] if "mon_batch" in rel else total
+
+
+def release_groups(batch):
+    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
+    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
+    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
+    kept, count = [], {}
+    for b, idx in batch["groups"]:
+        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
+            kept.append((b, idx))
+            count[b] = count.get(b, 0) + 1
+    return kept
+
+
+def release_shape_chamfer(pred, gt, part_pcs, valid, max_parts=20, padded_to=None):
+    """SCD and L_s as B-DGL's get_shape_cd_loss computes them: the mean over all max_parts x N points with
+    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
+    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
+    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P). -> [B].
+    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
+    B, P, N, _ = part_pcs.shape
+    n, dt = valid.sum(1), part_pcs.dtype
+    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
+                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
+    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
+    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
+    x, y = whole(pred), whole(gt)
+    to_y, to_x = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), near, near)
+    return (one_way_chamfer(x, y, query, to_y) + one_way_chamfer(y, x, query, to_x)) * n / max_parts
+
+
+def release_contact_counts(pred, contact_points, valid, tau=0.01):
+    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
+    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
+    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
+    return contact_counts(pred, contact_points, valid, tau, mirrors)
+
+
+def release_truth(poses, batch, config):
+    """The release test's matching (release_groups), which permutes the ground truth in place: sample s starts
+    from sample s - 1's permuted one. poses [S, B, P, 7] -> [S B, P, 7]."""
+    gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}
+    for pose in poses:
+        gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
+    return onp.concatenate(gts[1:])
+
+
+def best_kept_per_batch(kept, batch_size):
+    """The release test's quirk: CA's best sample chosen per batch of batch_size shapes, not per shape. [S, B] -> [B]."""
+    chunks = [slice(k, k + batch_size) for k in range(0, kept.shape[1], batch_size)]
+    return onp.concatenate([kept[onp.argmax(kept[:, c].sum(1)), c] for c in chunks])
+
+
+# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET ships none):
+# batches of 4, drop_last (so SCD's mean is its mean of batch means), pooled PA, per-metric best of E, mirrored contacts.
+SCORING["release"] = {"batch_size": 4, "drop_last": True, "truth": release_truth, "pooled_pa": True,
+                      "scd": lambda pred, gt, pcs, valid, config: release_shape_chamfer(pred, gt, pcs, valid, config.max_parts),
+                      "contacts": release_contact_counts, "best_kept": best_kept_per_batch}
 
 
 def share_release_modules(params):
@@ -1691,16 +1769,17 @@ def table2_iterations(params, batch, config, z):
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None             # to f_pose: z [B, P, Z], "part-wise randomness"
     h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
-    h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
     shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
+    if "gru_dropout" in batch:                # one mask [T, P, 2F] per noise sample, shared by its shapes
+        dropout = onp.repeat(onp.stack(batch["gru_dropout"]), len(z) // len(batch["gru_dropout"]), axis=0)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
         m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
              ) if graph_first else 0 * v
-        r = np.concatenate([m, v] if "m_v" in rel else [v, m], axis=-1)             # [B, P, 2F]
-        r = r * batch["gru_dropout"][:, t] if "gru_dropout" in batch else r         # training only
+        r = np.concatenate([v, m], axis=-1)                                         # [B, P, 2F]
+        r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
         a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
@@ -1902,11 +1981,11 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
         batch = make_batch(in_order([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order, seed + k),
                            config.max_parts, config.dtype)
         z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
-        poses = forward(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
+        poses = config.network(params, tiled, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
         final = poses[-1].reshape((samples, -1) + poses[-1].shape[1:])     # [E, B, P, 7]
         out.append({p: sample_metrics(final, batch, p, config) for p in PROTOCOLS})
         if loss:
-            lt, lr, ls = assembly_losses(poses, tiled, config)
+            lt, lr, ls = config.losses(poses, tiled, samples)
             loss_e = config.w_trans * lt + config.w_rot * lr + config.w_shape * ls          # [E x B]
             out[-1]["paper"]["loss"] = loss_e.reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
@@ -2578,7 +2657,7 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all their points."""
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    poses = forward(params, batch, config, z)
+    poses = config.network(params, batch, z)
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
     shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []

@@ -782,10 +782,10 @@ def test_release_contact_counts_try_the_mirror_candidates():
 def test_shape_chamfer_and_the_release_scaling():
     pcs, gt, contacts, valid = two_parts()
     pred = gt + [0.1, 0, 0, 0, 0, 0, 0]
-    scd = R.shape_chamfer(pred, gt, pcs, valid)
+    scd = R.shape_loss(pred, gt, pcs, valid)
     want = chamfer_loop(R.transform(pred[0], pcs[0]).reshape(-1, 3), R.transform(gt[0], pcs[0]).reshape(-1, 3))
     onp.testing.assert_allclose(scd[0], want, atol=1e-12)
-    scd_r = R.shape_chamfer(pred, gt, pcs, valid, "release", max_parts=20)
+    scd_r = R.release_shape_chamfer(pred, gt, pcs, valid, max_parts=20)
     onp.testing.assert_allclose(scd_r, scd * valid.sum(1) / 20)
 
 
@@ -937,7 +937,7 @@ def test_ground_truth_scores_full_marks(data_dir):
     kept, pairs = R.contact_counts(gt, b["contact_points"], valid)
     assert onp.all(kept == pairs) and pairs.min() > 0
     onp.testing.assert_array_equal(R.connectivity_accuracy(gt, b["contact_points"], valid), 1)
-    assert onp.all(R.shape_chamfer(gt, gt, pcs, valid) == 0)
+    assert onp.all(R.shape_loss(gt, gt, pcs, valid) == 0)
 
 
 def test_synthetic_shapes_vary_and_the_mean_pose_predictor_fails():
@@ -1240,16 +1240,16 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     batch = random_batch(rng, config, [3, 2])
     batch["geo_part_ids"] = onp.array([[0, 1, 1], [0, 0, -1]])
     z = R.sample_noise(rng, config, 1, batch)[0]
-    poses = R.forward(params, batch, config, z)
+    poses = config.network(params, batch, z)
     assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
     assert all(p.shape == (2, 3, 7) for p in poses)
     # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
     # so finite differences and the gradient agree only on its first iteration's poses;
     # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
     last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
-    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :parts], params)
+    rev_check(lambda params: config.network(params, batch, z)[last][:, :parts], params)
     alone = part_of(batch, slice(1, None), slice(0, 2))
-    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
+    onp.testing.assert_allclose(config.network(params, alone, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
 
@@ -1285,7 +1285,7 @@ def moved(params, *keys, edit=None):
 
 
 def run(params, batch, config, z):
-    return onp.stack(R.forward(params, batch, config, z))            # [T, B, P, 7]
+    return onp.stack(config.network(params, batch, z))            # [T, B, P, 7]
 
 
 def last_states(a, b, valid):
@@ -1332,8 +1332,8 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
 
 def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
     config, params, batch, z = variant(hidden_from_previous=True)
-    got = R.forward(params, batch, config, z)
-    complete = R.forward(params, batch, MICRO, z)
+    got = config.network(params, batch, z)
+    complete = MICRO.network(params, batch, z)
     onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
     assert differs(got[1], complete[1])
     it, valid = params["iters"][0], batch["part_valids"]
@@ -1370,7 +1370,7 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
 def test_table2_iterations_without_a_switch_is_forward():
     config, params, batch, z = variant()
     poses, h_last = R.table2_iterations(params, batch, config, z)
-    for a, b in zip(poses, R.forward(params, batch, config, z)):
+    for a, b in zip(poses, config.network(params, batch, z)):
         onp.testing.assert_array_equal(a, b)
     assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
 
@@ -1387,9 +1387,9 @@ def permuted(batch, z, model, seed=42):
 @pytest.mark.parametrize("model", ["dgl", "rgl"])
 def test_only_rgl_depends_on_the_order_of_the_parts(model):
     config, params, batch, z = variant(model=model)
-    poses = R.forward(params, batch, config, z)[-1]
+    poses = config.network(params, batch, z)[-1]
     shuffled, z2, order = permuted(batch, z, model)
-    got = R.forward(params, shuffled, config, z2)[-1]
+    got = config.network(params, shuffled, z2)[-1]
     want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
     if model == "rgl":
         assert differs(got, want)                                        # the GRU reads a sequence
@@ -1399,16 +1399,16 @@ def test_only_rgl_depends_on_the_order_of_the_parts(model):
 
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
-    poses = R.forward(params, batch, config, z)[0]
+    poses = config.network(params, batch, z)[0]
     later = {k: batch[k].copy() for k in NET_KEYS}
     later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
-    assert differs(R.forward(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
+    assert differs(config.network(params, later, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
     mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
     for d in ("gru_fwd", "gru_bwd"):
         mute[d] = {k: 0 * v for k, v in mute[d].items()}
     second = {k: batch[k].copy() for k in NET_KEYS}
     second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
-    a, b = (R.forward(mute, x, config, z)[0][0] for x in (batch, second))
+    a, b = (config.network(mute, x, z)[0][0] for x in (batch, second))
     onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
     assert differs(a[2], b[2]) and differs(a[3], b[3])
 
@@ -1439,7 +1439,7 @@ def test_float32_end_to_end():
     config = R.Config.tiny()
     batch = R.bench_batch(config, 2, 5, config.n_points)
     params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    assert all(p.dtype == onp.float32 for p in R.forward(params, batch, config, z[0]))
+    assert all(p.dtype == onp.float32 for p in config.network(params, batch, z[0]))
     loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
 
@@ -1509,7 +1509,7 @@ def test_walk_is_forward(small_batch):
     params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
     batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
     _, _, its = R.walk(params, batch, config, z)
-    for s, want in zip(its, R.forward(params, batch, config, z)):
+    for s, want in zip(its, config.network(params, batch, z)):
         onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
 
 
@@ -1855,7 +1855,7 @@ def test_noise_in_decoder_is_part_wise():
     params = R.init_params(config, 0)
     swapped = z[0].copy()
     swapped[0, 1] = z[0, 0, 2]                                    # change only part 1's noise
-    before, after = (R.forward(params, batch, config, zz)[0] for zz in (z[0], swapped))
+    before, after = (config.network(params, batch, zz)[0] for zz in (z[0], swapped))
     assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
     onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not
 
@@ -1865,7 +1865,7 @@ def test_b_global_as_released_sees_only_the_union_of_the_points():
     batch = random_batch(onp.random.default_rng(32), config, [3, 2])
     params, z = R.init_params(config, 0), onp.random.default_rng(33).normal(size=(2, 2))
     swapped = {**batch, "part_pcs": batch["part_pcs"][:, [1, 0, 2]]}   # the same points, parts reordered
-    (poses,), (again,) = R.forward(params, batch, config, z), R.forward(params, swapped, config, z)
+    (poses,), (again,) = config.network(params, batch, z), config.network(params, swapped, z)
     onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
     assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose
 
@@ -1928,7 +1928,7 @@ def recorded(monkeypatch, name):
 def test_table2_iterations_with_every_switch_off_is_forward():
     batch, params = release_batch(), R.init_params(RELEASE, 0)
     z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch)[0]
-    for a, b in zip(R.forward(params, batch, RELEASE, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
+    for a, b in zip(RELEASE.network(params, batch, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
         onp.testing.assert_allclose(a, b, atol=1e-14)
     with pytest.raises(ValueError, match="release switches"):
         R.Config(release=("nope",))
@@ -1943,21 +1943,23 @@ def test_release_shares_f_feat_and_f_concat():
         it["f_concat"] = params["f_concat"]
     paper["iters"][2]["f_feat"] = params["f_feat"]
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    for a, b in zip(R.forward(params, batch, config, z), R.forward(paper, batch, RELEASE, z)):
+    for a, b in zip(config.network(params, batch, z), RELEASE.network(paper, batch, z)):
         onp.testing.assert_allclose(a, b, atol=1e-14)
-    assert onp.abs(R.forward(R.init_params(RELEASE, 0), batch, RELEASE, z)[-1] - R.forward(paper, batch, RELEASE, z)[-1]).max() > 1e-6
+    assert onp.abs(RELEASE.network(R.init_params(RELEASE, 0), batch, z)[-1] - RELEASE.network(paper, batch, z)[-1]).max() > 1e-6
 
 
-def test_release_gru_input_hidden_start_pose_and_instance_label(monkeypatch):
-    config = dataclasses.replace(RELEASE, release=("m_v", "0_z", "T0_zero", "matching"))
+def test_release_start_pose_and_instance_label(monkeypatch):
+    # (The release's [m_i; v_i] GRU input and [0; z] hidden start are not switches: they permute the rows of
+    # weights drawn i.i.d., so they cannot change the distribution of any result.)
+    config = dataclasses.replace(RELEASE, release=("T0_zero", "matching"))
     batch, params = release_batch(), R.init_params(config, 0)
     gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_decoder")
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    R.forward(params, batch, config, z)
+    config.network(params, batch, z)
     _, r, _, h1 = gru[0]
     F, H, Z = config.feat_dim, config.hidden_dim, config.noise_dim
-    onp.testing.assert_allclose(r[..., F:], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [m; v(0)]
-    onp.testing.assert_allclose(h1, onp.concatenate([onp.zeros((2, H - Z)), z], 1))              # [0; z]
+    onp.testing.assert_allclose(r[..., :F], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [v(0); m]
+    onp.testing.assert_allclose(h1, onp.concatenate([z, onp.zeros((2, H - Z))], 1))              # [z; 0]
     _, _, _, start, onehot = decoder[0][:5]
     assert onp.all(start == 0)                                                                    # T(0) = 0
     assert onp.all(onehot[0, 2] == 0) and onp.all(onehot[0, :2].sum(-1) == 1)                   # geo 0: zeros
@@ -1982,13 +1984,13 @@ def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_di
     assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
     assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
     params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": mask}, batch))
-    ones = R.mon_loss(params, {**batch, "gru_dropout": onp.ones_like(mask)}, config, z)
+    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": list(mask)}, batch))
+    ones = R.mon_loss(params, {**batch, "gru_dropout": list(onp.ones_like(mask))}, config, z)
     assert abs(on - off) > 1e-6 and abs(ones - off) < 1e-12
     same = {**batch, "part_pcs": batch["part_pcs"][[0, 0]], "part_valids": batch["part_valids"][[0, 0]],
             "instance_onehot": batch["instance_onehot"][[0, 0]], "geo_part_ids": batch["geo_part_ids"][[0, 0]]}
     zs = onp.repeat(z[:, :1], 2, axis=1)           # two copies of one shape with the same noise
-    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": onp.repeat(mask[:1], 2, 0)}, config, zs[0])
+    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": [mask[0]]}, config, zs[0])
     onp.testing.assert_allclose(poses[-1][0], poses[-1][1], atol=1e-12)   # one mask shared by the batch's shapes
     shapes = R.load_split(data_dir, "Chair", "test", n_points=config.n_points)
     a, b = (R.evaluate(params, shapes, c, 2)["best"] for c in (config, dataclasses.replace(config, release=())))
@@ -2001,16 +2003,16 @@ def test_release_losses_matching_shape_loss_and_min_of_batch_means():
     swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free after matching
     for geo, kept in (([1, 1, 0], 0), ([0, 0, 2], 1e-3)):   # geo class 0 is never matched by the release
         b = {**batch, "geo_part_ids": onp.array([geo, geo])}
-        lt = R.assembly_losses([swapped], b, dataclasses.replace(RELEASE, release=("matching",)))[0]
+        lt = dataclasses.replace(RELEASE, release=("matching",)).losses([swapped], b, 1)[0]
         assert (lt[0] < 1e-12) == (kept == 0) and lt[0] >= kept
-    ls = lambda c: R.assembly_losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, c)[2]
-    want = R.shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", 20, 3)
+    ls = lambda c: c.losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, 1)[2]
+    want = R.release_shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, 20, 3)
     onp.testing.assert_allclose(ls(dataclasses.replace(RELEASE, release=("shape_loss",))), want)
     assert onp.all(want < ls(RELEASE))             # n / 20 of d_c (and the origin can be nearest)
-    rev_check(lambda p: R.shape_chamfer(p, gt, pcs, valid, "release", 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
+    rev_check(lambda p: R.release_shape_chamfer(p, gt, pcs, valid, 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
     config = dataclasses.replace(RELEASE, release=("mon_batch",))
     params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
-    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(R.forward(params, batch, config, z[s]), batch, config)))
+    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(config.network(params, batch, z[s]), batch, config)))
                   for s in range(3)]
     onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
     per = onp.array(per_sample)                                   # [S, B]
@@ -2022,7 +2024,7 @@ def test_release_adam_does_not_clip():
     x, g, config = onp.ones(3), onp.array([30.0, -40.0, 0.0]), dataclasses.replace(RELEASE, weight_decay=1.0)
     state = R.adam_init(x)
     unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
-    onp.testing.assert_allclose(R.adam_step(x, g, state, dataclasses.replace(config, release=("no_clip",)))[0], unclipped)
+    onp.testing.assert_allclose(dataclasses.replace(config, release=("no_clip",)).optimiser_step(x, g, state)[0], unclipped)
     assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
 
 
@@ -2033,9 +2035,9 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
     batch, params = release_batch(), R.init_params(config, 0)
-    batch["gru_dropout"] = R.release_dropout(onp.random.default_rng(0), config, batch)
+    batch["gru_dropout"] = list(R.release_dropout(onp.random.default_rng(0), config, batch))
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    rev_check(lambda p: R.forward(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)
+    rev_check(lambda p: config.network(p, batch, z)[0], params)   # (pooling stops gradients at t = 1)
 
 
 # ---- issue 11: experiments that can decide

@@ -376,14 +376,15 @@ def aggregate_messages(e, w, valid):
 
 
 def graph_message(params, v, pose, valid, t):
-    """Eqs. 1-3: the attention-weighted message m_i over all part pairs. -> [B, P, F].
-    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]."""
+    """Eqs. 1-3: the attention-weighted message m_i over all part pairs, with e_ij and w_ij.
+    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]
+    -> m [B, P, F], e [B, P, P, F], w [B, P, P]."""
     e = edge_messages(params["f_edge"], v)                     # [B, P, P, F]   Eq. 1
     if t == 0:
         w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
     else:                                                      # Eq. 3
         w = relation_weights(params["f_rel"], pose_features(params["f_feat"], pose))
-    return aggregate_messages(e, w, valid)                     # Eq. 2
+    return aggregate_messages(e, w, valid), e, w               # Eq. 2
 
 
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
@@ -461,20 +462,23 @@ def pose_output(trans, quat):
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
 def iteration(params, v, v0, pose, h1, batch, t):
-    """One iteration t of §3 (Eqs. 1-10): part features v(t) and poses T(t) -> v(t+1), T(t+1).
-    params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H] (Eq. 4)."""
-    m = graph_message(params, v, pose, batch["part_valids"], t)            # Eqs. 1-3
+    """One iteration t of §3 (Eqs. 1-10): part features v(t) and poses T(t) -> v(t+1), T(t+1) and what
+    the equations made on the way, {"e", "w", "m", "r", "a", "b"} (forward ignores it; explain and the
+    relation-weight figures read it). params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H]."""
+    m, e, w = graph_message(params, v, pose, batch["part_valids"], t)      # Eqs. 1-3
     # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
     # NOTE: the release drops 20 % of r in training (LockedDropout) and, at odd iterations,
     # max-pools equivalent parts' features in Eqs. 1-3: release switches "dropout", "pooling".
     a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
-    return v_new, pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])  # Eq. 10
+    pose_new = pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])   # Eq. 10
+    return v_new, pose_new, {"e": e, "w": w, "m": m, "r": r, "a": a, "b": b}
 
 
-def forward(params, batch, config, z):
-    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
+def forward(params, batch, config, z, trace=None):
+    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration; a list `trace` receives each
+    iteration's inputs v, T and what iteration made, and "v_new", "T_new" (explain and the figures read them).
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
     -> a list of n_iters arrays [B, P, 7]. A run calls config.network (a baseline or variant: its own, appendix C)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
@@ -482,7 +486,10 @@ def forward(params, batch, config, z):
     # NOTE: one z per shape, drawn once and reused by every iteration, as in the release.
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []    # T(0) = identity
     for t, p in enumerate(params["iters"]):                               # NOTE: own weights per iteration
-        v, pose = iteration(p, v, v0, pose, h1, batch, t)
+        v_new, pose_new, made = iteration(p, v, v0, pose, h1, batch, t)
+        if trace is not None:
+            trace.append({"v": v, "T": pose, **made, "v_new": v_new, "T_new": pose_new})
+        v, pose = v_new, pose_new
         poses.append(pose)
     return poses
 
@@ -1752,7 +1759,7 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
-        return graph_message(p, v, pose, valid, t)
+        return graph_message(p, v, pose, valid, t)[0]
     same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
     off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
     pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
@@ -1776,7 +1783,7 @@ def table2_iterations(params, batch, config, z):
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
-        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
+        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)[0]
              ) if graph_first else 0 * v
         r = np.concatenate([v, m], axis=-1)                                         # [B, P, 2F]
         r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
@@ -1785,7 +1792,7 @@ def table2_iterations(params, batch, config, z):
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
-            v = graph_message(p, v, pose, valid, t)
+            v = graph_message(p, v, pose, valid, t)[0]
         pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
@@ -2706,22 +2713,11 @@ def class_names(category, part_ids):
     return [names.get(int(k), f"class {int(k)}") for k in part_ids]
 
 
-def walk(params, batch, config, z):
-    """forward() one equation at a time (RGL-NET as in the paper), keeping what each makes:
-    (v(0), h_1, one dict per iteration t of its inputs v, T and its e, f, w, m, r, a, b, v_new, T_new)."""
-    valid, v0 = batch["part_valids"], pointnet(params["pointnet"], batch["part_pcs"])
-    h1, v, pose, its = initial_hidden(z, config.hidden_dim), v0, identity_pose(v0.shape[:2], config.dtype), []
-    for t, p in enumerate(params["iters"]):
-        s = {"v": v, "T": pose, "e": edge_messages(p["f_edge"], v)}                      # Eq. 1
-        s["f"] = pose_features(p["f_feat"], pose) if t else None
-        s["w"] = relation_weights(p["f_rel"], s["f"]) if t else onp.ones(s["e"].shape[:3])  # Eq. 3
-        s["m"] = aggregate_messages(s["e"], s["w"], valid)                               # Eq. 2
-        s["r"] = np.concatenate([v, s["m"]], axis=-1)
-        s["a"], s["b"] = progressive_encoder(p, s["r"], valid, h1)                       # Eqs. 5-8
-        v = s["v_new"] = f_concat(p["f_concat"], s["a"], s["b"])                         # Eq. 9
-        pose = s["T_new"] = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"])  # Eq. 10
-        its.append(s)
-    return v0, h1, its
+def traced(params, batch, config, z):
+    """forward's iterations with what each made (forward's trace), and h_1 (Eq. 4)."""
+    its = []
+    forward(params, batch, config, z, its)
+    return initial_hidden(z, config.hidden_dim), its
 
 
 def contact_pairs(pred, batch):
@@ -2746,8 +2742,8 @@ def explain_lines(params, batch, config, zs, names):
     def listing(label, items):                                             # label then the items, wrapped
         text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
         return [s.replace("~", " ") for s in textwrap.wrap(text, 96, subsequent_indent="  ")]
-    v0, h1, its = walk(params, batch, config, zs[0])
-    first, last, n = its[0], its[-1], len(names)
+    h1, its = traced(params, batch, config, zs[0])
+    first, last, n, v0 = its[0], its[-1], len(names), its[0]["v"]
     pcs, valid, poses = batch["part_pcs"], batch["part_valids"], [s["T_new"] for s in its]
     bump = onp.eye(first["r"].shape[1])[n - 1][:, None]                                # 1 on r_P's entries
     a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
@@ -2773,7 +2769,8 @@ def explain_lines(params, batch, config, zs, names):
         ("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages",
          [sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1"]),
         ("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights",
-         [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["f"]) + " -> "
+         [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["T"][..., :1] * onp.ones(
+             config.feat_widths[-1])) + " -> "
           + sym("w_ij", "B, P, P", last["w"])]
          + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j)),
         ("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden",
@@ -2820,7 +2817,7 @@ def plot_weights(path, params, shape, config, category, seed=0):
     """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
     batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    ws = [s["w"] for s in walk(params, batch, config, z)[2][1:]]                # t = 1, 2
+    ws = [s["w"] for s in traced(params, batch, config, z)[1][1:]]              # t = 1, 2
     labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
@@ -2841,7 +2838,7 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        w = onp.stack([s["w"] for s in walk(params, batch, config, sample_noise(rng, config, 1, batch)[0])[2][1:]])
+        w = onp.stack([s["w"] for s in traced(params, batch, config, sample_noise(rng, config, 1, batch)[0])[1][1:]])
         ids, valid = batch["part_ids"], batch["part_valids"]
         pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
         cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)

@@ -293,12 +293,12 @@ def test_graph_message_weights_are_one_at_the_first_iteration():
     v, valid = rng.normal(size=(2, 4, MICRO.feat_dim)), onp.array([[1, 1, 1, 1], [1, 1, 1, 0.]])
     pose = onp.concatenate([rng.normal(size=(2, 4, 3)), random_quat(rng, (2, 4))], -1)
     e0 = R.edge_messages(params[0]["f_edge"], v)
-    m0 = R.graph_message(params[0], v, pose, valid, 0)
+    m0 = R.graph_message(params[0], v, pose, valid, 0)[0]
     onp.testing.assert_allclose(m0, R.aggregate_messages(e0, onp.ones((2, 4, 4)), valid), atol=1e-12)
-    onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0), m0, atol=1e-12)
+    onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0)[0], m0, atol=1e-12)
     w1 = R.relation_weights(params[1]["f_rel"], R.pose_features(params[1]["f_feat"], pose))
     e1 = R.edge_messages(params[1]["f_edge"], v)
-    m1 = R.graph_message(params[1], v, pose, valid, 1)               # t > 0: Eq. 3's weights
+    m1 = R.graph_message(params[1], v, pose, valid, 1)[0]               # t > 0: Eq. 3's weights
     onp.testing.assert_allclose(m1, R.aggregate_messages(e1, w1, valid), atol=1e-12)
     assert differs(m1, R.aggregate_messages(e1, onp.ones((2, 4, 4)), valid))
 
@@ -436,11 +436,13 @@ def test_iteration_is_message_encoder_concat_decoder():
     it, valid = params["iters"][1], batch["part_valids"]
     v0, v = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
     pose, h1 = batch["part_poses"], rng.normal(size=(2, MICRO.hidden_dim))
-    m = R.graph_message(it, v, pose, valid, 1)
+    m = R.graph_message(it, v, pose, valid, 1)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v, m], -1), valid, h1)   # r_i = [v_i; m_i]
     v_new = R.f_concat(it["f_concat"], a, b)
     want = R.pose_decoder(it["f_pose"], v_new, v0, pose, batch["instance_onehot"])
-    got_v, got_pose = R.iteration(it, v, v0, pose, h1, batch, 1)
+    got_v, got_pose, made = R.iteration(it, v, v0, pose, h1, batch, 1)
+    onp.testing.assert_allclose(made["m"], m, atol=1e-12)
+    onp.testing.assert_allclose(made["a"], a, atol=1e-12)
     onp.testing.assert_allclose(got_v, v_new, atol=1e-12)
     onp.testing.assert_allclose(got_pose, want, atol=1e-12)
 
@@ -455,7 +457,7 @@ def test_z_is_drawn_once_and_reused_by_every_iteration():
     def loop(zs):
         v, pose, out = v0, R.identity_pose((2, 3)), []
         for t in range(MICRO.n_iters):
-            v, pose = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
+            v, pose, _ = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
             out.append(pose)
         return out
     got = R.forward(params, batch, MICRO, z)
@@ -1321,7 +1323,7 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
     onp.testing.assert_allclose(h_last, h_last2, atol=1e-12)             # but not the GRU
     it, valid = params["iters"][0], batch["part_valids"]
     v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
-    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)
+    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
     for got, want in zip(h_last, last_states(a, b, valid)):
         onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
@@ -1339,10 +1341,10 @@ def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
     h1 = R.initial_hidden(z, config.hidden_dim)
-    m = R.graph_message(it, v0, T0, valid, 0)
+    m = R.graph_message(it, v0, T0, valid, 0)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
-    v1, T1 = R.iteration(it, v0, v0, T0, h1, batch, 0)
-    _, T2 = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
+    v1, T1, _ = R.iteration(it, v0, v0, T0, h1, batch, 0)
+    _, T2, _ = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
     onp.testing.assert_allclose(got[1], T2, atol=1e-12)
 
 
@@ -1362,7 +1364,7 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
     a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
-    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)   # our reading
+    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)[0]   # our reading
     want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
     onp.testing.assert_allclose(base[0], want, atol=1e-12)
 
@@ -1504,11 +1506,11 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert capsys.readouterr().err.startswith("error: --ckpt")
 
 
-def test_walk_is_forward(small_batch):
+def test_forward_trace_is_forward(small_batch):
     config = R.Config.tiny()
     params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
     batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
-    _, _, its = R.walk(params, batch, config, z)
+    _, its = R.traced(params, batch, config, z)
     for s, want in zip(its, config.network(params, batch, z)):
         onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
 
@@ -1520,7 +1522,7 @@ def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
     sums, rng = {}, onp.random.default_rng(5)
     for k in range(0, len(shapes), 2):
         batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
-        its = R.walk(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[2]
+        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
         for b, s in enumerate(shapes[k:k + 2]):
             names = R.class_names("Chair", s["part_ids"])
             for i in range(len(names)):
@@ -1972,9 +1974,9 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     swapped = pose[:, [1, 0, 2]]                   # the poses of the two equivalent parts exchanged
     pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)
     onp.testing.assert_allclose(pooled(pose, 1), pooled(swapped, 1), atol=1e-12)     # pooled: no difference
-    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)
+    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)[0]
     assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
-    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
+    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0)[0])  # t = 0
 
 
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):

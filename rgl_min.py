@@ -35,7 +35,7 @@ Paper symbol -> code:
     a_i / b_i (their outputs) -> a / b   T_i(t) -> pose [.., 7] = [c (3), q (4)], q scalar first
     f_edge, f_feat, f_rel, f_concat, f_pose -> params["iters"][t]["f_edge"] ...;
     f_hidden = f_out = one GRU cell -> params["iters"][t]["gru_fwd"] / ["gru_bwd"]
-    iteration t = 0, 1, 2 in code is the paper's t = 1, 2, 3 (T(0) is the start pose).
+    iteration t = 0, 1, 2 takes T(t) to T(t+1), with w(0) = 1 at t = 0: the code's t is the paper's t.
 `np` is autograd's traced numpy (differentiable), `onp` plain numpy (never traced),
 `getval(x)` the plain value inside a traced array.
 
@@ -99,13 +99,13 @@ class Config:
     rel_widths: tuple = (256, 512)            # f_rel hidden layers, output a scalar (Eq. 3)
     pose_width: int = 512                     # f_pose hidden layer (Eq. 10)
     n_iters: int = 3                          # graph-learning iterations, each with its own weights
-    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); NOTE: release train.py: 0
+    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); release train.py: 0
     max_parts: int = 20                       # loaders skip larger shapes; width of the instance one-hot
     dtype: str = "float32"                    # "float64" for gradient checks
     w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
     w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); NOTE: release train.py: 1
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); release train.py: 1
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
@@ -124,7 +124,7 @@ class Config:
     def tiny(cls, **changes):
         """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
         minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
-        NOTE: mon = 1, one noise sample: Eq. 11's min-of-N would double the time (--mon turns it on)."""
+        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
@@ -178,7 +178,8 @@ def init_gru(rng, n_in, hidden, dtype):
 def init_iteration(rng, c, t, extra_inputs=0):
     """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
     widens f_pose's input (a variant's noise, appendix C).
-    NOTE: every iteration has its own f_feat and f_concat; the release shares one of each."""
+    NOTE: paper: f_feat and f_concat written without t (not stated); here: each iteration's own (the release
+    shares them)."""
     F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
     it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
           "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
@@ -251,7 +252,7 @@ def quat_rotate(q, points):
 
 def identity_pose(shape, dtype="float64"):
     """T(0): translation 0 and quaternion (1, 0, 0, 0), as the paper's T_k(0)(P_k) = P_k.
-    Returns [*shape, 7]. NOTE: the release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
+    Returns [*shape, 7]. (The release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
     return onp.broadcast_to(onp.array([0, 0, 0, 1, 0, 0, 0], dtype), tuple(shape) + (7,)).copy()
 
 
@@ -270,7 +271,7 @@ def valid_mean(values, mask, axis=-1):
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
     """Eq. 14: d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2, from all pairwise distances.
     x [..., N, 3], y [..., M, 3], masks x_valid [..., N], y_valid [..., M] (1 = real point) -> [...].
-    NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
+    NOTE: paper: sums over points; here: means, as the release (the 0.01 thresholds of PA and CA assume them).
     Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
@@ -313,8 +314,8 @@ def relu(x):
 
 
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], run as the primitive dense (appendix F)."""
-    return dense(p["W"], p["b"], x)
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out]."""
+    return np.matmul(x, p["W"]) + p["b"]
 
 
 def mlp(layers, x, last_relu=True):
@@ -328,8 +329,8 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-    NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
-    prediction never depends on its batch-mates or on padding."""
+    NOTE: paper: not said; here: no BatchNorm here or in f_edge (the release has it after every layer), so that a
+    shape's prediction never depends on its batch-mates or on padding."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
     # dense_max (appendix F) = max_pool(relu(linear(params[-2], .))), without the [B, P, N, 1024] activations
     pooled = dense_max(params[-2], per_point)                  # [B, P, 1024]
@@ -350,8 +351,7 @@ def pair_mlp(layers, v, last_relu=True):
 
 
 def edge_messages(params, v):
-    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F].
-    NOTE: no BatchNorm in f_edge (the release has it), as in the PointNet."""
+    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F] (no BatchNorm: pointnet)."""
     return pair_mlp(params, v)
 
 
@@ -363,14 +363,15 @@ def pose_features(params, poses):
 
 def relation_weights(params, feats):
     """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
-    NOTE: the sigmoid is the release's (the paper names no squashing); the release feeds
-    [f_j; f_i]. At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
+    NOTE: paper: f_rel([f_i; f_j]), no squashing named; here: a sigmoid, as the release (which feeds [f_j; f_i]).
+    At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
     return expit(pair_mlp(params, feats, last_relu=False)[..., 0])                  # expit = sigmoid
 
 
 def aggregate_messages(e, w, valid):
-    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j, i included (as released).
-    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]."""
+    """Eq. 2: m_i = sum_j w_ij e_ij / sum_j w_ij over valid parts j, i included.
+    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F].
+    NOTE: paper: sum_j w_ij e_ij / sum_j w_ij; here: + 1e-6 in the denominator, as the release."""
     wv = w * valid[:, None, :]                                 # [B, P, P]
     return np.einsum("bij,bijf->bif", wv, e) / (np.sum(wv, axis=2)[..., None] + 1e-6)
 
@@ -390,7 +391,7 @@ def graph_message(params, v, pose, valid, t):
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
     """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
-    NOTE: the release puts the zeros first and the noise last; we follow the paper."""
+    (The release puts the zeros first and the noise last.)"""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
 
@@ -409,6 +410,7 @@ def gru_cell(p, x, h):
 
 def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
+    NOTE: paper: one f_hidden (= f_out) in both directions; here: two GRUs, gru_fwd and gru_bwd, as the release.
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
     both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one cell). A padded
@@ -433,7 +435,8 @@ def progressive_encoder(params, r, valid, h1):
 
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
 def f_concat(params, a, b):
-    """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]), one linear layer. [B, P, H] x 2 -> [B, P, F]."""
+    """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]). [B, P, H] x 2 -> [B, P, F].
+    NOTE: paper: f_concat an MLP (its layers not given); here: one linear layer, as the release."""
     return linear(params, np.concatenate([a, b], axis=-1))     # [B, P, 2H] -> [B, P, F]
 
 
@@ -441,15 +444,15 @@ def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
     v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z] only for
     the variants that feed noise to the decoder (appendix C).
-    NOTE: the instance one-hot input is the release's, not the paper's."""
+    NOTE: paper: f_pose(v(t+1), v(0), T(t)); here: also the instance one-hot, as the release."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
 
 
 def pose_head(params, x):
     """f_pose's layers on its input x [B, P, D] -> poses [B, P, 7].
-    NOTE: the paper does not give f_pose's layers; the tanh and the + (1, 0, 0, 0) are the
-    release's, which also initialises the quaternion layer's bias to zero (ours: like every bias)."""
+    NOTE: paper: f_pose's layers not given; here: the release's (tanh, + (1, 0, 0, 0)), but its quaternion bias
+    initialised like every bias (the release: zero)."""
     h = relu(linear(params["hidden"], x))
     return pose_output(linear(params["trans"], h), linear(params["quat"], h))
 
@@ -466,10 +469,7 @@ def iteration(params, v, v0, pose, h1, batch, t):
     the equations made on the way, {"e", "w", "m", "r", "a", "b"} (forward ignores it; explain and the
     relation-weight figures read it). params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H]."""
     m, e, w = graph_message(params, v, pose, batch["part_valids"], t)      # Eqs. 1-3
-    # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
-    # NOTE: the release drops 20 % of r in training (LockedDropout) and, at odd iterations,
-    # max-pools equivalent parts' features in Eqs. 1-3: release switches "dropout", "pooling".
     a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
     pose_new = pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])   # Eq. 10
@@ -483,9 +483,9 @@ def forward(params, batch, config, z, trace=None):
     -> a list of n_iters arrays [B, P, 7]. A run calls config.network (a baseline or variant: its own, appendix C)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
-    # NOTE: one z per shape, drawn once and reused by every iteration, as in the release.
+    # NOTE: paper: not said whether z is drawn again; here: once per shape, reused by every iteration, as the release.
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []    # T(0) = identity
-    for t, p in enumerate(params["iters"]):                               # NOTE: own weights per iteration
+    for t, p in enumerate(params["iters"]):                               # each iteration's own weights
         v_new, pose_new, made = iteration(p, v, v0, pose, h1, batch, t)
         if trace is not None:
             trace.append({"v": v, "T": pose, **made, "v_new": v_new, "T_new": pose_new})
@@ -501,13 +501,13 @@ def forward(params, batch, config, z, trace=None):
 # ---- Losses (Eqs. 11-13, 15): each returns [B]; matching of equivalent parts ---------
 def translation_loss(pred, gt, valid):
     """Eq. 12: L_t = |c_i - c*_i|^2 over valid parts. [B, P, 7] x 2, [B, P] -> [B].
-    NOTE: the mean over parts, as released; the paper sums over them."""
+    NOTE: paper: a sum over parts; here: the mean over valid parts, as the release."""
     return valid_mean(np.sum((pred[..., :3] - gt[..., :3]) ** 2, axis=-1), valid)
 
 
 def rotation_loss(pred, gt, part_pcs, valid):
     """Eq. 13: L_r = d_c(q_i(P_i), q*_i(P_i)) over valid parts. -> [B].
-    NOTE: the mean over parts, as released; the paper sums over them."""
+    NOTE: paper: a sum over parts; here: the mean over valid parts, as the release."""
     d = chamfer(quat_rotate(pred[..., 3:], part_pcs), quat_rotate(gt[..., 3:], part_pcs))
     return valid_mean(d, valid)
 
@@ -515,8 +515,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 def shape_loss(pred, gt, part_pcs, valid):
     """Eq. 15: L_s = d_c of the whole assembled prediction and ground truth, padded parts left out.
     pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
-    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
-    neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
+    (The release's is d_c x n / 20 for n parts, with padded points as neighbours, so with w_shape = 1 it weighs
+    L_s 20 / n less: release switch "shape_loss".)"""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -526,7 +526,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
     algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
-    NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
+    NOTE: paper: not said how equivalent parts meet the losses; here: the release's matching, on the first
+    n_points points (the release: 100 random ones)."""
     groups = batch["groups"]
     if not groups:
         return gt
@@ -544,7 +545,7 @@ def match_equivalent_parts(pred, gt, batch, n_points):
 
 def assembly_losses(poses, batch, config):
     """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
-    NOTE: the sum over iterations is the release's; the paper does not say."""
+    NOTE: paper: not said; here: summed over the iterations, as the release."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
     total = [0.0, 0.0, 0.0]
     for pred in poses:
@@ -574,8 +575,7 @@ def make_batch(shapes, max_parts=20, dtype="float64"):
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
     before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
-    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
-    # release's one-hot of geo class 0 is all zero (release switch "matching")
+    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
              "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
              "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
@@ -605,8 +605,7 @@ def sample_noise(rng, config, n_samples, batch):
 def mon_loss(params, batch, config, z, log=None):
     """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples (run as one batch of S x B); per shape,
     the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
-    NOTE: the weights 1, 10, 1 are the release's (the paper gives none); the minimum is
-    per shape as in the paper, the release takes the minimum of batch means.
+    NOTE: paper: no loss weights given; here: 1, 10, 1, as the release (whose minimum is of batch means).
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
@@ -760,7 +759,8 @@ def matched_truth(poses, batch, config):
     """The ground truth with equivalent parts matched to each sample's prediction: [S, B, P, 7] -> [S B, P, 7].
     NOTE: paper: PA and SCD of the prediction as it is; here: equivalent parts matched first, as the release's test."""
     tiled = tile_batch(batch, len(poses))
-    return match_equivalent_parts(poses.reshape((-1,) + poses.shape[2:]), tiled["part_poses"], tiled, config.match_points)
+    flat = poses.reshape((-1,) + poses.shape[2:])                # [S B, P, 7]
+    return match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
 
 
 def sample_metrics(poses, batch, protocol, config):
@@ -1630,7 +1630,8 @@ class Config(PaperConfig):
     def init_network(self, rng):
         if self.model != "rgl":
             return BASELINE_INITS[self.model](rng, self)
-        its = {"iters": [init_iteration(rng, self, t, self.noise_dim * self.noise_in_decoder) for t in range(self.n_iters)]}
+        extra = self.noise_dim * self.noise_in_decoder            # f_pose's input widened by z
+        its = {"iters": [init_iteration(rng, self, t, extra) for t in range(self.n_iters)]}
         return share_release_modules(its) if "shared" in self.release else its
 
     def network(self, params, batch, z):
@@ -1677,7 +1678,8 @@ def release_losses(poses, batch, config, S):
               if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))
         total = [a + b for a, b in zip(total, (translation_loss(pred, target, valid),
                                                 rotation_loss(pred, target, pcs, valid), ls))]
-    batch_mean = lambda x: np.reshape(np.mean(np.reshape(x, (S, -1)), axis=1, keepdims=True) + 0 * np.reshape(x, (S, -1)), (-1,))
+    per_sample = lambda x: np.reshape(x, (S, -1))                                   # [S, B]
+    batch_mean = lambda x: np.reshape(np.mean(per_sample(x), axis=1, keepdims=True) + 0 * per_sample(x), (-1,))
     return [batch_mean(x) for x in total] if "mon_batch" in rel else total
 
 
@@ -1728,15 +1730,17 @@ def release_truth(poses, batch, config):
 
 
 def best_kept_per_batch(kept, batch_size):
-    """The release test's quirk: CA's best sample chosen per batch of batch_size shapes, not per shape. [S, B] -> [B]."""
+    """The release test's quirk: CA's best sample chosen per batch of batch_size shapes, not per shape.
+    kept [S, B] -> [B]."""
     chunks = [slice(k, k + batch_size) for k in range(0, kept.shape[1], batch_size)]
     return onp.concatenate([kept[onp.argmax(kept[:, c].sum(1)), c] for c in chunks])
 
 
-# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET ships none):
-# batches of 4, drop_last (so SCD's mean is its mean of batch means), pooled PA, per-metric best of E, mirrored contacts.
+# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
+# ships none): batches of 4, drop_last (so SCD's mean is its mean of batch means), pooled PA, per-metric best
+# of E, mirrored contacts.
 SCORING["release"] = {"batch_size": 4, "drop_last": True, "truth": release_truth, "pooled_pa": True,
-                      "scd": lambda pred, gt, pcs, valid, config: release_shape_chamfer(pred, gt, pcs, valid, config.max_parts),
+                      "scd": lambda pred, gt, pcs, valid, c: release_shape_chamfer(pred, gt, pcs, valid, c.max_parts),
                       "contacts": release_contact_counts, "best_kept": best_kept_per_batch}
 
 
@@ -2480,27 +2484,6 @@ def max_pool_vjp(ans, x):
 defvjp(max_pool, max_pool_vjp)
 
 
-@primitive
-def dense(W, b, x):
-    """linear's x @ W + b as one primitive: x [..., n_in] -> [..., n_out]."""
-    return (onp.matmul(x.reshape(-1, x.shape[-1]), W) + b).reshape(x.shape[:-1] + (-1,))
-
-
-def dense_vjp(argnums, ans, args, kwargs):
-    """x^T g, g summed over rows, g W^T, each only when asked for (x is often the data)."""
-    W, b, x = args
-    x2 = x.reshape(-1, x.shape[-1])
-
-    def vjp(g):
-        g2 = g.reshape(-1, g.shape[-1]).astype(ans.dtype, copy=False)
-        grads = (lambda: onp.matmul(x2.T, g2), lambda: g2.sum(0), lambda: onp.matmul(g2, W.T).reshape(x.shape))
-        return tuple(grads[k]() for k in argnums)
-    return vjp
-
-
-defvjp_argnums(dense, dense_vjp)
-
-
 def dense_max(p, x):
     """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of each channel found
     untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced."""
@@ -2512,7 +2495,7 @@ def dense_max(p, x):
 
 @primitive
 def dense_at(W, b, x, rows):
-    """Channel c of dense(W, b, x) at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
+    """Channel c of x W + b at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
     return onp.einsum("kcd,dc->kc", x[rows], W) + b
 
 
@@ -2867,7 +2850,7 @@ def cmd_explain(args):
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
     print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
-                     f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
+                     f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), as the paper's t"]
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 

@@ -29,7 +29,7 @@ MICRO = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=
 # README row naming that number must contain).
 EQUATIONS = {
     1: ("e_ij = f_edge([v_i; v_j])", r"f_edge|e_ij|edge"),
-    2: ("m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6), the attention-weighted message", r"m_i|message"),
+    2: ("m_i = sum_j w_ij e_ij / sum_j w_ij, the attention-weighted message", r"m_i|message"),
     3: ("w_ij = f_rel(f_feat(T_i), f_feat(T_j)); w(0) = 1 at the first iteration",
         r"w_ij|f_rel|f_feat|relation|pose feature"),
     4: ("h_1 = g_N = [z; 0]", r"\[z; 0\]|h_1|initial hidden"),
@@ -2097,15 +2097,13 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- issue 13: performance
-def test_dense_layer_primitives_equal_the_plain_layers():
+def test_fast_primitives_equal_the_plain_layers():
     rng = onp.random.default_rng(13)
     W, b, x = rng.normal(size=(5, 6)), rng.normal(size=6), rng.normal(size=(2, 3, 7, 5))
-    onp.testing.assert_allclose(R.dense(W, b, x), onp.matmul(x, W) + b, atol=1e-12)
     plain = onp.max(onp.maximum(onp.matmul(x, W) + b, 0), axis=-2)          # [2, 3, 6]
     onp.testing.assert_allclose(R.dense_max({"W": W, "b": b}, x), plain, atol=1e-12)
     onp.testing.assert_allclose(R.take_rows(x.reshape(-1, 5), onp.array([[4, 0], [4, 41]])),
                                 x.reshape(-1, 5)[[[4, 0], [4, 41]]], atol=0)
-    rev_check(R.dense, W, b, x)
     rev_check(lambda W, b, x: R.dense_max({"W": W, "b": b}, x), W, b, x)
     rev_check(lambda a: R.take_rows(a, onp.array([[4, 0], [4, 41]])), x.reshape(-1, 5))
     xs = rng.normal(size=(5, 7, 5))

@@ -16,7 +16,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
     PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
-    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18 | mean-pose baseline
+    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
     APPENDIX A  data files and checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
     APPENDIX C  Table 1 baselines and the Table 2 variants
@@ -747,7 +747,7 @@ def variability(values):
     return values.max(0) - values.min(0)
 
 
-# ---- Best of E samples per shape, and the mean-pose baseline -------------------------
+# ---- Best of E samples per shape ---------------------------------------------------
 def predict_samples(params, batch, config, z):
     """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
     S, B = z.shape[:2]
@@ -817,18 +817,6 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
 SCORING = {"paper": {"batch_size": 16, "drop_last": False, "truth": matched_truth, "pooled_pa": False,
                      "scd": lambda pred, gt, pcs, valid, config: shape_loss(pred, gt, pcs, valid),
                      "contacts": contact_counts, "best_kept": lambda kept, batch_size: kept.max(0)}}
-
-
-def mean_pose_baseline(train_shapes, batch):
-    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
-    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
-    P = batch["part_pcs"].shape[1]
-    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
-    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
-    seen = ~onp.isnan(poses[..., 0])
-    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
-    mean[:, 3:] = quat_normalize(mean[:, 3:])
-    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
 
 # ======================================================================================
@@ -1883,6 +1871,18 @@ def forward_lstm(params, batch, config, z):
         states.append(s)
     code = linear(params["code"][1], linear(params["code"][0], np.stack(states, 1)))   # [B, P, F]
     return [pose_head(params["f_pose"], code)]
+
+
+def mean_pose_baseline(train_shapes, batch):
+    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
+    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
+    P = batch["part_pcs"].shape[1]
+    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
+    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
+    seen = ~onp.isnan(poses[..., 0])
+    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
+    mean[:, 3:] = quat_normalize(mean[:, 3:])
+    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
 
 VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,

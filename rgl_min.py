@@ -330,9 +330,10 @@ def mlp(layers, x, last_relu=True):
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
     NOTE: paper: not said; here: no BatchNorm here or in f_edge (the release has it after every layer), so that a
-    shape's prediction never depends on its batch-mates or on padding."""
+    shape's prediction never depends on its batch-mates or on padding.
+    Fast path: dense_max (appendix F) = max_pool(relu(linear(params[-2], .))) without the [B, P, N, 1024]
+    activations (tested equal)."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
-    # dense_max (appendix F) = max_pool(relu(linear(params[-2], .))), without the [B, P, N, 1024] activations
     pooled = dense_max(params[-2], per_point)                  # [B, P, 1024]
     return relu(linear(params[-1], pooled))                    # [B, P, F]
 
@@ -2486,7 +2487,9 @@ defvjp(max_pool, max_pool_vjp)
 
 def dense_max(p, x):
     """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of each channel found
-    untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced."""
+    untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced.
+    It is what keeps the paper-size step under 5 GB: bench_paper_step (B=16, P=20, N=1000) peaked at 1361 MB
+    with it, 5059 MB with the plain max_pool(relu(linear(p, x))) (tested equal to it)."""
     N, D = x.shape[-2:]
     flat = np.reshape(x, (-1, D))                              # [K N, D]
     rows = argmax_points(getval(flat).reshape(-1, N, D), getval(p["W"]))   # [K, C]

@@ -2853,7 +2853,8 @@ def cmd_explain(args):
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
     print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
-                     f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), as the paper's t"]
+                     f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), "
+                     "as the paper's t"]
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 
@@ -2894,7 +2895,8 @@ def cmd_train(args):
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
+    params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume,
+                                   save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "

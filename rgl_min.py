@@ -16,7 +16,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
     PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
-    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18 | mean-pose baseline
+    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
     APPENDIX A  data files and checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
     APPENDIX C  Table 1 baselines and the Table 2 variants
@@ -35,7 +35,7 @@ Paper symbol -> code:
     a_i / b_i (their outputs) -> a / b   T_i(t) -> pose [.., 7] = [c (3), q (4)], q scalar first
     f_edge, f_feat, f_rel, f_concat, f_pose -> params["iters"][t]["f_edge"] ...;
     f_hidden = f_out = one GRU cell -> params["iters"][t]["gru_fwd"] / ["gru_bwd"]
-    iteration t = 0, 1, 2 in code is the paper's t = 1, 2, 3 (T(0) is the start pose).
+    iteration t = 0, 1, 2 takes T(t) to T(t+1), with w(0) = 1 at t = 0: the code's t is the paper's t.
 `np` is autograd's traced numpy (differentiable), `onp` plain numpy (never traced),
 `getval(x)` the plain value inside a traced array.
 
@@ -84,6 +84,10 @@ from scipy.spatial.transform import Rotation
 # ======================================================================================
 
 # ---- Config and parameters -----------------------------------------------------------
+class DataError(ValueError):
+    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Every setting of the network; the defaults are the paper's sizes."""
@@ -96,13 +100,13 @@ class Config:
     rel_widths: tuple = (256, 512)            # f_rel hidden layers, output a scalar (Eq. 3)
     pose_width: int = 512                     # f_pose hidden layer (Eq. 10)
     n_iters: int = 3                          # graph-learning iterations, each with its own weights
-    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); NOTE: release train.py: 0
+    noise_dim: int = 32                       # Z: paper's chair/lamp setting (table 128); release train.py: 0
     max_parts: int = 20                       # loaders skip larger shapes; width of the instance one-hot
     dtype: str = "float32"                    # "float64" for gradient checks
     w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
     w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); NOTE: release train.py: 1
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); release train.py: 1
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
@@ -111,38 +115,46 @@ class Config:
     weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
     match_points: int = 100                   # points per part for matching equivalent parts, as released
-    # Not the paper's network: the Table 1 baselines and the Table 2 variants (appendix C).
-    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
-    directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
-    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
-    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
-    graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
-    sequential_first: bool = False            # Table 2: the GRU before the graph message
-    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
-    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names (appendix C); () = paper
 
     def __post_init__(self):
-        if self.model not in ("rgl", "dgl", "global", "lstm"):
-            raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
-        if self.directions not in ("both", "forward", "backward"):
-            raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
-        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
-            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
-        if self.model != "rgl" and is_variant(self):
-            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
     @classmethod
     def tiny(cls, **changes):
         """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
         minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
-        NOTE: mon = 1, one noise sample: Eq. 11's min-of-N would double the time (--mon turns it on)."""
+        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
                      match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
         return cls(**{**small, **changes})
+
+    # What a run calls, the paper's. The Config users see (appendix C) adds the fields of the Table 1
+    # baselines, the Table 2 variants and the release's reading, and chooses their functions here.
+    def init_network(self, rng):
+        """The weights after the PointNet's: {"iters": [one dict per iteration]}."""
+        return {"iters": [init_iteration(rng, self, t) for t in range(self.n_iters)]}
+
+    def network(self, params, batch, z):
+        """The poses after each iteration (forward)."""
+        return forward(params, batch, self, z)
+
+    def noise_shape(self, B, P):
+        """One noise sample: z [B, Z], one per shape (Eq. 4)."""
+        return (B, self.noise_dim)
+
+    def training_batch(self, rng, batch):
+        """A training step's batch (the release adds its dropout masks)."""
+        return batch
+
+    def losses(self, poses, batch, S):
+        """L_t, L_r, L_s of the S x B shapes of batch (S noise samples of B shapes) -> 3 x [S B]."""
+        return assembly_losses(poses, batch, self)
+
+    def optimiser_step(self, x, g, state):
+        return adam_step(x, g, state, self)
 
 
 def init_linear(rng, n_in, n_out, dtype):
@@ -164,14 +176,16 @@ def init_gru(rng, n_in, hidden, dtype):
     return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
 
 
-def init_iteration(rng, c, t):
-    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0).
-    NOTE: every iteration has its own f_feat and f_concat; the release shares one of each."""
+def init_iteration(rng, c, t, extra_inputs=0):
+    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
+    widens f_pose's input (a variant's noise, appendix C).
+    NOTE: paper: f_feat and f_concat written without t (not stated); here: each iteration's own (the release
+    shares them)."""
     F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
     it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
           "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
           "f_concat": init_linear(rng, 2 * H, F, dt),
-          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.noise_dim * c.noise_in_decoder, c)}
+          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + extra_inputs, c)}
     if t > 0:
         it["f_feat"] = init_mlp(rng, (7,) + c.feat_widths, dt)
         it["f_rel"] = init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt)
@@ -186,15 +200,11 @@ def init_pose_head(rng, n_in, c):
 
 
 def init_params(config, seed=0):
-    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]}
-    for RGL-NET; the baselines' own layouts for config.model in dgl, global, lstm."""
+    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]} for RGL-NET
+    (config.init_network: the baselines' and the release's own layouts, appendix C)."""
     rng, c = onp.random.default_rng(seed), config
     params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
-    if c.model == "rgl":
-        params["iters"] = [init_iteration(rng, c, t) for t in range(c.n_iters)]
-    else:
-        params.update(BASELINE_INITS[c.model](rng, c))
-    return share_release_modules(params) if "shared" in c.release else params
+    return {**params, **config.init_network(rng)}
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
@@ -243,7 +253,7 @@ def quat_rotate(q, points):
 
 def identity_pose(shape, dtype="float64"):
     """T(0): translation 0 and quaternion (1, 0, 0, 0), as the paper's T_k(0)(P_k) = P_k.
-    Returns [*shape, 7]. NOTE: the release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
+    Returns [*shape, 7]. (The release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
     return onp.broadcast_to(onp.array([0, 0, 0, 1, 0, 0, 0], dtype), tuple(shape) + (7,)).copy()
 
 
@@ -262,7 +272,7 @@ def valid_mean(values, mask, axis=-1):
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
     """Eq. 14: d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2, from all pairwise distances.
     x [..., N, 3], y [..., M, 3], masks x_valid [..., N], y_valid [..., M] (1 = real point) -> [...].
-    NOTE: means, not sums, as the release: the 0.01 thresholds of PA and CA assume them.
+    NOTE: paper: sums over points; here: means, as the release (the 0.01 thresholds of PA and CA assume them).
     Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
@@ -277,7 +287,8 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 def chamfer(x, y, x_valid=None, y_valid=None):
     """Eq. 14, the Chamfer distance used everywhere: x [..., N, 3], y [..., M, 3] -> [...], the values and
     masks of chamfer_reference (each pair needs valid points on both sides), with the nearest valid neighbours
-    found by one k-d tree (nearest_valid) and only the distances |x - y_nn|^2 traced by autograd."""
+    found by a k-d tree and only the distances |x - y_nn|^2 traced by autograd. Fast path: nearest_valid
+    (appendix F) puts every pair in one tree; its plain twin nearest_valid_loop builds one per pair (tested equal)."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -297,27 +308,6 @@ def one_way_chamfer(x, y, x_valid, idx):
     return valid_mean(np.sum((x - near) ** 2, axis=-1), x_valid)
 
 
-def nearest_valid(x, y, x_valid, y_valid):
-    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
-    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
-    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
-    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
-    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
-    if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
-        raise FloatingPointError("chamfer: points are NaN or inf")
-    K, N = x.shape[:2]
-    shift = onp.zeros((2 * K, 1, 3))
-    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
-    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
-    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
-    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
-    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
-                      workers=-1 if len(keep) > 50000 else 1)
-    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
-    rows[keep] = keep[j]                                       # into [x rows; y rows]
-    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
-
-
 # ---- §3.1 PointNet encoder: v_i(0) ---------------------------------------------------
 def relu(x):
     """max(x, 0), written x * (x > 0) so that its gradient is g times that fixed mask."""
@@ -325,8 +315,8 @@ def relu(x):
 
 
 def linear(p, x):
-    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out], run as the primitive dense (appendix F)."""
-    return dense(p["W"], p["b"], x)
+    """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out]."""
+    return np.matmul(x, p["W"]) + p["b"]
 
 
 def mlp(layers, x, last_relu=True):
@@ -340,10 +330,11 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-    NOTE: the release puts BatchNorm after each layer; we leave it out so that a shape's
-    prediction never depends on its batch-mates or on padding."""
+    NOTE: paper: not said; here: no BatchNorm here or in f_edge (the release has it after every layer), so that a
+    shape's prediction never depends on its batch-mates or on padding.
+    Fast path: dense_max (appendix F) = max_pool(relu(linear(params[-2], .))) without the [B, P, N, 1024]
+    activations (tested equal)."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
-    # dense_max (appendix F) = max_pool(relu(linear(params[-2], .))), without the [B, P, N, 1024] activations
     pooled = dense_max(params[-2], per_point)                  # [B, P, 1024]
     return relu(linear(params[-1], pooled))                    # [B, P, F]
 
@@ -362,8 +353,7 @@ def pair_mlp(layers, v, last_relu=True):
 
 
 def edge_messages(params, v):
-    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F].
-    NOTE: no BatchNorm in f_edge (the release has it), as in the PointNet."""
+    """Eq. 1: e_ij = f_edge([v_i; v_j]) for all pairs at once. [B, P, F] -> [B, P, P, F] (no BatchNorm: pointnet)."""
     return pair_mlp(params, v)
 
 
@@ -375,33 +365,35 @@ def pose_features(params, poses):
 
 def relation_weights(params, feats):
     """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
-    NOTE: the sigmoid is the release's (the paper names no squashing); the release feeds
-    [f_j; f_i]. At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
+    NOTE: paper: f_rel([f_i; f_j]), no squashing named; here: a sigmoid, as the release (which feeds [f_j; f_i]).
+    At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
     return expit(pair_mlp(params, feats, last_relu=False)[..., 0])                  # expit = sigmoid
 
 
 def aggregate_messages(e, w, valid):
-    """Eq. 2: m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6) over valid parts j, i included (as released).
-    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F]."""
+    """Eq. 2: m_i = sum_j w_ij e_ij / sum_j w_ij over valid parts j, i included.
+    e [B, P, P, F], w [B, P, P], valid [B, P] -> m [B, P, F].
+    NOTE: paper: sum_j w_ij e_ij / sum_j w_ij; here: + 1e-6 in the denominator, as the release."""
     wv = w * valid[:, None, :]                                 # [B, P, P]
     return np.einsum("bij,bijf->bif", wv, e) / (np.sum(wv, axis=2)[..., None] + 1e-6)
 
 
 def graph_message(params, v, pose, valid, t):
-    """Eqs. 1-3: the attention-weighted message m_i over all part pairs. -> [B, P, F].
-    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]."""
+    """Eqs. 1-3: the attention-weighted message m_i over all part pairs, with e_ij and w_ij.
+    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]
+    -> m [B, P, F], e [B, P, P, F], w [B, P, P]."""
     e = edge_messages(params["f_edge"], v)                     # [B, P, P, F]   Eq. 1
     if t == 0:
         w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
     else:                                                      # Eq. 3
         w = relation_weights(params["f_rel"], pose_features(params["f_feat"], pose))
-    return aggregate_messages(e, w, valid)                     # Eq. 2
+    return aggregate_messages(e, w, valid), e, w               # Eq. 2
 
 
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
     """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
-    NOTE: the release puts the zeros first and the noise last; we follow the paper."""
+    (The release puts the zeros first and the noise last.)"""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
 
@@ -420,6 +412,7 @@ def gru_cell(p, x, h):
 
 def progressive_encoder(params, r, valid, h1):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
+    NOTE: paper: one f_hidden (= f_out) in both directions; here: two GRUs, gru_fwd and gru_bwd, as the release.
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
     both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one cell). A padded
@@ -444,7 +437,8 @@ def progressive_encoder(params, r, valid, h1):
 
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
 def f_concat(params, a, b):
-    """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]), one linear layer. [B, P, H] x 2 -> [B, P, F]."""
+    """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]). [B, P, H] x 2 -> [B, P, F].
+    NOTE: paper: f_concat an MLP (its layers not given); here: one linear layer, as the release."""
     return linear(params, np.concatenate([a, b], axis=-1))     # [B, P, 2H] -> [B, P, F]
 
 
@@ -452,15 +446,15 @@ def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
     v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z] only for
     the variants that feed noise to the decoder (appendix C).
-    NOTE: the instance one-hot input is the release's, not the paper's."""
+    NOTE: paper: f_pose(v(t+1), v(0), T(t)); here: also the instance one-hot, as the release."""
     parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
     return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
 
 
 def pose_head(params, x):
     """f_pose's layers on its input x [B, P, D] -> poses [B, P, 7].
-    NOTE: the paper does not give f_pose's layers; the tanh and the + (1, 0, 0, 0) are the
-    release's, which also initialises the quaternion layer's bias to zero (ours: like every bias)."""
+    NOTE: paper: f_pose's layers not given; here: the release's (tanh, + (1, 0, 0, 0)), but its quaternion bias
+    initialised like every bias (the release: zero)."""
     h = relu(linear(params["hidden"], x))
     return pose_output(linear(params["trans"], h), linear(params["quat"], h))
 
@@ -473,30 +467,31 @@ def pose_output(trans, quat):
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
 def iteration(params, v, v0, pose, h1, batch, t):
-    """One iteration t of §3 (Eqs. 1-10): part features v(t) and poses T(t) -> v(t+1), T(t+1).
-    params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H] (Eq. 4)."""
-    m = graph_message(params, v, pose, batch["part_valids"], t)            # Eqs. 1-3
-    # NOTE: the release concatenates [m_i; v_i]; r_i = [v_i; m_i] is the paper's.
+    """One iteration t of §3 (Eqs. 1-10): part features v(t) and poses T(t) -> v(t+1), T(t+1) and what
+    the equations made on the way, {"e", "w", "m", "r", "a", "b"} (forward ignores it; explain and the
+    relation-weight figures read it). params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H]."""
+    m, e, w = graph_message(params, v, pose, batch["part_valids"], t)      # Eqs. 1-3
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
-    # NOTE: the release drops 20 % of r in training (LockedDropout) and, at odd iterations,
-    # max-pools equivalent parts' features in Eqs. 1-3: release switches "dropout", "pooling".
     a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
-    return v_new, pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])  # Eq. 10
+    pose_new = pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])   # Eq. 10
+    return v_new, pose_new, {"e": e, "w": w, "m": m, "r": r, "a": a, "b": b}
 
 
-def forward(params, batch, config, z):
-    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration.
+def forward(params, batch, config, z, trace=None):
+    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration; a list `trace` receives each
+    iteration's inputs v, T and what iteration made, and "v_new", "T_new" (explain and the figures read them).
     batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
-    -> a list of n_iters arrays [B, P, 7]. A baseline or Table 2 variant runs its own forward (appendix C)."""
-    if not is_paper_model(config):
-        return VARIANT_FORWARD[config.model](params, batch, config, z)
+    -> a list of n_iters arrays [B, P, 7]. A run calls config.network (a baseline or variant: its own, appendix C)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
-    # NOTE: one z per shape, drawn once and reused by every iteration, as in the release.
+    # NOTE: paper: not said whether z is drawn again; here: once per shape, reused by every iteration, as the release.
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []    # T(0) = identity
-    for t, p in enumerate(params["iters"]):                               # NOTE: own weights per iteration
-        v, pose = iteration(p, v, v0, pose, h1, batch, t)
+    for t, p in enumerate(params["iters"]):                               # each iteration's own weights
+        v_new, pose_new, made = iteration(p, v, v0, pose, h1, batch, t)
+        if trace is not None:
+            trace.append({"v": v, "T": pose, **made, "v_new": v_new, "T_new": pose_new})
+        v, pose = v_new, pose_new
         poses.append(pose)
     return poses
 
@@ -508,13 +503,13 @@ def forward(params, batch, config, z):
 # ---- Losses (Eqs. 11-13, 15): each returns [B]; matching of equivalent parts ---------
 def translation_loss(pred, gt, valid):
     """Eq. 12: L_t = |c_i - c*_i|^2 over valid parts. [B, P, 7] x 2, [B, P] -> [B].
-    NOTE: the mean over parts, as released; the paper sums over them."""
+    NOTE: paper: a sum over parts; here: the mean over valid parts, as the release."""
     return valid_mean(np.sum((pred[..., :3] - gt[..., :3]) ** 2, axis=-1), valid)
 
 
 def rotation_loss(pred, gt, part_pcs, valid):
     """Eq. 13: L_r = d_c(q_i(P_i), q*_i(P_i)) over valid parts. -> [B].
-    NOTE: the mean over parts, as released; the paper sums over them."""
+    NOTE: paper: a sum over parts; here: the mean over valid parts, as the release."""
     d = chamfer(quat_rotate(pred[..., 3:], part_pcs), quat_rotate(gt[..., 3:], part_pcs))
     return valid_mean(d, valid)
 
@@ -522,8 +517,8 @@ def rotation_loss(pred, gt, part_pcs, valid):
 def shape_loss(pred, gt, part_pcs, valid):
     """Eq. 15: L_s = d_c of the whole assembled prediction and ground truth, padded parts left out.
     pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
-    NOTE: the exact d_c; the release's is d_c x n / 20 for n parts, with padded points as
-    neighbours, so with w_shape = 1 it weighs L_s 20 / n less (release switch "shape_loss")."""
+    (The release's is d_c x n / 20 for n parts, with padded points as neighbours, so with w_shape = 1 it weighs
+    L_s 20 / n less: release switch "shape_loss".)"""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -533,7 +528,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
     algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
-    NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
+    NOTE: paper: not said how equivalent parts meet the losses; here: the release's matching, on the first
+    n_points points (the release: 100 random ones)."""
     groups = batch["groups"]
     if not groups:
         return gt
@@ -551,50 +547,73 @@ def match_equivalent_parts(pred, gt, batch, n_points):
 
 def assembly_losses(poses, batch, config):
     """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
-    NOTE: the sum over iterations is the release's; the paper does not say."""
+    NOTE: paper: not said; here: summed over the iterations, as the release."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
-    total, target, rel = [0.0, 0.0, 0.0], gt, config.release
-    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
-    for pred in poses:       # NOTE: "matching" (appendix C): the release permutes gt in place, iteration to iteration
-        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
-        ls = (shape_chamfer(pred, target, pcs, valid, "release", config.max_parts, pcs.shape[1])
-              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))      # NOTE: "shape_loss"
-        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid), ls)
+    total = [0.0, 0.0, 0.0]
+    for pred in poses:
+        target = match_equivalent_parts(pred, gt, batch, config.match_points)
+        terms = (translation_loss(pred, target, valid), rotation_loss(pred, target, pcs, valid),
+                 shape_loss(pred, target, pcs, valid))
         total = [a + b for a, b in zip(total, terms)]
     return total
 
 
+# ---- Batches: padding, the instance one-hot of Eq. 10, the groups of equivalent parts ----
+def pad_stack(arrays, P, fill):
+    """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
+    return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
+                      for a in arrays])
+
+
+def make_batch(shapes, max_parts=20, dtype="float64"):
+    """Pad shapes (parts in the order given) to the batch's largest P -> the dict forward() takes plus
+    ground truth.
+
+    Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
+    max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
+    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
+    groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
+    P = max(len(s["part_pcs"]) for s in shapes)
+    field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
+    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
+    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
+    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class
+    batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
+             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
+             "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
+             "part_poses": field("part_poses", 0.0).astype(dtype),
+             "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
+             "contact_points": onp.stack(contacts).astype(dtype),
+             "shape_id": onp.array([s["shape_id"] for s in shapes])}
+    batch["part_poses"][..., 3] += 1 - batch["part_valids"]      # identity quaternion at padding
+    batch["groups"] = [(b, onp.flatnonzero(s["geo_part_ids"] == g)) for b, s in enumerate(shapes)
+                       for g in onp.unique(s["geo_part_ids"]) if (s["geo_part_ids"] == g).sum() > 1]
+    return batch
+
+
 def tile_batch(batch, n):
-    """The batch repeated n times along B (for n noise samples at once)."""
-    tiled = {k: onp.concatenate([v] * n) for k, v in batch.items() if isinstance(v, onp.ndarray)}
+    """The batch repeated n times along B (for n noise samples at once); what is not an array passes as it is."""
+    tiled = {k: onp.concatenate([v] * n) if isinstance(v, onp.ndarray) else v for k, v in batch.items()}
     B = len(batch["part_pcs"])
     tiled["groups"] = [(b + s * B, idx) for s in range(n) for b, idx in batch["groups"]]
     return tiled
 
 
 def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype; [S, B, P, Z], one z per part, for B-DGL and noise_in_decoder."""
-    B, P = batch["part_pcs"].shape[:2]
-    Z = config.noise_dim if config.model == "rgl" else config.part_noise_dim
-    per_part = config.model == "dgl" or config.noise_in_decoder
-    return rng.normal(size=(n_samples, B) + (P,) * per_part + (Z,)).astype(config.dtype)
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype (config.noise_shape: a baseline's or variant's own)."""
+    return rng.normal(size=(n_samples,) + config.noise_shape(*batch["part_pcs"].shape[:2])).astype(config.dtype)
 
 
 def mon_loss(params, batch, config, z, log=None):
     """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples (run as one batch of S x B); per shape,
     the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
-    NOTE: the weights 1, 10, 1 are the release's (the paper gives none); the minimum is
-    per shape as in the paper, the release takes the minimum of batch means.
+    NOTE: paper: no loss weights given; here: 1, 10, 1, as the release (whose minimum is of batch means).
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
-    if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
-        tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
-    poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))
-    lt, lr, ls = assembly_losses(poses, tiled, config)
+    poses = config.network(params, tiled, np.reshape(z, (S * B,) + z.shape[2:]))       # [S B, P, 7] each
+    lt, lr, ls = config.losses(poses, tiled, S)                                         # [S B] each
     total = np.reshape(config.w_trans * lt + config.w_rot * lr + config.w_shape * ls, (S, B))
-    if "mon_batch" in config.release:         # NOTE: the release's MoN, the minimum of batch means (appendix C)
-        total = np.mean(total, axis=1, keepdims=True)
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
         log.update({k: float(onp.mean(getval(v)[best])) for k, v in zip(("L_t", "L_r", "L_s"), (lt, lr, ls))})
@@ -610,9 +629,8 @@ def adam_init(flat):
 def adam_step(x, g, state, config):
     """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
     clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
-    NOTE: the clipping is ours (the release has none)."""
-    if "no_clip" not in config.release:
-        g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    NOTE: paper: no clipping; here: the gradient's norm clipped to clip_norm (the release has none)."""
+    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
     g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
     t = state["step"] + 1
     m = 0.9 * state["m"] + 0.1 * g
@@ -637,57 +655,40 @@ def train_step(flat, unflatten, opt, batch, z, config):
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")
-    flat, opt = adam_step(flat, g, opt, config)
+    flat, opt = config.optimiser_step(flat, g, opt)
     return flat, opt, float(loss), log
 
 
-def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-          on_step=None, log_every=10, val_every=100, save_every=None):
-    """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and history)
-    every save_every steps (default a tenth of the run) and at the end. Step s draws from default_rng([seed, s]),
-    so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; the validation after step s
-    runs before step s + 1 (an interrupted one is redone). on_step(step) after each step. -> (params, history)"""
-    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
-    ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
-    save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
-    start, t0, previous = opt["step"], time.time(), (flat, opt)
-    with on_stop_signals(stop_training):
-        try:
-            while True:
-                step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
-                if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
-                        row[0] != step for row in history["val"]):
-                    history["val"].append(validate(unflatten(flat), val_shapes, config, [seed, step]))
-                if step >= config.steps:
-                    break
-                pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
-                batch = make_batch([train_shapes[k] for k in pick], order, seed + step, config.max_parts, config.dtype)
-                z = sample_noise(rng, config, config.mon, batch)
-                if "dropout" in config.release:
-                    batch["gru_dropout"] = release_dropout(rng, config, batch)
-                try:
-                    new_flat, new_opt, loss, log = train_step(flat, unflatten, opt, batch, z, config)
-                except FloatingPointError as err:     # the update before this step led here: undo it
-                    flat, opt = previous
-                    save()
-                    raise FloatingPointError(f"step {step + 1}: {err}; {ckpt} holds the parameters after "
-                                             f"step {opt['step']}, before the update that led to it") from None
-                history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
-                previous, flat, opt = (flat, opt), new_flat, new_opt   # after the row: save() trims
-                if (step + 1) % log_every == 0 or step + 1 == config.steps:
-                    rate = (step + 1 - start) / (time.time() - t0)
-                    print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                          f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
-                if (step + 1) % save_every == 0:
-                    save()
-                if on_step:
-                    on_step(step + 1)
-        except KeyboardInterrupt:
-            save()
-            print(f"interrupted at step {opt['step']}: checkpoint written to {ckpt}; continue with --resume")
-            raise
-    save()
-    return unflatten(flat), history
+def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_step=None, log_every=10,
+          val_every=100):
+    """The training loop of §4.2 up to config.steps, from state {"flat", "unflatten", "opt", "history"}
+    (updated in place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one
+    train_step; the validation after step s runs before step s + 1. order(shapes, seed) puts each
+    shape's parts in the order the GRU walks (None: as stored). after_step(state) after every step
+    (run_training, appendix A: checkpoints, resume, signals, rollback)."""
+    opt, history = state["opt"], state["history"]
+    start, t0 = opt["step"], time.time()
+    while True:
+        step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
+        if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
+                row[0] != step for row in history["val"]):
+            history["val"].append(validate(state["unflatten"](state["flat"]), val_shapes, config, [seed, step]))
+        if step >= config.steps:
+            return state
+        pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
+        shapes = [train_shapes[k] for k in pick]
+        batch = make_batch(order(shapes, seed + step) if order else shapes, config.max_parts, config.dtype)
+        z = sample_noise(rng, config, config.mon, batch)
+        batch = config.training_batch(rng, batch)
+        state["flat"], opt, loss, log = train_step(state["flat"], state["unflatten"], opt, batch, z, config)
+        state["opt"] = opt
+        history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
+        if after_step:
+            after_step(state)
+        if (step + 1) % log_every == 0 or step + 1 == config.steps:
+            rate = (step + 1 - start) / (time.time() - t0)
+            print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
+                  f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
 
 
 def validate(params, shapes, config, seed):
@@ -742,109 +743,62 @@ def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
     return kept / onp.maximum(pairs, 1)
 
 
-def release_contact_counts(pred, contact_points, valid, tau=0.01):
-    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
-    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
-    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
-    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
-    return contact_counts(pred, contact_points, valid, tau, mirrors)
-
-
-def shape_chamfer(pred, gt, part_pcs, valid, protocol="paper", max_parts=20, padded_to=None):
-    """SCD: d_c(S, S*) of the whole assembled shapes, padded parts left out. -> [B].
-    protocol "release", as B-DGL's get_shape_cd_loss: the mean over all max_parts x N points with
-    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
-    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
-    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P).
-    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
-    if protocol != "release":
-        return shape_loss(pred, gt, part_pcs, valid)
-    B, P, N, _ = part_pcs.shape
-    n, dt = valid.sum(1), part_pcs.dtype
-    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
-                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
-    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
-    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
-    x, y = whole(pred), whole(gt)
-    to_y, to_x = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), near, near)
-    return (one_way_chamfer(x, y, query, to_y) + one_way_chamfer(y, x, query, to_x)) * n / max_parts
-
-
 def variability(values):
     """Eq. 18: V_E = max minus min over the E samples, per shape: values [E, B] -> [B].
     The paper applies it to the loss, and so does the noise experiment (appendix D)."""
     return values.max(0) - values.min(0)
 
 
-# ---- Best of E samples per shape, and the mean-pose baseline -------------------------
+# ---- Best of E samples per shape ---------------------------------------------------
 def predict_samples(params, batch, config, z):
     """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
     S, B = z.shape[:2]
-    poses = forward(params, tile_batch(batch, S), config, z.reshape((S * B,) + z.shape[2:]))[-1]
+    poses = config.network(params, tile_batch(batch, S), z.reshape((S * B,) + z.shape[2:]))[-1]
     return poses.reshape((S, B) + poses.shape[1:])
 
 
+def matched_truth(poses, batch, config):
+    """The ground truth with equivalent parts matched to each sample's prediction: [S, B, P, 7] -> [S B, P, 7].
+    NOTE: paper: PA and SCD of the prediction as it is; here: equivalent parts matched first, as the release's test."""
+    tiled = tile_batch(batch, len(poses))
+    flat = poses.reshape((-1,) + poses.shape[2:])                # [S B, P, 7]
+    return match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
+
+
 def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays. As in the
-    release's test code, equivalent parts are matched before SCD and PA; CA uses the predictions alone."""
-    S = len(poses)
+    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays, scored as
+    SCORING[protocol] says (CA uses the predictions alone)."""
+    S, score = len(poses), SCORING[protocol]
     tiled = tile_batch(batch, S)
     flat = poses.reshape((-1,) + poses.shape[2:])
     pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    if protocol == "release":                 # NOTE: the release's matching permutes the ground
-        gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}   # truth in place:
-        for pose in poses:                    # sample s starts from sample s - 1's permuted one
-            gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
-        gt = onp.concatenate(gts[1:])
-    else:
-        gt = match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
-    scd = shape_chamfer(flat, gt, pcs, valid, protocol, config.max_parts)
+    gt = score["truth"](poses, batch, config)
+    scd = score["scd"](flat, gt, pcs, valid, config)
     right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
-    counts = release_contact_counts if protocol == "release" else contact_counts
-    kept, pairs = counts(flat, tiled["contact_points"], valid)
+    kept, pairs = score["contacts"](flat, tiled["contact_points"], valid)
     return {k: v.reshape(S, -1) for k, v in dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
-
-
-def release_groups(batch):
-    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
-    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
-    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
-    kept, count = [], {}
-    for b, idx in batch["groups"]:
-        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
-            kept.append((b, idx))
-            count[b] = count.get(b, 0) + 1
-    return kept
 
 
 def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    # SCD: under the release protocol every batch has one size (drop_last), so this mean is its mean of batch means
-    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
+    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if SCORING[protocol]["pooled_pa"] else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
 
 
 def best_of(m, protocol, batch_size):
-    """Best of the S samples per shape and per metric (min SCD, max PA, max CA). The
-    release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
-    best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
-            "pairs": m["pairs"][0], "kept": m["kept"].max(0)}
-    if protocol == "release":
-        S, B = m["kept"].shape
-        chunks = [slice(k, k + batch_size) for k in range(0, B, batch_size)]
-        best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
-    return best
+    """Best of the S samples per shape and per metric (min SCD, max PA, max CA; SCORING[protocol]["best_kept"])."""
+    return {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
+            "pairs": m["pairs"][0], "kept": SCORING[protocol]["best_kept"](m["kept"], batch_size)}
 
 
 def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
-    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
-    NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
-    batch_size = batch_size or (4 if protocol == "release" else 16)
-    stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
+    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default: the protocol's)."""
+    batch_size = batch_size or SCORING[protocol]["batch_size"]
+    stop = len(shapes) - len(shapes) % batch_size if SCORING[protocol]["drop_last"] else len(shapes)
     if stop == 0:
         raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
@@ -860,16 +814,11 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
             "batch_size": batch_size, "protocol": protocol}
 
 
-def mean_pose_baseline(train_shapes, batch):
-    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
-    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
-    P = batch["part_pcs"].shape[1]
-    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
-    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
-    seen = ~onp.isnan(poses[..., 0])
-    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
-    mean[:, 3:] = quat_normalize(mean[:, 3:])
-    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
+# How evaluate scores, by protocol: the paper's here (Eqs. 16, 17, SCD = d_c, the best of E per shape);
+# appendix C adds the release's test code, SCORING["release"].
+SCORING = {"paper": {"batch_size": 16, "drop_last": False, "truth": matched_truth, "pooled_pa": False,
+                     "scd": lambda pred, gt, pcs, valid, config: shape_loss(pred, gt, pcs, valid),
+                     "contacts": contact_counts, "best_kept": lambda kept, batch_size: kept.max(0)}}
 
 
 # ======================================================================================
@@ -878,10 +827,6 @@ def mean_pose_baseline(train_shapes, batch):
 #   <data_dir>/<Category>.<split>.npy, shape_data/<id>_level<L>.npy (a pickled dict),
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
-class DataError(ValueError):
-    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
-
-
 NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
 
 
@@ -1166,6 +1111,11 @@ def order_parts(shape, method="stored", seed=0):
     return ORDERS[method](shape, shape["contact_points"][..., 0] > 0, onp.random.default_rng(seed))
 
 
+def in_order(shapes, order, seed):
+    """The shapes with each one's parts put in `order` (ORDERS) for the GRU to walk, shape k drawn with seed + k."""
+    return [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
+
+
 def select_parts(shape, keep):
     """The shape record restricted (and reordered) to the part indices `keep`."""
     return {**{k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")},
@@ -1184,39 +1134,6 @@ def drop_smallest_parts(shape, fraction):
             break
         gone |= geo == g
     return select_parts(shape, onp.flatnonzero(~gone))
-
-
-def pad_stack(arrays, P, fill):
-    """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
-    return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
-                      for a in arrays])
-
-
-def make_batch(shapes, order="stored", seed=0, max_parts=20, dtype="float64"):
-    """Pad shapes to the batch's largest P -> the dict forward() takes plus ground truth.
-
-    Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
-    max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
-    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
-    groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
-    shapes = [select_parts(s, order_parts(s, order, seed + k)) for k, s in enumerate(shapes)]
-    P = max(len(s["part_pcs"]) for s in shapes)
-    field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
-    contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
-    before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
-    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class. NOTE: the
-    # release's one-hot of geo class 0 is all zero (release switch "matching")
-    batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
-             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
-             "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
-             "part_poses": field("part_poses", 0.0).astype(dtype),
-             "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
-             "contact_points": onp.stack(contacts).astype(dtype),
-             "shape_id": onp.array([s["shape_id"] for s in shapes])}
-    batch["part_poses"][..., 3] += 1 - batch["part_valids"]      # identity quaternion at padding
-    batch["groups"] = [(b, onp.flatnonzero(s["geo_part_ids"] == g)) for b, s in enumerate(shapes)
-                       for g in onp.unique(s["geo_part_ids"]) if (s["geo_part_ids"] == g).sum() > 1]
-    return batch
 
 
 # ---- Checkpoints: atomic writes, resume checks, SIGINT / SIGTERM ---------------------
@@ -1295,6 +1212,41 @@ def start_run(out_dir, config, run, resume):
     write_json(out / "config.json", dataclasses.asdict(config))
     flat, unflatten = flatten(params)
     return ckpt, flat, unflatten, opt or adam_init(flat), history
+
+
+def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
+                 on_step=None, log_every=10, val_every=100, save_every=None):
+    """train (Part 2) with its plumbing: writes out_dir/checkpoint.npz (and history) every save_every steps
+    (default a tenth of the run) and at the end; resume continues out_dir's checkpoint. Every draw of step s
+    comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not;
+    an interrupted validation is redone. A non-finite step leaves the checkpoint of the step before the update
+    that led to it. on_step(step) after each step. -> (params, history)"""
+    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
+    ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
+    state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
+    kept = [(flat, opt)] * 2                                   # the states before and after the last update
+    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
+
+    def after_step(state):
+        kept[:] = [kept[1], (state["flat"], state["opt"])]
+        if state["opt"]["step"] % save_every == 0:
+            save(*kept[1])
+        if on_step:
+            on_step(state["opt"]["step"])
+    arrange = None if order == "stored" else lambda shapes, s: in_order(shapes, order, s)
+    with on_stop_signals(stop_training):
+        try:
+            train(config, train_shapes, val_shapes, state, seed, arrange, after_step, log_every, val_every)
+        except FloatingPointError as err:                      # the update before this step led here: undo it
+            save(*kept[0])
+            raise FloatingPointError(f"step {kept[1][1]['step'] + 1}: {err}; {ckpt} holds the parameters after "
+                                     f"step {kept[0][1]['step']}, before the update that led to it") from None
+        except KeyboardInterrupt:
+            save(*kept[1])
+            print(f"interrupted at step {kept[1][1]['step']}: checkpoint written to {ckpt}; continue with --resume")
+            raise
+    save(*kept[1])
+    return unflatten(kept[1][0]), history
 
 
 def history_until(history, step):
@@ -1631,13 +1583,64 @@ def write_dataset(out_dir, seed=0, counts=None):
 RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
     "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
-    "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
+    "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
-    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
+    "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (release_shape_chamfer)",
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
 }
+PaperConfig = Config
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(PaperConfig):
+    """The Config users, config.json and checkpoints see: Part 1's paper fields, then the Table 1 baselines',
+    the Table 2 variants' and the release's, and the functions a run calls for them."""
+    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
+    directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
+    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
+    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
+    graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
+    sequential_first: bool = False            # Table 2: the GRU before the graph message
+    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
+    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names; () = paper
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.model not in ("rgl", "dgl", "global", "lstm"):
+            raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
+        if self.directions not in ("both", "forward", "backward"):
+            raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
+        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
+            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
+        if self.model != "rgl" and is_variant(self):
+            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
+
+    def init_network(self, rng):
+        if self.model != "rgl":
+            return BASELINE_INITS[self.model](rng, self)
+        extra = self.noise_dim * self.noise_in_decoder            # f_pose's input widened by z
+        its = {"iters": [init_iteration(rng, self, t, extra) for t in range(self.n_iters)]}
+        return share_release_modules(its) if "shared" in self.release else its
+
+    def network(self, params, batch, z):
+        return (forward if is_paper_model(self) else VARIANT_FORWARD[self.model])(params, batch, self, z)
+
+    def noise_shape(self, B, P):
+        """z [B, Z]; [B, P, Z], one z per part, for B-DGL and noise_in_decoder; the baselines' width part_noise_dim."""
+        per_part = self.model == "dgl" or self.noise_in_decoder
+        return (B,) + (P,) * per_part + (self.noise_dim if self.model == "rgl" else self.part_noise_dim,)
+
+    def training_batch(self, rng, batch):
+        return {**batch, "gru_dropout": list(release_dropout(rng, self, batch))} if "dropout" in self.release else batch
+
+    def losses(self, poses, batch, S):
+        return release_losses(poses, batch, self, S) if self.release else assembly_losses(poses, batch, self)
+
+    def optimiser_step(self, x, g, state):
+        no_clip = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
+        return adam_step(x, g, state, no_clip)
 
 
 def is_variant(config):
@@ -1649,6 +1652,86 @@ def is_variant(config):
 def is_paper_model(config):
     """RGL-NET as in the paper: no baseline, no Table 2 or release switch (forward runs Eqs. 1-10 itself)."""
     return config.model == "rgl" and not is_variant(config)
+
+
+def release_losses(poses, batch, config, S):
+    """assembly_losses as the release's train.py computes them, switch by switch. "matching": release_groups,
+    the ground truth permuted in place from iteration to iteration; "shape_loss": release_shape_chamfer padded to
+    the batch's P; "mon_batch": each of the S x B shapes' losses replaced by its sample's batch mean, so that
+    Eq. 11's per-shape minimum picks one sample for the whole batch (the minimum of batch means) -> 3 x [S B]."""
+    gt, pcs, valid, rel = batch["part_poses"], batch["part_pcs"], batch["part_valids"], config.release
+    total, target = [0.0, 0.0, 0.0], gt
+    seen = {**batch, "groups": release_groups(batch)} if "matching" in rel else batch
+    for pred in poses:
+        target = match_equivalent_parts(pred, target if "matching" in rel else gt, seen, config.match_points)
+        ls = (release_shape_chamfer(pred, target, pcs, valid, config.max_parts, pcs.shape[1])
+              if "shape_loss" in rel else shape_loss(pred, target, pcs, valid))
+        total = [a + b for a, b in zip(total, (translation_loss(pred, target, valid),
+                                                rotation_loss(pred, target, pcs, valid), ls))]
+    per_sample = lambda x: np.reshape(x, (S, -1))                                   # [S, B]
+    batch_mean = lambda x: np.reshape(np.mean(per_sample(x), axis=1, keepdims=True) + 0 * per_sample(x), (-1,))
+    return [batch_mean(x) for x in total] if "mon_batch" in rel else total
+
+
+def release_groups(batch):
+    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
+    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
+    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
+    kept, count = [], {}
+    for b, idx in batch["groups"]:
+        if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:
+            kept.append((b, idx))
+            count[b] = count.get(b, 0) + 1
+    return kept
+
+
+def release_shape_chamfer(pred, gt, part_pcs, valid, max_parts=20, padded_to=None):
+    """SCD and L_s as B-DGL's get_shape_cd_loss computes them: the mean over all max_parts x N points with
+    only the query side masked, so a shape of n < max_parts parts has padded points at the origin
+    among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
+    (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P). -> [B].
+    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
+    B, P, N, _ = part_pcs.shape
+    n, dt = valid.sum(1), part_pcs.dtype
+    whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
+                                         onp.zeros((B, 1, 3), dt)], 1)           # [B, P*N + 1, 3]: the origin last
+    query = onp.concatenate([onp.repeat(valid, N, 1), onp.zeros((B, 1), dt)], 1)
+    near = onp.concatenate([onp.repeat(valid, N, 1), (n < (padded_to or max_parts))[:, None].astype(dt)], 1)
+    x, y = whole(pred), whole(gt)
+    to_y, to_x = nearest_valid(getval(x).astype("float64"), getval(y).astype("float64"), near, near)
+    return (one_way_chamfer(x, y, query, to_y) + one_way_chamfer(y, x, query, to_x)) * n / max_parts
+
+
+def release_contact_counts(pred, contact_points, valid, tau=0.01):
+    """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
+    B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
+    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
+    return contact_counts(pred, contact_points, valid, tau, mirrors)
+
+
+def release_truth(poses, batch, config):
+    """The release test's matching (release_groups), which permutes the ground truth in place: sample s starts
+    from sample s - 1's permuted one. poses [S, B, P, 7] -> [S B, P, 7]."""
+    gts, seen = [batch["part_poses"]], {**batch, "groups": release_groups(batch)}
+    for pose in poses:
+        gts.append(match_equivalent_parts(pose, gts[-1], seen, config.match_points))
+    return onp.concatenate(gts[1:])
+
+
+def best_kept_per_batch(kept, batch_size):
+    """The release test's quirk: CA's best sample chosen per batch of batch_size shapes, not per shape.
+    kept [S, B] -> [B]."""
+    chunks = [slice(k, k + batch_size) for k in range(0, kept.shape[1], batch_size)]
+    return onp.concatenate([kept[onp.argmax(kept[:, c].sum(1)), c] for c in chunks])
+
+
+# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
+# ships none): batches of 4, drop_last (so SCD's mean is its mean of batch means), pooled PA, per-metric best
+# of E, mirrored contacts.
+SCORING["release"] = {"batch_size": 4, "drop_last": True, "truth": release_truth, "pooled_pa": True,
+                      "scd": lambda pred, gt, pcs, valid, c: release_shape_chamfer(pred, gt, pcs, valid, c.max_parts),
+                      "contacts": release_contact_counts, "best_kept": best_kept_per_batch}
 
 
 def share_release_modules(params):
@@ -1670,7 +1753,7 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
-        return graph_message(p, v, pose, valid, t)
+        return graph_message(p, v, pose, valid, t)[0]
     same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
     off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
     pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
@@ -1687,22 +1770,23 @@ def table2_iterations(params, batch, config, z):
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = z if config.noise_in_decoder else None             # to f_pose: z [B, P, Z], "part-wise randomness"
     h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
-    h1 = np.roll(h1, config.hidden_dim - z.shape[-1], axis=1) if "0_z" in rel else h1      # [0; z]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
     shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
+    if "gru_dropout" in batch:                # one mask [T, P, 2F] per noise sample, shared by its shapes
+        dropout = onp.repeat(onp.stack(batch["gru_dropout"]), len(z) // len(batch["gru_dropout"]), axis=0)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
-        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
+        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)[0]
              ) if graph_first else 0 * v
-        r = np.concatenate([m, v] if "m_v" in rel else [v, m], axis=-1)             # [B, P, 2F]
-        r = r * batch["gru_dropout"][:, t] if "gru_dropout" in batch else r         # training only
+        r = np.concatenate([v, m], axis=-1)                                         # [B, P, 2F]
+        r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
         a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
-            v = graph_message(p, v, pose, valid, t)
+            v = graph_message(p, v, pose, valid, t)[0]
         pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
@@ -1789,6 +1873,18 @@ def forward_lstm(params, batch, config, z):
         states.append(s)
     code = linear(params["code"][1], linear(params["code"][0], np.stack(states, 1)))   # [B, P, F]
     return [pose_head(params["f_pose"], code)]
+
+
+def mean_pose_baseline(train_shapes, batch):
+    """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
+    mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
+    P = batch["part_pcs"].shape[1]
+    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
+    poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
+    seen = ~onp.isnan(poses[..., 0])
+    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
+    mean[:, 3:] = quat_normalize(mean[:, 3:])
+    return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
 
 VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,
@@ -1895,14 +1991,14 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
     sample_metrics, arrays [E, B]}; with loss, "paper" also holds each sample's Eq. 11 term."""
     rng, out = onp.random.default_rng(seed), []
     for k in range(0, len(shapes), batch_size):
-        batch = make_batch([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order,
-                           seed + k, config.max_parts, config.dtype)
+        batch = make_batch(in_order([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order, seed + k),
+                           config.max_parts, config.dtype)
         z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
-        poses = forward(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
+        poses = config.network(params, tiled, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
         final = poses[-1].reshape((samples, -1) + poses[-1].shape[1:])     # [E, B, P, 7]
         out.append({p: sample_metrics(final, batch, p, config) for p in PROTOCOLS})
         if loss:
-            lt, lr, ls = assembly_losses(poses, tiled, config)
+            lt, lr, ls = config.losses(poses, tiled, samples)
             loss_e = config.w_trans * lt + config.w_rot * lr + config.w_shape * ls          # [E x B]
             out[-1]["paper"]["loss"] = loss_e.reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
@@ -1916,7 +2012,7 @@ def run_cell(job):
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0 = time.time()
-    params, _ = train(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
+    params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
                       seed, order, log_every=10 ** 9)
     t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
@@ -2395,30 +2491,11 @@ def max_pool_vjp(ans, x):
 defvjp(max_pool, max_pool_vjp)
 
 
-@primitive
-def dense(W, b, x):
-    """linear's x @ W + b as one primitive: x [..., n_in] -> [..., n_out]."""
-    return (onp.matmul(x.reshape(-1, x.shape[-1]), W) + b).reshape(x.shape[:-1] + (-1,))
-
-
-def dense_vjp(argnums, ans, args, kwargs):
-    """x^T g, g summed over rows, g W^T, each only when asked for (x is often the data)."""
-    W, b, x = args
-    x2 = x.reshape(-1, x.shape[-1])
-
-    def vjp(g):
-        g2 = g.reshape(-1, g.shape[-1]).astype(ans.dtype, copy=False)
-        grads = (lambda: onp.matmul(x2.T, g2), lambda: g2.sum(0), lambda: onp.matmul(g2, W.T).reshape(x.shape))
-        return tuple(grads[k]() for k in argnums)
-    return vjp
-
-
-defvjp_argnums(dense, dense_vjp)
-
-
 def dense_max(p, x):
     """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of each channel found
-    untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced."""
+    untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced.
+    It is what keeps the paper-size step under 5 GB: bench_paper_step (B=16, P=20, N=1000) peaked at 1361 MB
+    with it, 5059 MB with the plain max_pool(relu(linear(p, x))) (tested equal to it)."""
     N, D = x.shape[-2:]
     flat = np.reshape(x, (-1, D))                              # [K N, D]
     rows = argmax_points(getval(flat).reshape(-1, N, D), getval(p["W"]))   # [K, C]
@@ -2427,7 +2504,7 @@ def dense_max(p, x):
 
 @primitive
 def dense_at(W, b, x, rows):
-    """Channel c of dense(W, b, x) at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
+    """Channel c of x W + b at row rows[k, c] only: x [M, D], rows [K, C] -> [K, C]."""
     return onp.einsum("kcd,dc->kc", x[rows], W) + b
 
 
@@ -2455,6 +2532,39 @@ def argmax_points(x, W, block=1 << 24):
     step = max(1, block // (N * W.shape[1]))
     idx = [onp.argmax(onp.matmul(W.T, x[s:s + step].swapaxes(1, 2)), axis=-1) for s in range(0, K, step)]
     return onp.concatenate(idx) + N * onp.arange(K)[:, None]
+
+
+def nearest_valid(x, y, x_valid, y_valid):
+    """Both directions' nearest valid points in the same pair: raw x [K, N, 3], y [K, M, 3] and masks ->
+    flat rows of y.reshape(-1, 3) nearest to each point of x [K, N], of x.reshape(-1, 3) to y [K, M] (0: padding).
+    One cKDTree holds every valid point, in 2K regions along the x axis: y of pair k shifted by k * 8R,
+    x of pair k by (K + k) * 8R, R bounding every coordinate; x's queries go to region k, y's to K + k.
+    A pair spans at most 2 sqrt(3) R < 8R - 2R, so each nearest point is in the query's region."""
+    if not (onp.isfinite(x).all() and onp.isfinite(y).all()):
+        raise FloatingPointError("chamfer: points are NaN or inf")
+    K, N = x.shape[:2]
+    shift = onp.zeros((2 * K, 1, 3))
+    shift[:, 0, 0] = onp.arange(2 * K) * 8.0 * (max(onp.abs(x).max(), onp.abs(y).max()) + 1.0)
+    flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
+    keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
+    tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
+    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                      workers=-1 if len(keep) > 50000 else 1)
+    rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
+    rows[keep] = keep[j]                                       # into [x rows; y rows]
+    return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
+
+
+def nearest_valid_loop(x, y, x_valid, y_valid):
+    """nearest_valid written plainly: one cKDTree per pair and direction, in a Python loop (tested equal)."""
+    K, N, M = x.shape[0], x.shape[1], y.shape[1]
+    to_y, to_x = onp.zeros((K, N), int), onp.zeros((K, M), int)
+    for k in range(K):
+        xs, ys = onp.flatnonzero(x_valid[k]), onp.flatnonzero(y_valid[k])
+        if len(xs):
+            to_y[k, xs] = k * M + ys[cKDTree(y[k, ys]).query(x[k, xs])[1]]
+            to_x[k, ys] = k * N + xs[cKDTree(x[k, xs]).query(y[k, ys])[1]]
+    return to_y, to_x
 
 
 def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
@@ -2546,7 +2656,7 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all their points."""
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    poses = forward(params, batch, config, z)
+    poses = config.network(params, batch, z)
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
     shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
@@ -2595,22 +2705,11 @@ def class_names(category, part_ids):
     return [names.get(int(k), f"class {int(k)}") for k in part_ids]
 
 
-def walk(params, batch, config, z):
-    """forward() one equation at a time (RGL-NET as in the paper), keeping what each makes:
-    (v(0), h_1, one dict per iteration t of its inputs v, T and its e, f, w, m, r, a, b, v_new, T_new)."""
-    valid, v0 = batch["part_valids"], pointnet(params["pointnet"], batch["part_pcs"])
-    h1, v, pose, its = initial_hidden(z, config.hidden_dim), v0, identity_pose(v0.shape[:2], config.dtype), []
-    for t, p in enumerate(params["iters"]):
-        s = {"v": v, "T": pose, "e": edge_messages(p["f_edge"], v)}                      # Eq. 1
-        s["f"] = pose_features(p["f_feat"], pose) if t else None
-        s["w"] = relation_weights(p["f_rel"], s["f"]) if t else onp.ones(s["e"].shape[:3])  # Eq. 3
-        s["m"] = aggregate_messages(s["e"], s["w"], valid)                               # Eq. 2
-        s["r"] = np.concatenate([v, s["m"]], axis=-1)
-        s["a"], s["b"] = progressive_encoder(p, s["r"], valid, h1)                       # Eqs. 5-8
-        v = s["v_new"] = f_concat(p["f_concat"], s["a"], s["b"])                         # Eq. 9
-        pose = s["T_new"] = pose_decoder(p["f_pose"], v, v0, pose, batch["instance_onehot"])  # Eq. 10
-        its.append(s)
-    return v0, h1, its
+def traced(params, batch, config, z):
+    """forward's iterations with what each made (forward's trace), and h_1 (Eq. 4)."""
+    its = []
+    forward(params, batch, config, z, its)
+    return initial_hidden(z, config.hidden_dim), its
 
 
 def contact_pairs(pred, batch):
@@ -2635,8 +2734,8 @@ def explain_lines(params, batch, config, zs, names):
     def listing(label, items):                                             # label then the items, wrapped
         text = f"{label}{', '.join(i.replace(' ', '~') for i in items) or 'none'}"
         return [s.replace("~", " ") for s in textwrap.wrap(text, 96, subsequent_indent="  ")]
-    v0, h1, its = walk(params, batch, config, zs[0])
-    first, last, n = its[0], its[-1], len(names)
+    h1, its = traced(params, batch, config, zs[0])
+    first, last, n, v0 = its[0], its[-1], len(names), its[0]["v"]
     pcs, valid, poses = batch["part_pcs"], batch["part_valids"], [s["T_new"] for s in its]
     bump = onp.eye(first["r"].shape[1])[n - 1][:, None]                                # 1 on r_P's entries
     a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
@@ -2662,7 +2761,8 @@ def explain_lines(params, batch, config, zs, names):
         ("Eq. 2", "m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6)", "aggregate_messages",
          [sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1"]),
         ("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights",
-         [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["f"]) + " -> "
+         [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["T"][..., :1] * onp.ones(
+             config.feat_widths[-1])) + " -> "
           + sym("w_ij", "B, P, P", last["w"])]
          + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j)),
         ("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden",
@@ -2709,7 +2809,7 @@ def plot_weights(path, params, shape, config, category, seed=0):
     """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
     batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    ws = [s["w"] for s in walk(params, batch, config, z)[2][1:]]                # t = 1, 2
+    ws = [s["w"] for s in traced(params, batch, config, z)[1][1:]]              # t = 1, 2
     labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
@@ -2749,7 +2849,7 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
     sums, rng = {}, onp.random.default_rng(seed)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        w = onp.stack([s["w"] for s in walk(params, batch, config, sample_noise(rng, config, 1, batch)[0])[2][1:]])
+        w = onp.stack([s["w"] for s in traced(params, batch, config, sample_noise(rng, config, 1, batch)[0])[1][1:]])
         ids, valid = batch["part_ids"], batch["part_valids"]
         pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
         cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
@@ -2778,7 +2878,8 @@ def cmd_explain(args):
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
     print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
-                     f"C={c.feat_widths[-1]} S={c.mon}; code's t = 0..{c.n_iters - 1} is the paper's 1..{c.n_iters}"]
+                     f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), "
+                     "as the paper's t"]
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 
@@ -2819,7 +2920,8 @@ def cmd_train(args):
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
+    params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume,
+                                   save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "

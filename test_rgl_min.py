@@ -37,7 +37,7 @@ MICRO = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=
 # README row naming that number must contain).
 EQUATIONS = {
     1: ("e_ij = f_edge([v_i; v_j])", r"f_edge|e_ij|edge"),
-    2: ("m_i = sum_j w_ij e_ij / (sum_j w_ij + 1e-6), the attention-weighted message", r"m_i|message"),
+    2: ("m_i = sum_j w_ij e_ij / sum_j w_ij, the attention-weighted message", r"m_i|message"),
     3: ("w_ij = f_rel(f_feat(T_i), f_feat(T_j)); w(0) = 1 at the first iteration",
         r"w_ij|f_rel|f_feat|relation|pose feature"),
     4: ("h_1 = g_N = [z; 0]", r"\[z; 0\]|h_1|initial hidden"),
@@ -339,12 +339,12 @@ def test_graph_message_weights_are_one_at_the_first_iteration():
     v, valid = rng.normal(size=(2, 4, MICRO.feat_dim)), onp.array([[1, 1, 1, 1], [1, 1, 1, 0.]])
     pose = onp.concatenate([rng.normal(size=(2, 4, 3)), random_quat(rng, (2, 4))], -1)
     e0 = R.edge_messages(params[0]["f_edge"], v)
-    m0 = R.graph_message(params[0], v, pose, valid, 0)
+    m0 = R.graph_message(params[0], v, pose, valid, 0)[0]
     onp.testing.assert_allclose(m0, R.aggregate_messages(e0, onp.ones((2, 4, 4)), valid), atol=1e-12)
-    onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0), m0, atol=1e-12)
+    onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0)[0], m0, atol=1e-12)
     w1 = R.relation_weights(params[1]["f_rel"], R.pose_features(params[1]["f_feat"], pose))
     e1 = R.edge_messages(params[1]["f_edge"], v)
-    m1 = R.graph_message(params[1], v, pose, valid, 1)               # t > 0: Eq. 3's weights
+    m1 = R.graph_message(params[1], v, pose, valid, 1)[0]               # t > 0: Eq. 3's weights
     onp.testing.assert_allclose(m1, R.aggregate_messages(e1, w1, valid), atol=1e-12)
     assert differs(m1, R.aggregate_messages(e1, onp.ones((2, 4, 4)), valid))
 
@@ -539,11 +539,13 @@ def test_iteration_is_message_encoder_concat_decoder():
     it, valid = params["iters"][1], batch["part_valids"]
     v0, v = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
     pose, h1 = batch["part_poses"], rng.normal(size=(2, MICRO.hidden_dim))
-    m = R.graph_message(it, v, pose, valid, 1)
+    m = R.graph_message(it, v, pose, valid, 1)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v, m], -1), valid, h1)   # r_i = [v_i; m_i]
     v_new = R.f_concat(it["f_concat"], a, b)
     want = R.pose_decoder(it["f_pose"], v_new, v0, pose, batch["instance_onehot"])
-    got_v, got_pose = R.iteration(it, v, v0, pose, h1, batch, 1)
+    got_v, got_pose, made = R.iteration(it, v, v0, pose, h1, batch, 1)
+    onp.testing.assert_allclose(made["m"], m, atol=1e-12)
+    onp.testing.assert_allclose(made["a"], a, atol=1e-12)
     onp.testing.assert_allclose(got_v, v_new, atol=1e-12)
     onp.testing.assert_allclose(got_pose, want, atol=1e-12)
 
@@ -558,7 +560,7 @@ def test_z_is_drawn_once_and_reused_by_every_iteration():
     def loop(zs):
         v, pose, out = v0, R.identity_pose((2, 3)), []
         for t in range(MICRO.n_iters):
-            v, pose = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
+            v, pose, _ = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
             out.append(pose)
         return out
     got = R.forward(params, batch, MICRO, z)
@@ -714,6 +716,16 @@ def test_chamfer_reference_equals_the_tree_chamfer_with_masks():
     for f in (R.chamfer, R.chamfer_reference):
         with pytest.raises(ValueError, match="valid points on one side only"):
             f(x, y, xv, yv)
+
+
+def test_nearest_valid_in_one_tree_equals_one_tree_per_pair():
+    rng = onp.random.default_rng(27)
+    x, y = rng.normal(size=(5, 11, 3)) * 40, rng.normal(size=(5, 7, 3))   # far-apart scales: the regions must hold
+    xv, yv = (rng.uniform(size=(5, 11)) < 0.7) * 1.0, (rng.uniform(size=(5, 7)) < 0.7) * 1.0
+    xv[:, 0] = yv[:, 0] = 1
+    xv[3] = yv[3] = 0                                                 # a pair with no valid point at all
+    for fast, plain in zip(R.nearest_valid(x, y, xv, yv), R.nearest_valid_loop(x, y, xv, yv)):
+        onp.testing.assert_array_equal(fast, plain)
 
 
 def test_chamfer_zero_symmetric_and_masked():
@@ -936,10 +948,10 @@ def test_release_contact_counts_try_the_mirror_candidates():
 def test_shape_chamfer_and_the_release_scaling():
     pcs, gt, contacts, valid = two_parts()
     pred = gt + [0.1, 0, 0, 0, 0, 0, 0]
-    scd = R.shape_chamfer(pred, gt, pcs, valid)
+    scd = R.shape_loss(pred, gt, pcs, valid)
     want = chamfer_loop(R.transform(pred[0], pcs[0]).reshape(-1, 3), R.transform(gt[0], pcs[0]).reshape(-1, 3))
     onp.testing.assert_allclose(scd[0], want, atol=1e-12)
-    scd_r = R.shape_chamfer(pred, gt, pcs, valid, "release", max_parts=20)
+    scd_r = R.release_shape_chamfer(pred, gt, pcs, valid, max_parts=20)
     onp.testing.assert_allclose(scd_r, scd * valid.sum(1) / 20)
 
 
@@ -1092,7 +1104,7 @@ def test_ground_truth_scores_full_marks(data_dir):
     kept, pairs = R.contact_counts(gt, b["contact_points"], valid)
     assert onp.all(kept == pairs) and pairs.min() > 0
     onp.testing.assert_array_equal(R.connectivity_accuracy(gt, b["contact_points"], valid), 1)
-    assert onp.all(R.shape_chamfer(gt, gt, pcs, valid) == 0)
+    assert onp.all(R.shape_loss(gt, gt, pcs, valid) == 0)
 
 
 def test_synthetic_shapes_vary_and_the_mean_pose_predictor_fails():
@@ -1294,32 +1306,32 @@ MICRO_TRAIN = dataclasses.replace(MICRO, max_parts=20, batch_size=4, mon=2, step
 
 
 def test_thirty_steps_lower_the_loss(micro_data, tmp_path):
-    _, history = R.train(MICRO_TRAIN, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(MICRO_TRAIN, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert len(losses) == 30 and losses[-10:].mean() < 0.8 * losses[:10].mean()
 
 
 def test_checkpoint_round_trip_and_interrupted_resume(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=8)
-    whole, _ = R.train(config, micro_data, [], tmp_path / "a", seed=1, log_every=100)
+    whole, _ = R.run_training(config, micro_data, [], tmp_path / "a", seed=1, log_every=100)
 
     def stop(step):
         if step == 5:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, [], tmp_path / "b", seed=1, on_step=stop, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=1, on_step=stop, log_every=100)
     params, opt, _, saved, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 5 and saved == config and len(history["train"]) == 5
-    resumed, _ = R.train(config, micro_data, [], tmp_path / "b", seed=1, resume=True, log_every=100)
+    resumed, _ = R.run_training(config, micro_data, [], tmp_path / "b", seed=1, resume=True, log_every=100)
     for a, b in zip(R.flatten(whole)[0], R.flatten(resumed)[0]):
         assert a == b
     with pytest.raises(R.DataError, match="hidden_dim"):
-        R.train(dataclasses.replace(config, hidden_dim=9), micro_data, [], tmp_path / "b", resume=True)
+        R.run_training(dataclasses.replace(config, hidden_dim=9), micro_data, [], tmp_path / "b", resume=True)
 
 
 def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(micro_data, tmp_path, monkeypatch):
     config = dataclasses.replace(MICRO_TRAIN, steps=6)
-    whole, _ = R.train(config, micro_data, [], tmp_path / "a", seed=2, log_every=100)
+    whole, _ = R.run_training(config, micro_data, [], tmp_path / "a", seed=2, log_every=100)
     calls, real = [], R.mon_loss
 
     def interrupted(*args, **kw):
@@ -1329,13 +1341,13 @@ def test_ctrl_c_in_the_middle_of_a_step_resumes_exactly(micro_data, tmp_path, mo
         return real(*args, **kw)
     monkeypatch.setattr(R, "mon_loss", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, [], tmp_path / "b", seed=2, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=2, log_every=100)
     monkeypatch.setattr(R, "mon_loss", real)
     assert R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")[1]["step"] == 3
-    resumed, _ = R.train(config, micro_data, [], tmp_path / "b", seed=2, resume=True, log_every=100)
+    resumed, _ = R.run_training(config, micro_data, [], tmp_path / "b", seed=2, resume=True, log_every=100)
     onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
     with pytest.raises(R.DataError, match="seed"):
-        R.train(config, micro_data, [], tmp_path / "b", seed=3, resume=True, log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", seed=3, resume=True, log_every=100)
 
 
 def test_metrics_match_equivalent_parts_first(small_batch):
@@ -1350,7 +1362,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
     with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
-        R.train(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
+        R.run_training(MICRO_TRAIN, bad, [], tmp_path, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 0
 
 
@@ -1395,23 +1407,23 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     batch = random_batch(rng, config, [3, 2])
     batch["geo_part_ids"] = onp.array([[0, 1, 1], [0, 0, -1]])
     z = R.sample_noise(rng, config, 1, batch)[0]
-    poses = R.forward(params, batch, config, z)
+    poses = config.network(params, batch, z)
     assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
     assert all(p.shape == (2, 3, 7) for p in poses)
     # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
     # so finite differences and the gradient agree only on its first iteration's poses;
     # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
     last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
-    rev_check(lambda params: R.forward(params, batch, config, z)[last][:, :parts], params)
+    rev_check(lambda params: config.network(params, batch, z)[last][:, :parts], params)
     alone = part_of(batch, slice(1, None), slice(0, 2))
-    onp.testing.assert_allclose(R.forward(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
+    onp.testing.assert_allclose(config.network(params, alone, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
 
 @pytest.mark.parametrize("name", VARIANTS)
 def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, part_noise_dim=2, **VARIANTS[name])
-    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
 
@@ -1440,7 +1452,7 @@ def moved(params, *keys, edit=None):
 
 
 def run(params, batch, config, z):
-    return onp.stack(R.forward(params, batch, config, z))            # [T, B, P, 7]
+    return onp.stack(config.network(params, batch, z))            # [T, B, P, 7]
 
 
 def last_states(a, b, valid):
@@ -1476,7 +1488,7 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
     onp.testing.assert_allclose(h_last, h_last2, atol=1e-12)             # but not the GRU
     it, valid = params["iters"][0], batch["part_valids"]
     v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
-    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)
+    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
     for got, want in zip(h_last, last_states(a, b, valid)):
         onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
@@ -1487,17 +1499,17 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
 
 def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
     config, params, batch, z = variant(hidden_from_previous=True)
-    got = R.forward(params, batch, config, z)
-    complete = R.forward(params, batch, MICRO, z)
+    got = config.network(params, batch, z)
+    complete = MICRO.network(params, batch, z)
     onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
     assert differs(got[1], complete[1])
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
     h1 = R.initial_hidden(z, config.hidden_dim)
-    m = R.graph_message(it, v0, T0, valid, 0)
+    m = R.graph_message(it, v0, T0, valid, 0)[0]
     a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
-    v1, T1 = R.iteration(it, v0, v0, T0, h1, batch, 0)
-    _, T2 = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
+    v1, T1, _ = R.iteration(it, v0, v0, T0, h1, batch, 0)
+    _, T2, _ = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
     onp.testing.assert_allclose(got[1], T2, atol=1e-12)
 
 
@@ -1517,7 +1529,7 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
     a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
-    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)   # our reading
+    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)[0]   # our reading
     want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
     onp.testing.assert_allclose(base[0], want, atol=1e-12)
 
@@ -1525,7 +1537,7 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
 def test_table2_iterations_without_a_switch_is_forward():
     config, params, batch, z = variant()
     poses, h_last = R.table2_iterations(params, batch, config, z)
-    for a, b in zip(poses, R.forward(params, batch, config, z)):
+    for a, b in zip(poses, config.network(params, batch, z)):
         onp.testing.assert_array_equal(a, b)
     assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
 
@@ -1542,9 +1554,9 @@ def permuted(batch, z, model, seed=42):
 @pytest.mark.parametrize("model", ["dgl", "rgl"])
 def test_only_rgl_depends_on_the_order_of_the_parts(model):
     config, params, batch, z = variant(model=model)
-    poses = R.forward(params, batch, config, z)[-1]
+    poses = config.network(params, batch, z)[-1]
     shuffled, z2, order = permuted(batch, z, model)
-    got = R.forward(params, shuffled, config, z2)[-1]
+    got = config.network(params, shuffled, z2)[-1]
     want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
     if model == "rgl":
         assert differs(got, want)                                        # the GRU reads a sequence
@@ -1554,16 +1566,16 @@ def test_only_rgl_depends_on_the_order_of_the_parts(model):
 
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
-    poses = R.forward(params, batch, config, z)[0]
+    poses = config.network(params, batch, z)[0]
     later = {k: batch[k].copy() for k in NET_KEYS}
     later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
-    assert differs(R.forward(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
+    assert differs(config.network(params, later, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
     mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
     for d in ("gru_fwd", "gru_bwd"):
         mute[d] = {k: 0 * v for k, v in mute[d].items()}
     second = {k: batch[k].copy() for k in NET_KEYS}
     second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
-    a, b = (R.forward(mute, x, config, z)[0][0] for x in (batch, second))
+    a, b = (config.network(mute, x, z)[0][0] for x in (batch, second))
     onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
     assert differs(a[2], b[2]) and differs(a[3], b[3])
 
@@ -1594,7 +1606,7 @@ def test_float32_end_to_end():
     config = R.Config.tiny()
     batch = R.bench_batch(config, 2, 5, config.n_points)
     params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    assert all(p.dtype == onp.float32 for p in R.forward(params, batch, config, z[0]))
+    assert all(p.dtype == onp.float32 for p in config.network(params, batch, z[0]))
     loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
 
@@ -1637,7 +1649,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert "UNTRAINED" in out
     check_explained(out, data_dir, R.Config.tiny())
     config = dataclasses.replace(MICRO_TRAIN, steps=3)
-    R.train(config, micro_data, [], tmp_path, log_every=100)
+    R.run_training(config, micro_data, [], tmp_path, log_every=100)
     capsys.readouterr()
     assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
                    "--shape", str(micro_data[0]["shape_id"])]) == 0
@@ -1659,12 +1671,12 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert capsys.readouterr().err.startswith("error: --ckpt")
 
 
-def test_walk_is_forward(small_batch):
+def test_forward_trace_is_forward(small_batch):
     config = R.Config.tiny()
     params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
     batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
-    _, _, its = R.walk(params, batch, config, z)
-    for s, want in zip(its, R.forward(params, batch, config, z)):
+    _, its = R.traced(params, batch, config, z)
+    for s, want in zip(its, config.network(params, batch, z)):
         onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
 
 
@@ -1675,7 +1687,7 @@ def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
     sums, rng = {}, onp.random.default_rng(5)
     for k in range(0, len(shapes), 2):
         batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
-        its = R.walk(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[2]
+        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
         for b, s in enumerate(shapes[k:k + 2]):
             names = R.class_names("Chair", s["part_ids"])
             for i in range(len(names)):
@@ -1776,7 +1788,7 @@ def test_crash_and_bomb_files_are_refused_quickly_and_skipped(data_dir, tmp_path
 def micro_run(tmp_path_factory, micro_data):
     """A finished 2-step MICRO run: its folder (checkpoint.npz, config.json)."""
     out = tmp_path_factory.mktemp("micro_run")
-    R.train(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
+    R.run_training(dataclasses.replace(MICRO_TRAIN, steps=2), micro_data, [], out, log_every=100)
     return out
 
 
@@ -1818,7 +1830,7 @@ def write(path, fn):
     real(path, fn)
 R.atomic_write = write
 try:
-    R.train(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
+    R.run_training(config, shapes, [], {str(tmp_path)!r}, save_every=3, log_every=100)
 except KeyboardInterrupt:
     _, opt, _, _, history = R.load_checkpoint({str(tmp_path / "checkpoint.npz")!r})
     print("stopped", opt["step"], len(history["train"]))
@@ -1852,14 +1864,14 @@ def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
         if step == 5:
             raise SystemExit("killed")                        # no handler runs, as on kill -9
     with pytest.raises(SystemExit):
-        R.train(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
+        R.run_training(dataclasses.replace(MICRO_TRAIN, steps=6), micro_data, [], tmp_path, save_every=2,
                 on_step=killed, log_every=100)
     assert R.load_checkpoint(tmp_path / "checkpoint.npz")[1]["step"] == 4
 
 
 def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, monkeypatch):
     config, val = dataclasses.replace(MICRO_TRAIN, steps=4), micro_data[:2]
-    whole, whole_history = R.train(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
+    whole, whole_history = R.run_training(config, micro_data, val, tmp_path / "a", val_every=2, log_every=100)
     real = R.validate
 
     def interrupted(*args):
@@ -1867,10 +1879,10 @@ def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, mon
         raise KeyboardInterrupt
     monkeypatch.setattr(R, "validate", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        R.train(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
+        R.run_training(config, micro_data, val, tmp_path / "b", val_every=2, log_every=100)
     _, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 2 and history["val"] == [] and len(history["train"]) == 2
-    resumed, resumed_history = R.train(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
+    resumed, resumed_history = R.run_training(config, micro_data, val, tmp_path / "b", resume=True, val_every=2,
                                        log_every=100)
     onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
     assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
@@ -1888,7 +1900,7 @@ def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, 
 
 def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(micro_data, tmp_path, monkeypatch):
     config = dataclasses.replace(MICRO_TRAIN, steps=6)
-    two, _ = R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
+    two, _ = R.run_training(dataclasses.replace(config, steps=2), micro_data, [], tmp_path / "a", log_every=100)
     calls, real = [], R.value_and_grad
 
     def overflowing(f):
@@ -1901,7 +1913,7 @@ def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(mic
     monkeypatch.setattr(R, "value_and_grad", overflowing)
     with pytest.raises(FloatingPointError, match=r"step 4: the gradient went non-finite \(loss 1.7e\+37\); "
                                                  r".*checkpoint.npz holds the parameters after step 2,"):
-        R.train(config, micro_data, [], tmp_path / "b", log_every=100)
+        R.run_training(config, micro_data, [], tmp_path / "b", log_every=100)
     params, opt, _, _, history = R.load_checkpoint(tmp_path / "b" / "checkpoint.npz")
     assert opt["step"] == 2 and [row[0] for row in history["train"]] == [1, 2]
     onp.testing.assert_array_equal(R.flatten(params)[0], R.flatten(two)[0])
@@ -1910,9 +1922,9 @@ def test_after_a_non_finite_gradient_the_checkpoint_holds_the_weights_before(mic
 def test_a_resume_with_another_blas_thread_count_warns(micro_data, tmp_path, monkeypatch, capsys):
     config = dataclasses.replace(MICRO_TRAIN, steps=1)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "1")
-    R.train(config, micro_data, [], tmp_path, log_every=100)
+    R.run_training(config, micro_data, [], tmp_path, log_every=100)
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")
-    R.train(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
+    R.run_training(dataclasses.replace(config, steps=2), micro_data, [], tmp_path, resume=True, log_every=100)
     assert ("was written with 1 BLAS threads (OPENBLAS_NUM_THREADS), this run has 2 (OPENBLAS_NUM_THREADS)"
             in capsys.readouterr().out)
 
@@ -2013,7 +2025,7 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
 
 
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):
-    _, history = R.train(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
+    _, history = R.run_training(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
                         r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
@@ -2029,7 +2041,7 @@ def test_noise_in_decoder_is_part_wise():
     params = R.init_params(config, 0)
     swapped = z[0].copy()
     swapped[0, 1] = z[0, 0, 2]                                    # change only part 1's noise
-    before, after = (R.forward(params, batch, config, zz)[0] for zz in (z[0], swapped))
+    before, after = (config.network(params, batch, zz)[0] for zz in (z[0], swapped))
     assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
     onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not
 
@@ -2039,7 +2051,7 @@ def test_b_global_as_released_sees_only_the_union_of_the_points():
     batch = random_batch(onp.random.default_rng(32), config, [3, 2])
     params, z = R.init_params(config, 0), onp.random.default_rng(33).normal(size=(2, 2))
     swapped = {**batch, "part_pcs": batch["part_pcs"][:, [1, 0, 2]]}   # the same points, parts reordered
-    (poses,), (again,) = R.forward(params, batch, config, z), R.forward(params, swapped, config, z)
+    (poses,), (again,) = config.network(params, batch, z), config.network(params, swapped, z)
     onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
     assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose
 
@@ -2102,7 +2114,7 @@ def recorded(monkeypatch, name):
 def test_table2_iterations_with_every_switch_off_is_forward():
     batch, params = release_batch(), R.init_params(RELEASE, 0)
     z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch)[0]
-    for a, b in zip(R.forward(params, batch, RELEASE, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
+    for a, b in zip(RELEASE.network(params, batch, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
         onp.testing.assert_allclose(a, b, atol=1e-14)
     with pytest.raises(ValueError, match="release switches"):
         R.Config(release=("nope",))
@@ -2117,21 +2129,23 @@ def test_release_shares_f_feat_and_f_concat():
         it["f_concat"] = params["f_concat"]
     paper["iters"][2]["f_feat"] = params["f_feat"]
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    for a, b in zip(R.forward(params, batch, config, z), R.forward(paper, batch, RELEASE, z)):
+    for a, b in zip(config.network(params, batch, z), RELEASE.network(paper, batch, z)):
         onp.testing.assert_allclose(a, b, atol=1e-14)
-    assert onp.abs(R.forward(R.init_params(RELEASE, 0), batch, RELEASE, z)[-1] - R.forward(paper, batch, RELEASE, z)[-1]).max() > 1e-6
+    assert onp.abs(RELEASE.network(R.init_params(RELEASE, 0), batch, z)[-1] - RELEASE.network(paper, batch, z)[-1]).max() > 1e-6
 
 
-def test_release_gru_input_hidden_start_pose_and_instance_label(monkeypatch):
-    config = dataclasses.replace(RELEASE, release=("m_v", "0_z", "T0_zero", "matching"))
+def test_release_start_pose_and_instance_label(monkeypatch):
+    # (The release's [m_i; v_i] GRU input and [0; z] hidden start are not switches: they permute the rows of
+    # weights drawn i.i.d., so they cannot change the distribution of any result.)
+    config = dataclasses.replace(RELEASE, release=("T0_zero", "matching"))
     batch, params = release_batch(), R.init_params(config, 0)
     gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_decoder")
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    R.forward(params, batch, config, z)
+    config.network(params, batch, z)
     _, r, _, h1 = gru[0]
     F, H, Z = config.feat_dim, config.hidden_dim, config.noise_dim
-    onp.testing.assert_allclose(r[..., F:], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [m; v(0)]
-    onp.testing.assert_allclose(h1, onp.concatenate([onp.zeros((2, H - Z)), z], 1))              # [0; z]
+    onp.testing.assert_allclose(r[..., :F], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [v(0); m]
+    onp.testing.assert_allclose(h1, onp.concatenate([z, onp.zeros((2, H - Z))], 1))              # [z; 0]
     _, _, _, start, onehot = decoder[0][:5]
     assert onp.all(start == 0)                                                                    # T(0) = 0
     assert onp.all(onehot[0, 2] == 0) and onp.all(onehot[0, :2].sum(-1) == 1)                   # geo 0: zeros
@@ -2144,9 +2158,9 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     swapped = pose[:, [1, 0, 2]]                   # the poses of the two equivalent parts exchanged
     pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)
     onp.testing.assert_allclose(pooled(pose, 1), pooled(swapped, 1), atol=1e-12)     # pooled: no difference
-    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)
+    plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)[0]
     assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
-    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
+    onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0)[0])  # t = 0
 
 
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):
@@ -2156,13 +2170,13 @@ def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_di
     assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
     assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
     params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": mask}, batch))
-    ones = R.mon_loss(params, {**batch, "gru_dropout": onp.ones_like(mask)}, config, z)
+    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": list(mask)}, batch))
+    ones = R.mon_loss(params, {**batch, "gru_dropout": list(onp.ones_like(mask))}, config, z)
     assert abs(on - off) > 1e-6 and abs(ones - off) < 1e-12
     same = {**batch, "part_pcs": batch["part_pcs"][[0, 0]], "part_valids": batch["part_valids"][[0, 0]],
             "instance_onehot": batch["instance_onehot"][[0, 0]], "geo_part_ids": batch["geo_part_ids"][[0, 0]]}
     zs = onp.repeat(z[:, :1], 2, axis=1)           # two copies of one shape with the same noise
-    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": onp.repeat(mask[:1], 2, 0)}, config, zs[0])
+    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": [mask[0]]}, config, zs[0])
     onp.testing.assert_allclose(poses[-1][0], poses[-1][1], atol=1e-12)   # one mask shared by the batch's shapes
     shapes = R.load_split(data_dir, "Chair", "test", n_points=config.n_points)
     a, b = (R.evaluate(params, shapes, c, 2)["best"] for c in (config, dataclasses.replace(config, release=())))
@@ -2175,16 +2189,16 @@ def test_release_losses_matching_shape_loss_and_min_of_batch_means():
     swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free after matching
     for geo, kept in (([1, 1, 0], 0), ([0, 0, 2], 1e-3)):   # geo class 0 is never matched by the release
         b = {**batch, "geo_part_ids": onp.array([geo, geo])}
-        lt = R.assembly_losses([swapped], b, dataclasses.replace(RELEASE, release=("matching",)))[0]
+        lt = dataclasses.replace(RELEASE, release=("matching",)).losses([swapped], b, 1)[0]
         assert (lt[0] < 1e-12) == (kept == 0) and lt[0] >= kept
-    ls = lambda c: R.assembly_losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, c)[2]
-    want = R.shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, "release", 20, 3)
+    ls = lambda c: c.losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, 1)[2]
+    want = R.release_shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, 20, 3)
     onp.testing.assert_allclose(ls(dataclasses.replace(RELEASE, release=("shape_loss",))), want)
     assert onp.all(want < ls(RELEASE))             # n / 20 of d_c (and the origin can be nearest)
-    rev_check(lambda p: R.shape_chamfer(p, gt, pcs, valid, "release", 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
+    rev_check(lambda p: R.release_shape_chamfer(p, gt, pcs, valid, 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
     config = dataclasses.replace(RELEASE, release=("mon_batch",))
     params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
-    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(R.forward(params, batch, config, z[s]), batch, config)))
+    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(config.network(params, batch, z[s]), batch, config)))
                   for s in range(3)]
     onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
     per = onp.array(per_sample)                                   # [S, B]
@@ -2196,20 +2210,20 @@ def test_release_adam_does_not_clip():
     x, g, config = onp.ones(3), onp.array([30.0, -40.0, 0.0]), dataclasses.replace(RELEASE, weight_decay=1.0)
     state = R.adam_init(x)
     unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
-    onp.testing.assert_allclose(R.adam_step(x, g, state, dataclasses.replace(config, release=("no_clip",)))[0], unclipped)
+    onp.testing.assert_allclose(dataclasses.replace(config, release=("no_clip",)).optimiser_step(x, g, state)[0], unclipped)
     assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
 
 
 def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, release=tuple(R.RELEASE_SWITCHES))
     assert R.run_config(R.parser().parse_args(["train", "--recipe", "release"])).release == tuple(R.RELEASE_SWITCHES)
-    _, history = R.train(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
     batch, params = release_batch(), R.init_params(config, 0)
-    batch["gru_dropout"] = R.release_dropout(onp.random.default_rng(0), config, batch)
+    batch["gru_dropout"] = list(R.release_dropout(onp.random.default_rng(0), config, batch))
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    rev_check(lambda p: R.forward(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)
+    rev_check(lambda p: config.network(p, batch, z)[0], params)   # (pooling stops gradients at t = 1)
 
 
 # ---- issue 11: experiments that can decide
@@ -2279,15 +2293,13 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------- issue 13: performance
-def test_dense_layer_primitives_equal_the_plain_layers():
+def test_fast_primitives_equal_the_plain_layers():
     rng = onp.random.default_rng(13)
     W, b, x = rng.normal(size=(5, 6)), rng.normal(size=6), rng.normal(size=(2, 3, 7, 5))
-    onp.testing.assert_allclose(R.dense(W, b, x), onp.matmul(x, W) + b, atol=1e-12)
     plain = onp.max(onp.maximum(onp.matmul(x, W) + b, 0), axis=-2)          # [2, 3, 6]
     onp.testing.assert_allclose(R.dense_max({"W": W, "b": b}, x), plain, atol=1e-12)
     onp.testing.assert_allclose(R.take_rows(x.reshape(-1, 5), onp.array([[4, 0], [4, 41]])),
                                 x.reshape(-1, 5)[[[4, 0], [4, 41]]], atol=0)
-    rev_check(R.dense, W, b, x)
     rev_check(lambda W, b, x: R.dense_max({"W": W, "b": b}, x), W, b, x)
     rev_check(lambda a: R.take_rows(a, onp.array([[4, 0], [4, 41]])), x.reshape(-1, 5))
     xs = rng.normal(size=(5, 7, 5))

@@ -1664,18 +1664,29 @@ def release_dropout(rng, config, batch):
     return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
 
 
+def class_max(x, batch):
+    """Each part's maximum over its class of equivalent parts (same geo id, valid; a padded part keeps its own):
+    x [B, P, C] -> [B, P, C]."""
+    geo, valid = batch["geo_part_ids"], batch["part_valids"]
+    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0) | onp.eye(len(geo[0]), dtype=bool)
+    return max_pool(np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None])     # max over j of [B, P(i), P(j), C]
+
+
 def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose features
     and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
-    geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
-        return graph_message(p, v, pose, valid, t)
-    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
-    off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
-    pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
-    e = edge_messages(p["f_edge"], pool(getval(v)))                          # Eq. 1 on the pooled v_i
-    w = relation_weights(p[f_rel], pool(pose_features(p["f_feat"], pose)))  # Eq. 3 on the pooled f_i
-    return aggregate_messages(e, w, valid)                                   # Eq. 2
+        return graph_message(p, v, pose, batch["part_valids"], t)
+    e = edge_messages(p["f_edge"], class_max(getval(v), batch))                          # Eq. 1 on the pooled v_i
+    w = relation_weights(p[f_rel], class_max(pose_features(p["f_feat"], pose), batch))  # Eq. 3 on the pooled f_i
+    return aggregate_messages(e, w, batch["part_valids"])                                # Eq. 2
+
+
+def aliased_pool(v, batch, t):
+    """v [B, P, F] as the releases' next reader sees it: at odd iterations the no-gradient pooled write into a
+    copy.copy of v shares v's storage (model_Ours.py :395-397, B-DGL model_dynamic.py :235-237), so the GRU input
+    (model_Ours.py :452; B-DGL's node update, :270) reads each class's maximum while the gradient goes to v itself."""
+    return v + (class_max(getval(v), batch) - getval(v)) if t % 2 else v
 
 
 def table2_iterations(params, batch, config, z):
@@ -1716,25 +1727,29 @@ def last_hidden(a, b, valid):
 
 
 def init_dgl(rng, c):
-    """B-DGL: per iteration f_edge, node MLP([m; v]), f_feat, f_rel, f_rel2 (odd ones), f_pose (noise per part)."""
+    """B-DGL: per iteration f_edge, node MLP([m; v]), f_pose (noise per part); as released (model_dynamic.py
+    :199-204), one f_feat (pose_extractor) for all, one f_rel for the even iterations, one f_rel2 for the odd ones."""
     F, dt, rel = c.feat_dim, c.dtype, (2 * c.feat_widths[-1],) + c.rel_widths + (1,)
     return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
-                       "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
-                       "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
-                      for _ in range(5)]}
+                      for _ in range(5)],
+            "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt), "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt)}
 
 
 def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
-    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
+    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder.
+    As released, f_feat reads T(t) without its gradient (copy.copy, model_dynamic.py :227) and the node update
+    reads the pooled v (aliased_pool). NOTE: there the aliased write also lands in the saved output of the node
+    MLP's last ReLU (by torch's rules, not run here), so that ReLU's gradient mask reads the pooled values; here v's own."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2")        # odd t pooled, with f_rel2
-        v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
+        p = {**it, **{k: params[k] for k in ("f_feat", "f_rel", "f_rel2")}}    # the shared modules
+        m = pooled_graph_message(p, v, getval(pose), batch, t, "f_rel2")        # odd t pooled, with f_rel2
+        v = mlp(it["node"], np.concatenate([m, aliased_pool(v, batch, t)], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)
     return poses
@@ -1744,14 +1759,15 @@ def init_global(rng, c):
     """B-Global: a PointNet over all the shape's points, and an MLP to max_parts pose slots."""
     F, M, dt = c.feat_dim, c.max_parts, c.dtype
     return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths[:-1] + (F,), dt),
-            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, F, F // 2), dt),
-                       "trans": init_linear(rng, F // 2, 3 * M, dt), "quat": init_linear(rng, F // 2, 4 * M, dt)}}
+            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, 2 * F, F), dt),
+                       "trans": init_linear(rng, F, 3 * M, dt), "quat": init_linear(rng, F, 4 * M, dt)}}
 
 
 def forward_global(params, batch, config, z):
     """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
     a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
-    F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose. No per-part features.
+    2F -> F ReLU layers to max_parts x 7 outputs, slot k being part k's pose (released: F = feat_len 128, so
+    256 -> 128). No per-part features.
     NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
@@ -1763,10 +1779,11 @@ def forward_global(params, batch, config, z):
 
 
 def init_lstm(rng, c):
-    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers, f_pose."""
+    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers (2H + 16 -> H -> F; released: the
+    hidden layer 256 = H), f_pose. Its scripts' widths: F = feat_len 128, H = 256 (Baseline-LSTM/train.py :371-372)."""
     F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
     return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
-            "code": init_mlp(rng, (D, F, F), dt), "f_pose": init_pose_head(rng, F, c)}
+            "code": init_mlp(rng, (D, H, F), dt), "f_pose": init_pose_head(rng, F, c)}
 
 
 def forward_lstm(params, batch, config, z):

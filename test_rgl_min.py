@@ -1387,6 +1387,27 @@ def test_only_rgl_depends_on_the_order_of_the_parts(model):
         onp.testing.assert_allclose(got, want, atol=1e-10)
 
 
+def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_aliased_pool(monkeypatch):
+    config, batch = dataclasses.replace(RELEASE, model="dgl"), release_batch()
+    batch["part_pcs"][:, 1] += 0.1                      # parts 0 and 1: one geo class, not the same points
+    params, F = R.init_params(config, 0), config.feat_dim
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    assert all(set(it) == {"f_edge", "node", "f_pose"} for it in params["iters"])   # f_feat, f_rel, f_rel2: shared
+    base = run(params, batch, config, z)
+    for key, first in (("f_feat", 1), ("f_rel2", 1), ("f_rel", 2)):      # the first iteration that reads each
+        got = run({**params, key: [{k: a + 0.5 for k, a in la.items()} for la in params[key]]}, batch, config, z)
+        onp.testing.assert_array_equal(got[:first], base[:first])
+        assert differs(got[first], base[first], by=1e-13)                 # (the tiny net's w_ij matter little)
+    node = recorded(monkeypatch, "mlp")
+    R.forward(params, batch, config, z)
+    inputs = [[a[1] for a in node if a[0] is params["iters"][t]["node"]][0] for t in (0, 1)]   # [m; v] at t = 0, 1
+    v1 = R.mlp(params["iters"][0]["node"], inputs[0])                                       # v after iteration 1
+    assert differs(v1[:, 0], v1[:, 1])
+    onp.testing.assert_allclose(inputs[1][:, :2, F:], onp.maximum(v1[:, 0], v1[:, 1])[:, None].repeat(2, 1))
+    onp.testing.assert_allclose(inputs[1][:, 2, F:], v1[:, 2])            # a part alone in its class: itself
+    assert pose_to_pose_gradient(config, params, batch, z, 1.0) == 0.0     # f_feat reads T(t) without its gradient
+
+
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
     poses = R.forward(params, batch, config, z)[0]
@@ -1963,6 +1984,19 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)
     assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
     onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
+
+
+def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
+    """The gradient of T(2)'s sum w.r.t. iteration 1's f_pose, with T(1)'s own input to iteration 2's f_pose cut
+    (its rows zeroed): what is left flows through the relation weights (f_feat of T(1)). -> largest |entry|.
+    Iteration 2's f_edge, f_feat and f_rel (B-DGL's shared f_feat, f_rel2) are scaled by `scale`, so that the
+    weights w_ij matter (RGL-NET's gradient ~1e-4; B-DGL's ~1e-9 at scale 1, its ReLUs die at 3)."""
+    F, params = config.feat_dim, copy.deepcopy(params)
+    params["iters"][1]["f_pose"]["hidden"]["W"][2 * F:2 * F + 7] = 0.0
+    for layer in (la for k in ("f_edge", "f_feat", "f_rel", "f_rel2") for la in params["iters"][1].get(k, params.get(k, []))):
+        layer["W"] *= scale
+    g = R.grad(lambda p: R.np.sum(R.forward(p, batch, config, z)[1]))(params)
+    return onp.abs(R.flatten(g["iters"][0]["f_pose"])[0]).max()
 
 
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):

@@ -1633,6 +1633,8 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     "m_v": "the GRU input is [m_i; v_i]", "0_z": "h_1 = g_N = [0; z]", "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
+    "pooled_v": "at odd iterations the GRU input reads the pooled v_i, with v's own gradient (aliased_pool)",
+    "detach_pose": "f_feat reads T(t) without its gradient: the relation weights send none to earlier poses",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
     "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (shape_chamfer, release)",
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
@@ -1703,16 +1705,18 @@ def table2_iterations(params, batch, config, z):
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
-        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)
+        seen = getval(pose) if "detach_pose" in rel else pose          # NOTE: "detach_pose", "pooled_v" (appendix C)
+        m = (pooled_graph_message(p, v, seen, batch, t) if "pooling" in rel else graph_message(p, v, seen, valid, t)
              ) if graph_first else 0 * v
-        r = np.concatenate([m, v] if "m_v" in rel else [v, m], axis=-1)             # [B, P, 2F]
+        vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
+        r = np.concatenate([m, vr] if "m_v" in rel else [vr, m], axis=-1)           # [B, P, 2F]
         r = r * batch["gru_dropout"][:, t] if "gru_dropout" in batch else r         # training only
         a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
-            v = graph_message(p, v, pose, valid, t)
+            v = graph_message(p, v, seen, valid, t)
         pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1

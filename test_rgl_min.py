@@ -1986,6 +1986,26 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0))  # t = 0
 
 
+def test_release_pooled_v_feeds_each_class_maximum_to_the_gru_with_v_own_gradient(monkeypatch):
+    batch = release_batch()
+    config = dataclasses.replace(RELEASE, release=("pooled_v",))
+    params, F = R.init_params(config, 0), config.feat_dim
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    gru = recorded(monkeypatch, "progressive_encoder")
+    R.forward(params, batch, config, z)
+    R.forward(params, batch, RELEASE, z)
+    (v0, v1, _), (w0, w1, _) = ([r[..., :F] for _, r, _, _ in gru[k:k + 3]] for k in (0, 3))   # v_i halves of r_i
+    onp.testing.assert_allclose(v0, w0)                                       # t = 0: as the paper
+    onp.testing.assert_allclose(v1[:, 0], v1[:, 1])                           # t = 1: parts 0 and 1 (geo class 1)
+    onp.testing.assert_allclose(v1[:, 0], onp.maximum(w1[:, 0], w1[:, 1]))    # read their maximum
+    onp.testing.assert_allclose(v1[:, 2], w1[:, 2])                           # a part alone in its class: itself
+    assert differs(w1[:, 0], w1[:, 1])
+    v = onp.random.default_rng(1).normal(size=(2, 3, F))
+    for t in (0, 1):                                                          # the gradient is v's own
+        g = R.grad(lambda x: R.np.sum(R.aliased_pool(x, batch, t) * v))(v + 1.0)
+        onp.testing.assert_allclose(g, v)
+
+
 def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
     """The gradient of T(2)'s sum w.r.t. iteration 1's f_pose, with T(1)'s own input to iteration 2's f_pose cut
     (its rows zeroed): what is left flows through the relation weights (f_feat of T(1)). -> largest |entry|.
@@ -1997,6 +2017,17 @@ def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
         layer["W"] *= scale
     g = R.grad(lambda p: R.np.sum(R.forward(p, batch, config, z)[1]))(params)
     return onp.abs(R.flatten(g["iters"][0]["f_pose"])[0]).max()
+
+
+def test_release_detach_pose_stops_the_relation_weights_gradient_into_earlier_poses():
+    batch = release_batch()
+    config = dataclasses.replace(RELEASE, release=("detach_pose",))
+    params = R.init_params(config, 0)
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    for a, b in zip(R.forward(params, batch, config, z), R.forward(params, batch, RELEASE, z)):
+        onp.testing.assert_allclose(a, b, atol=1e-14)                         # the same poses
+    assert pose_to_pose_gradient(config, params, batch, z) == 0.0
+    assert pose_to_pose_gradient(RELEASE, params, batch, z) > 1e-5          # the paper's: it flows
 
 
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):

@@ -109,7 +109,7 @@ class Config:
     decay_every: int = 5000                   # ... every decay_every steps, as released
     weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
-    match_points: int = 100                   # points per part for matching equivalent parts, as released
+    match_points: int = 100                   # points per part for matching equivalent parts, as released; 0: none
     # Not the paper's network: the Table 1 baselines and the Table 2 variants (appendix C).
     model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
     directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
@@ -532,9 +532,10 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
     algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
+    n_points = 0 (match_points = 0): no matching, as B-LSTM's scripts (appendix D).
     NOTE: the paper does not say how equivalent parts meet the losses; this is the release's."""
     groups = batch["groups"]
-    if not groups:
+    if not groups or not n_points:
         return gt
     pred, pcs = getval(pred), batch["part_pcs"][:, :, :n_points]
     pairs = onp.array([(b, i, j) for b, idx in groups for i in idx for j in idx])   # [K, 3]

@@ -1408,6 +1408,19 @@ def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_alia
     assert pose_to_pose_gradient(config, params, batch, z, 1.0) == 0.0     # f_feat reads T(t) without its gradient
 
 
+def test_match_points_0_trains_and_scores_without_matching_as_b_lstm_scripts_do():
+    batch = release_batch()
+    gt = batch["part_poses"]
+    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free only after matching
+    for match_points, free in ((16, True), (0, False)):
+        config = dataclasses.replace(RELEASE, model="lstm", match_points=match_points)
+        lt = R.assembly_losses([swapped], batch, config)[0]
+        assert (lt.max() < 1e-12) == free
+        for protocol in R.PROTOCOLS:
+            right = R.sample_metrics(swapped[None], batch, protocol, config)["right"]
+            assert (right == 3).all() == free and (right >= 1).all()
+
+
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
     poses = R.forward(params, batch, config, z)[0]

@@ -1739,7 +1739,8 @@ def init_dgl(rng, c):
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
                       for _ in range(5)],
-            "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt), "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt)}
+            "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
+            "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt)}
 
 
 def forward_dgl(params, batch, config, z):
@@ -1748,7 +1749,8 @@ def forward_dgl(params, batch, config, z):
     node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder.
     As released, f_feat reads T(t) without its gradient (copy.copy, model_dynamic.py :227) and the node update
     reads the pooled v (aliased_pool). NOTE: there the aliased write also lands in the saved output of the node
-    MLP's last ReLU (by torch's rules, not run here), so that ReLU's gradient mask reads the pooled values; here v's own."""
+    MLP's last ReLU (by torch's rules, not run here), so that ReLU's gradient mask reads the pooled values; here
+    v's own."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
@@ -1854,17 +1856,23 @@ RECIPES = {  # name -> the release's switches turned back to the paper's (None: 
     "paper recipe": None, "release recipe": (), "release, shared as the paper": ("shared",),
     "release, training as the paper": ("matching", "shape_loss", "mon_batch", "no_clip")}
 SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
-    "B-Global": (dict(model="global"), "stored"), "B-LSTM": (dict(model="lstm"), "stored"),
+    "B-Global": (dict(model="global", mon=3), "stored"), "B-LSTM": (dict(model="lstm", mon=3), "stored"),
+    # As their own scripts train them (exps/Baseline-*/train.py): MoN 5; F = feat_len 128, half the paper's 256
+    # (B-LSTM's H = 256, the paper's), so half of tiny's F; B-LSTM without matching (train.py :29); TEST_BATCHES.
+    "B-Global (as released)": (dict(model="global", mon=5, feat_dim=32), "stored"),
+    "B-LSTM (as released)": (dict(model="lstm", mon=5, feat_dim=32, match_points=0), "stored"),
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
     **{n: ({**MON, **({} if back is None else {"release": tuple(s for s in RELEASE_SWITCHES if s not in back)})},
            "stored") for n, back in RECIPES.items()}}
-TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
+TEST_BATCHES = {"B-LSTM (as released)": 2}   # Baseline-LSTM/scripts/test.sh :13; every other test script: 4
+TABLES = {"table1": (["B-Global", "B-Global (as released)", "B-LSTM", "B-LSTM (as released)", "B-DGL",
+                      "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",))}
 CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
-    "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1]], ("SCD", "PA", "CA")),
+    "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1] if "as released" not in b], ("SCD", "PA", "CA")),
     "table2": ([("complete", v) for v in TABLES["table2"][0][1:]], ("PA", "CA")),
     "table3": ([(b, "without L_t") for b in ("all losses", "without L_s", "without L_r")], ("PA", "CA")),
     "table4": ([(TABLES["table4"][0][0], o) for o in TABLES["table4"][0][1:]] +
@@ -1890,7 +1898,8 @@ def cell_config(ex, name):
 def cell_dir(ex, name, category, seed):
     """Cells are named by what they train, so settings that are the same run once."""
     changes, order = SETTINGS[name]
-    what = json.dumps([sorted(changes.items()), order]) + ("" if ex.base == Config.tiny() else config_to_json(ex.base))
+    what = json.dumps([sorted(changes.items()), order] + ([TEST_BATCHES[name]] if name in TEST_BATCHES else []))
+    what += "" if ex.base == Config.tiny() else config_to_json(ex.base)
     return ex.root / "cells" / f"{category}_{hashlib.sha1(what.encode()).hexdigest()[:8]}_s{seed}_{ex.steps}"
 
 
@@ -1942,7 +1951,8 @@ def run_cell(job):
     t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
                       for s in ("noise", "missing"))
-    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS}
+    size = TEST_BATCHES.get(name, RELEASE_BATCH)
+    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
     res = sample_results(params, test, config, seed, order, loss=noise)
     result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
               "missing": {str(f): best(sample_results(params, test, config, seed, order, f)) for f in FRACTIONS[1:]}
@@ -2102,7 +2112,7 @@ def whole_shape(batch, points, rng):
 def exp_tables(key, ex, res, words=VERDICTS):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
     (names, cats), (pairs, metrics), ours = TABLES[key], CLAIMS[key], key not in PAPER   # ours: no paper numbers
-    paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
+    paper = lambda n, c: PAPER[key].get((n.removesuffix(" (as released)"), c), PAPER[key].get(n))
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
     rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ([] if ours else ["{} / {} / {}".format(*paper(n, c))])
@@ -2268,8 +2278,10 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
             f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
-            "RGL-NET, B-DGL and the variants of Tables 2-4 train with min-of-3 (noise 32 for RGL-NET), B-Global, "
-            "B-LSTM and RGL-NET w/o MoN with one sample. Each run is evaluated once, best of 10 samples per test "
+            "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the baselines "
+            "\"as released\" (MoN 5, half-width features, B-LSTM without matching and scored in batches of 2, as "
+            "their own scripts do); the claims compare the common-protocol rows. Each run is evaluated once, best "
+            "of 10 samples per test "
             "shape, and scored under both protocols from the same predictions. The verdicts, and the SCD, PA and CA "
             "columns, follow the release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made "
             "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "

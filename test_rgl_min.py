@@ -1451,11 +1451,24 @@ def test_experiment_runner_writes_every_section(tmp_path):
     assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
     assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
     assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
+    assert "| B-LSTM (as released) | Chair |" in report and "0.0131 / 21.77 / 6.8 |" in report   # the paper's B-LSTM
+    assert "vs B-LSTM (as released)" not in report                    # the claims read the common-protocol rows
     noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
     assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
     assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
         assert (tmp_path / fig).stat().st_size > 0
+
+
+def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims():
+    ex = R.Study(pathlib.Path("/nowhere"), 10, (0,), "", R.Config.tiny())
+    lstm, glob = (R.cell_config(ex, f"B-{n} (as released)") for n in ("LSTM", "Global"))
+    assert (lstm.mon, glob.mon, lstm.feat_dim, glob.feat_dim) == (5, 5, 32, 32)     # MoN 5, half-width F
+    assert lstm.match_points == 0 and glob.match_points > 0 and lstm.hidden_dim == R.Config.tiny().hidden_dim
+    assert all(R.cell_config(ex, n).mon == 3 and R.cell_config(ex, n).match_points > 0 for n in ("B-LSTM", "B-Global"))
+    assert R.TEST_BATCHES == {"B-LSTM (as released)": 2}
+    names, pairs = R.TABLES["table1"][0], [b for _, b in R.CLAIMS["table1"][0]]
+    assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
 
 
 # ---------------------------------------------------------------- performance: dtype and bench helpers
@@ -2026,8 +2039,9 @@ def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
     weights w_ij matter (RGL-NET's gradient ~1e-4; B-DGL's ~1e-9 at scale 1, its ReLUs die at 3)."""
     F, params = config.feat_dim, copy.deepcopy(params)
     params["iters"][1]["f_pose"]["hidden"]["W"][2 * F:2 * F + 7] = 0.0
-    for layer in (la for k in ("f_edge", "f_feat", "f_rel", "f_rel2") for la in params["iters"][1].get(k, params.get(k, []))):
-        layer["W"] *= scale
+    for k in ("f_edge", "f_feat", "f_rel", "f_rel2"):
+        for layer in params["iters"][1].get(k, params.get(k, [])):
+            layer["W"] *= scale
     g = R.grad(lambda p: R.np.sum(R.forward(p, batch, config, z)[1]))(params)
     return onp.abs(R.flatten(g["iters"][0]["f_pose"])[0]).max()
 

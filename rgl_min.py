@@ -821,8 +821,9 @@ def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    # SCD: under the release protocol every batch has one size (drop_last), so this mean is its mean of batch means
-    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if protocol == "release" else pa_shape,
+    # SCD: the release's mean of batch means, over every batch (release_weights); with one batch size, the mean
+    scd = float((m["scd"] * m["scd_weight"]).sum()) if "scd_weight" in m else float(m["scd"].mean())
+    return {"SCD": scd, "PA": pa_pooled if protocol == "release" else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
 
@@ -831,10 +832,10 @@ def best_of(m, protocol, batch_size):
     """Best of the S samples per shape and per metric (min SCD, max PA, max CA). The
     release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
     best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
-            "pairs": m["pairs"][0], "kept": m["kept"].max(0)}
-    if protocol == "release":
-        S, B = m["kept"].shape
-        chunks = [slice(k, k + batch_size) for k in range(0, B, batch_size)]
+            "pairs": m["pairs"][0], "kept": m["kept"].max(0), **{k: m[k][0] for k in ("batch", "scd_weight") if k in m}}
+    if protocol == "release":              # m["batch"]: each shape's batch (release_weights); else batch_size at a time
+        ids = m["batch"][0] if "batch" in m else onp.arange(m["kept"].shape[1]) // batch_size
+        chunks = [ids == g for g in onp.unique(ids)]
         best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
     return best
 
@@ -844,16 +845,18 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
     predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
     NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
     batch_size = batch_size or (4 if protocol == "release" else 16)
-    stop = len(shapes) - len(shapes) % batch_size if protocol == "release" else len(shapes)
-    if stop == 0:
+    groups = (release_batches(shapes, batch_size) if protocol == "release" else     # appendix C
+              [onp.arange(k, min(k + batch_size, len(shapes))) for k in range(0, len(shapes), batch_size)])
+    if not sum(map(len, groups)):
         raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
-    for k in range(0, stop, batch_size):
-        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
+    for g in filter(len, groups):
+        batch = make_batch([shapes[k] for k in g], max_parts=config.max_parts, dtype=config.dtype)
         poses = (predict_samples(params, batch, config, sample_noise(rng, config, samples, batch)) if predict is None
                  else predict(batch)[None])
         parts.append(sample_metrics(poses, batch, protocol, config))
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+    m.update(release_weights(groups, len(m["scd"])) if protocol == "release" else {})     # appendix C
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
             "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
@@ -1665,6 +1668,26 @@ def release_dropout(rng, config, batch):
     its mask is shared by the batch's shapes and differs from part to part; so here."""
     shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
     return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
+
+
+def release_batches(shapes, batch_size):
+    """B-DGL's test batches: the raw index in batches of batch_size, drop_last (test_dynamic.py :37-41), shapes over
+    20 parts dropped inside each batch (data_dynamic.py :99-100, collate_feats_with_none), so batches can be uneven or
+    empty. -> per batch, an array of positions in `shapes`. The index: each shape's load_split "index" (its position,
+    the index length, the skipped positions); shapes that are not one whole split are batched as they stand."""
+    at = [s.get("index") for s in shapes]
+    whole = bool(at) and None not in at and len(at) + len(at[0][2]) == at[0][1]
+    pos, n = (onp.array([a[0] for a in at]), at[0][1]) if whole else (onp.arange(len(at)), len(at))
+    return [onp.flatnonzero(pos // batch_size == b) for b in range(n // batch_size)]
+
+
+def release_weights(groups, S):
+    """Each scored shape's batch, and where batches differ in size (shapes dropped, test_dynamic.py :103-104) its
+    weight in SCD's sum of batch means over every batch, empty ones included (:136). -> {"batch", "scd_weight"} [S, B]."""
+    sizes = onp.array([len(g) for g in groups])
+    ids = onp.repeat(onp.arange(len(groups)), sizes)
+    out = {"batch": onp.tile(ids, (S, 1))}
+    return {**out, "scd_weight": onp.tile(1 / (sizes[ids] * len(groups)), (S, 1))} if len(set(sizes)) > 1 else out
 
 
 def class_max(x, batch):

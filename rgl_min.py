@@ -1046,17 +1046,19 @@ def index_path(data_dir, category, split):
 def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
     """One split of the prepared PartNet data -> list of shape records (load_shape). Shapes over
     max_parts are skipped and counted, as the release does; n_points subsamples each part's points
-    (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out."""
+    (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out.
+    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches."""
     path = index_path(data_dir, category, split)
     ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
            f"shape {ids.shape}, dtype {ids.dtype}")
-    shapes, too_big, bad, renormed = [], 0, 0, 0
-    for sid in ids:
+    shapes, too_big, bad, renormed = [], [], 0, 0
+    for k, sid in enumerate(ids):
         try:
             rec, fixed = load_shape(data_dir, sid, level)
+            rec["index"] = (k, len(ids), too_big)              # too_big: filled by the end of the loop
             if len(rec["part_pcs"]) > max_parts:
-                too_big += 1
+                too_big.append(k)
                 continue
             if n_points:
                 rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid), f"shape {sid}")
@@ -1067,7 +1069,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
                 raise
             print(f"skipping bad shape: {err}")
             bad += 1
-    print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
+    print(f"{category}.{split}: {len(shapes)} shapes loaded, {len(too_big)} skipped with more than "
           f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
                                             "(|norm - 1| <= 1e-3)" if renormed else ""))
     return shapes
@@ -1170,9 +1172,9 @@ def order_parts(shape, method="stored", seed=0):
 
 
 def select_parts(shape, keep):
-    """The shape record restricted (and reordered) to the part indices `keep`."""
-    return {**{k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")},
-            "contact_points": shape["contact_points"][keep][:, keep], "shape_id": shape["shape_id"]}
+    """The shape record restricted (and reordered) to the part indices `keep` (shape_id and index kept)."""
+    per_part = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "index", "contact_points")}
+    return {**shape, **per_part, "contact_points": shape["contact_points"][keep][:, keep]}
 
 
 def drop_smallest_parts(shape, fraction):
@@ -1683,7 +1685,7 @@ def release_batches(shapes, batch_size):
 
 def release_weights(groups, S):
     """Each scored shape's batch, and where batches differ in size (shapes dropped, test_dynamic.py :103-104) its
-    weight in SCD's sum of batch means over every batch, empty ones included (:136). -> {"batch", "scd_weight"} [S, B]."""
+    weight in SCD's sum of batch means over every batch, empty ones included (:136). -> {"batch", "scd_weight"}."""
     sizes = onp.array([len(g) for g in groups])
     ids = onp.repeat(onp.arange(len(groups)), sizes)
     out = {"batch": onp.tile(ids, (S, 1))}

@@ -1941,6 +1941,49 @@ def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
     assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape
 
 
+def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each_batch(data_dir, tmp_path):
+    for sub in ("shape_data", "contact_points"):
+        (tmp_path / sub).mkdir()
+    contacts = lambda root, sid: root / f"contact_points/pairs_with_contact_points_{sid}_level3.npy"
+    save = lambda sid, rec, con: (onp.save(tmp_path / f"shape_data/{sid}_level3.npy", rec),
+                                  onp.save(contacts(tmp_path, sid), con))
+    for sid in range(14):                          # data_dir's shapes, as they are (ours: trusted pickles)
+        rec = onp.load(data_dir / f"shape_data/{sid}_level3.npy", allow_pickle=True).item()
+        save(sid, rec, onp.load(contacts(data_dir, sid)))
+        n = 21 // len(rec["part_pcs"]) + 1         # the same chair repeated to more than 20 parts
+        save(100 + sid, {k: v * n if isinstance(v, list) else onp.concatenate([v] * n) for k, v in rec.items()},
+             onp.zeros((n * len(rec["part_pcs"]),) * 2 + (4,), onp.float32))
+    big = {1, 4, 5, 6, 7}                          # batches of 4: [0 _ 2 3], [_ _ _ _], [8 9 10 11], 12 13 dropped
+    index = [100 + k if k in big else k for k in range(14)]
+    onp.save(tmp_path / "Chair.test.npy", onp.array(index))
+    shapes = R.load_split(tmp_path, "Chair", "test", n_points=16)
+    assert [s["shape_id"] for s in shapes] == [k for k in index if k < 100]
+    groups = R.release_batches(shapes, 4)
+    assert [list(g) for g in groups] == [[0, 1, 2], [], [3, 4, 5, 6]]
+    config = dataclasses.replace(MICRO, max_parts=20)
+    off = lambda batch: batch["part_poses"] + onp.r_[0.05, 0, 0, 0, 0, 0, 0]
+    r = R.evaluate(None, shapes, config, protocol="release", predict=off)
+    assert (r["shapes"], r["of_shapes"]) == (7, 9)
+    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol="release", predict=off, batch_size=len(g))
+             for g in groups if len(g)]
+    want = sum(a["best"]["SCD"] for a in alone) / 3          # the empty batch counts in the divisor
+    onp.testing.assert_allclose(r["best"]["SCD"], want, rtol=1e-12)
+    stripped = [{k: v for k, v in s.items() if k != "index"} for s in shapes]     # filtered, then batched
+    assert R.evaluate(None, stripped, config, protocol="release", predict=off)["shapes"] == 8
+    m = {"scd": onp.zeros((2, 3)), "right": onp.ones((2, 3)), "parts": onp.ones((2, 3)), "pairs": onp.full((2, 3), 9),
+         "kept": onp.array([[1, 0, 5], [0, 2, 0]]), "batch": onp.array([[0, 0, 2]] * 2)}
+    assert R.best_of(m, "release", 4)["kept"].tolist() == [0, 2, 5]          # CA's best sample per batch
+    assert R.best_of({k: v for k, v in m.items() if k != "batch"}, "release", 4)["kept"].tolist() == [1, 0, 5]
+    pooled = lambda key: sum(a["best"][key] * a["best"]["shapes"] for a in alone) / 7
+    assert abs(r["best"]["PA_per_shape"] - pooled("PA_per_shape")) < 1e-9
+    assert R.release_batches(shapes[:8], 4)[1].tolist() == [4, 5, 6, 7]   # not a whole split: as it stands
+    for category in ("Chair", "Table", "Lamp"):    # data_sample/ has no shape over 20 parts: batches as before
+        sample = R.load_split(R.DATA_SAMPLE, category, "test", n_points=16)
+        assert all(s["index"][2] == [] for s in sample)
+        assert [g.tolist() for g in R.release_batches(sample, 4)] == [[k, k + 1, k + 2, k + 3] for k in
+                                                                    range(0, len(sample) - 3, 4)]
+
+
 # The release recipe: each switch tested for what it means
 RELEASE = dataclasses.replace(MICRO, max_parts=20, part_noise_dim=2)
 

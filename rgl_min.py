@@ -821,7 +821,7 @@ def summarise(m, protocol):
     """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
     pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
     pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    # SCD: the release's mean of batch means, over every batch (release_weights); with one batch size, the mean
+    # SCD: the release's mean of batch means, over every batch (release_batches); with one batch size, the mean
     scd = float((m["scd"] * m["scd_weight"]).sum()) if "scd_weight" in m else float(m["scd"].mean())
     return {"SCD": scd, "PA": pa_pooled if protocol == "release" else pa_shape,
             "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
@@ -833,7 +833,7 @@ def best_of(m, protocol, batch_size):
     release protocol keeps its quirk: CA's best sample is chosen per batch, not per shape."""
     best = {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
             "pairs": m["pairs"][0], "kept": m["kept"].max(0), **{k: m[k][0] for k in ("batch", "scd_weight") if k in m}}
-    if protocol == "release":              # m["batch"]: each shape's batch (release_weights); else batch_size at a time
+    if protocol == "release":              # m["batch"]: each shape's batch (release_batches); else batch_size at a time
         ids = m["batch"][0] if "batch" in m else onp.arange(m["kept"].shape[1]) // batch_size
         chunks = [ids == g for g in onp.unique(ids)]
         best["kept"] = onp.concatenate([m["kept"][onp.argmax(m["kept"][:, c].sum(1)), c] for c in chunks])
@@ -845,8 +845,8 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
     predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default 16).
     NOTE: the release protocol is B-DGL's test code (RGL-NET ships none): batches of 4, drop_last."""
     batch_size = batch_size or (4 if protocol == "release" else 16)
-    groups = (release_batches(shapes, batch_size) if protocol == "release" else     # appendix C
-              [onp.arange(k, min(k + batch_size, len(shapes))) for k in range(0, len(shapes), batch_size)])
+    plain = [onp.arange(k, min(k + batch_size, len(shapes))) for k in range(0, len(shapes), batch_size)]
+    groups, per_shape = release_batches(shapes, batch_size) if protocol == "release" else (plain, {})  # appendix C
     if not sum(map(len, groups)):
         raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
@@ -856,7 +856,7 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
                  else predict(batch)[None])
         parts.append(sample_metrics(poses, batch, protocol, config))
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
-    m.update(release_weights(groups, len(m["scd"])) if protocol == "release" else {})     # appendix C
+    m.update({k: onp.tile(v, (len(m["scd"]), 1)) for k, v in per_shape.items()})   # [S, B], as every field
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
             "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
@@ -1673,28 +1673,21 @@ def release_dropout(rng, config, batch):
 
 
 def release_batches(shapes, batch_size):
-    """B-DGL's test batches: the raw index in batches of batch_size, drop_last (test_dynamic.py :37-41), shapes over
-    20 parts dropped inside each batch (data_dynamic.py :99-100, collate_feats_with_none), so batches can be uneven or
-    empty. -> per batch, an array of positions in `shapes`. The index: each shape's load_split "index" (its position,
-    the index length, the skipped positions); shapes that are not one whole split are batched as they stand."""
+    """B-DGL's test batches: the raw index (load_split's "index"; else `shapes` as they stand) in batches, drop_last
+    (test_dynamic.py :37-41), its shapes over 20 parts dropped inside each (data_dynamic.py :99-100). -> (per batch,
+    positions in `shapes`; per scored shape its batch and, where sizes differ, its weight in SCD's sum of batch means
+    over every batch, empty ones included: test_dynamic.py :103-104, :136)."""
     at = [s.get("index") for s in shapes]
     whole = bool(at) and None not in at and len(at) + len(at[0][2]) == at[0][1]
     pos, n = (onp.array([a[0] for a in at]), at[0][1]) if whole else (onp.arange(len(at)), len(at))
-    return [onp.flatnonzero(pos // batch_size == b) for b in range(n // batch_size)]
-
-
-def release_weights(groups, S):
-    """Each scored shape's batch, and where batches differ in size (shapes dropped, test_dynamic.py :103-104) its
-    weight in SCD's sum of batch means over every batch, empty ones included (:136). -> {"batch", "scd_weight"}."""
-    sizes = onp.array([len(g) for g in groups])
+    groups = [onp.flatnonzero(pos // batch_size == b) for b in range(n // batch_size)]
+    sizes = onp.array([len(g) for g in groups], int)
     ids = onp.repeat(onp.arange(len(groups)), sizes)
-    out = {"batch": onp.tile(ids, (S, 1))}
-    return {**out, "scd_weight": onp.tile(1 / (sizes[ids] * len(groups)), (S, 1))} if len(set(sizes)) > 1 else out
+    return groups, {"batch": ids, **({"scd_weight": 1 / (sizes[ids] * len(groups))} if len(set(sizes)) > 1 else {})}
 
 
 def class_max(x, batch):
-    """Each part's maximum over its class of equivalent parts (same geo id, valid; a padded part keeps its own):
-    x [B, P, C] -> [B, P, C]."""
+    """Each part's maximum over its equivalent parts (same geo id, valid; a padded part: its own). [B, P, C] -> same."""
     geo, valid = batch["geo_part_ids"], batch["part_valids"]
     same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0) | onp.eye(len(geo[0]), dtype=bool)
     return max_pool(np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None])     # max over j of [B, P(i), P(j), C]
@@ -1771,11 +1764,10 @@ def init_dgl(rng, c):
 def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
-    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder.
-    As released, f_feat reads T(t) without its gradient (copy.copy, model_dynamic.py :227) and the node update
-    reads the pooled v (aliased_pool). NOTE: there the aliased write also lands in the saved output of the node
-    MLP's last ReLU (by torch's rules, not run here), so that ReLU's gradient mask reads the pooled values; here
-    v's own."""
+    node update v = MLP([m; v]) of the pooled v (aliased_pool), no GRU; f_feat reads T(t) without its gradient
+    (copy.copy, model_dynamic.py :227). z [B, P, part_noise_dim]: per-part noise for the pose decoder.
+    NOTE: the aliased write also lands in the saved output of the release's last node-MLP ReLU (by torch's rules,
+    not run here), so its gradient mask reads the pooled values; here v's own."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
@@ -1805,14 +1797,14 @@ def forward_global(params, batch, config, z):
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
     g = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))        # [B, F]: over the valid points
-    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F/2]
+    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F]
     slots = lambda p, k: np.reshape(linear(p, h), (B, M, k))[:, :P]   # [B, P, k]
     return [pose_output(slots(params["f_pose"]["trans"], 3), slots(params["f_pose"]["quat"], 4))]
 
 
 def init_lstm(rng, c):
-    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers (2H + 16 -> H -> F; released: the
-    hidden layer 256 = H), f_pose. Its scripts' widths: F = feat_len 128, H = 256 (Baseline-LSTM/train.py :371-372)."""
+    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers 2H + 16 -> H -> F (as released: 256 = H),
+    f_pose."""
     F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
     return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
             "code": init_mlp(rng, (D, H, F), dt), "f_pose": init_pose_head(rng, F, c)}
@@ -1882,8 +1874,7 @@ RECIPES = {  # name -> the release's switches turned back to the paper's (None: 
     "release, training as the paper": ("matching", "shape_loss", "mon_batch", "no_clip")}
 SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
     "B-Global": (dict(model="global", mon=3), "stored"), "B-LSTM": (dict(model="lstm", mon=3), "stored"),
-    # As their own scripts train them (exps/Baseline-*/train.py): MoN 5; F = feat_len 128, half the paper's 256
-    # (B-LSTM's H = 256, the paper's), so half of tiny's F; B-LSTM without matching (train.py :29); TEST_BATCHES.
+    # As their scripts train them (exps/Baseline-*/train.py): MoN 5, F = feat_len 128 = F / 2, B-LSTM unmatched (:29)
     "B-Global (as released)": (dict(model="global", mon=5, feat_dim=32), "stored"),
     "B-LSTM (as released)": (dict(model="lstm", mon=5, feat_dim=32, match_points=0), "stored"),
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
@@ -2303,10 +2294,9 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
             f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
-            "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the baselines "
-            "\"as released\" (MoN 5, half-width features, B-LSTM without matching and scored in batches of 2, as "
-            "their own scripts do); the claims compare the common-protocol rows. Each run is evaluated once, best "
-            "of 10 samples per test "
+            "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the "
+            "baselines \"as released\" (their scripts' MoN 5, widths and matching; the claims read the common-protocol "
+            "rows). Each run is evaluated once, best of 10 samples per test "
             "shape, and scored under both protocols from the same predictions. The verdicts, and the SCD, PA and CA "
             "columns, follow the release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made "
             "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "

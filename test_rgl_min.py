@@ -1958,8 +1958,9 @@ def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each
     onp.save(tmp_path / "Chair.test.npy", onp.array(index))
     shapes = R.load_split(tmp_path, "Chair", "test", n_points=16)
     assert [s["shape_id"] for s in shapes] == [k for k in index if k < 100]
-    groups = R.release_batches(shapes, 4)
-    assert [list(g) for g in groups] == [[0, 1, 2], [], [3, 4, 5, 6]]
+    groups, per_shape = R.release_batches(shapes, 4)
+    assert [list(g) for g in groups] == [[0, 1, 2], [], [3, 4, 5, 6]] and list(per_shape["batch"]) == [0] * 3 + [2] * 4
+    onp.testing.assert_allclose(per_shape["scd_weight"], [1 / 9] * 3 + [1 / 12] * 4)   # 1 / (batch size x 3 batches)
     config = dataclasses.replace(MICRO, max_parts=20)
     off = lambda batch: batch["part_poses"] + onp.r_[0.05, 0, 0, 0, 0, 0, 0]
     r = R.evaluate(None, shapes, config, protocol="release", predict=off)
@@ -1976,12 +1977,13 @@ def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each
     assert R.best_of({k: v for k, v in m.items() if k != "batch"}, "release", 4)["kept"].tolist() == [1, 0, 5]
     pooled = lambda key: sum(a["best"][key] * a["best"]["shapes"] for a in alone) / 7
     assert abs(r["best"]["PA_per_shape"] - pooled("PA_per_shape")) < 1e-9
-    assert R.release_batches(shapes[:8], 4)[1].tolist() == [4, 5, 6, 7]   # not a whole split: as it stands
+    assert R.release_batches(shapes[:8], 4)[0][1].tolist() == [4, 5, 6, 7]   # not a whole split: as it stands
     for category in ("Chair", "Table", "Lamp"):    # data_sample/ has no shape over 20 parts: batches as before
         sample = R.load_split(R.DATA_SAMPLE, category, "test", n_points=16)
         assert all(s["index"][2] == [] for s in sample)
-        assert [g.tolist() for g in R.release_batches(sample, 4)] == [[k, k + 1, k + 2, k + 3] for k in
-                                                                    range(0, len(sample) - 3, 4)]
+        groups, per_shape = R.release_batches(sample, 4)
+        assert [g.tolist() for g in groups] == [[k, k + 1, k + 2, k + 3] for k in range(0, len(sample) - 3, 4)]
+        assert "scd_weight" not in per_shape      # one batch size: SCD is the plain mean, as before
 
 
 # The release recipe: each switch tested for what it means

@@ -114,7 +114,7 @@ class Config:
     decay_every: int = 5000                   # ... every decay_every steps, as released
     weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
-    match_points: int = 100                   # points per part for matching equivalent parts, as released
+    match_points: int = 100                   # points per part for matching equivalent parts, as released; 0: none
 
     def __post_init__(self):
         if not 0 <= self.noise_dim <= self.hidden_dim:
@@ -528,10 +528,11 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
     algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
+    n_points = 0 (match_points = 0): no matching, as B-LSTM's scripts (appendix D).
     NOTE: paper: not said how equivalent parts meet the losses; here: the release's matching, on the first
     n_points points (the release: 100 random ones)."""
     groups = batch["groups"]
-    if not groups:
+    if not groups or not n_points:
         return gt
     pred, pcs = getval(pred), batch["part_pcs"][:, :, :n_points]
     pairs = onp.array([(b, i, j) for b, idx in groups for i in idx for j in idx])   # [K, 3]
@@ -780,34 +781,48 @@ def sample_metrics(poses, batch, protocol, config):
 
 
 def summarise(m, protocol):
-    """Table figures from per-shape arrays [B]: SCD, PA (Eq. 16 per shape, and pooled), CA."""
-    pa_shape = 100 * float(onp.mean(m["right"] / m["parts"]))
-    pa_pooled = 100 * float(m["right"].sum() / m["parts"].sum())
-    return {"SCD": float(m["scd"].mean()), "PA": pa_pooled if SCORING[protocol]["pooled_pa"] else pa_shape,
-            "PA_per_shape": pa_shape, "PA_pooled": pa_pooled,
-            "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "shapes": len(m["scd"])}
+    """Table figures from per-shape arrays [B]: SCD (the mean; weighted where the protocol's batches weigh the
+    shapes), PA (Eq. 16) and CA (Eq. 17) per shape and pooled, SCORING[protocol]["pooled"] saying which it reports.
+    CA per shape is the mean over the shapes that have contact pairs (Eq. 17 is undefined without)."""
+    has = m["pairs"] > 0
+    pa = 100 * float(onp.mean(m["right"] / m["parts"]))
+    ca = 100 * float(onp.mean(m["kept"][has] / m["pairs"][has])) if has.any() else 0.0
+    pooled = {"PA": 100 * float(m["right"].sum() / m["parts"].sum()),
+              "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1))}
+    weight = m.get("scd_weight", onp.full(len(m["scd"]), 1 / len(m["scd"])))
+    return {"SCD": float(onp.sum(m["scd"] * weight)), **(pooled if SCORING[protocol]["pooled"] else dict(PA=pa, CA=ca)),
+            "PA_per_shape": pa, "CA_per_shape": ca, "PA_pooled": pooled["PA"], "CA_pooled": pooled["CA"],
+            "shapes": len(m["scd"])}
+
+
+def closest_sample(m, batch_size=None):
+    """§4.3's best of E: per shape, the one sample closest to the ground truth (the smallest SCD), with that
+    sample's counts for PA and CA. m: sample_metrics' [S, B] arrays -> [B] arrays."""
+    k = onp.argmin(m["scd"], axis=0)[None]                     # [1, B]
+    return {key: onp.take_along_axis(v, k, axis=0)[0] for key, v in m.items()}
 
 
 def best_of(m, protocol, batch_size):
-    """Best of the S samples per shape and per metric (min SCD, max PA, max CA; SCORING[protocol]["best_kept"])."""
-    return {"scd": m["scd"].min(0), "right": m["right"].max(0), "parts": m["parts"][0],
-            "pairs": m["pairs"][0], "kept": SCORING[protocol]["best_kept"](m["kept"], batch_size)}
+    """Best of the S samples per shape, as SCORING[protocol]["best"] chooses it: [S, B] arrays -> [B] arrays."""
+    return SCORING[protocol]["best"](m, batch_size)
 
 
 def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
     """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
-    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default: the protocol's)."""
+    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default: the
+    protocol's), as SCORING[protocol]["batches"] groups the shapes."""
     batch_size = batch_size or SCORING[protocol]["batch_size"]
-    stop = len(shapes) - len(shapes) % batch_size if SCORING[protocol]["drop_last"] else len(shapes)
-    if stop == 0:
+    groups, per_shape = SCORING[protocol]["batches"](shapes, batch_size)
+    if not sum(map(len, groups)):
         raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     rng, parts = onp.random.default_rng(seed), []
-    for k in range(0, stop, batch_size):
-        batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
+    for g in filter(len, groups):
+        batch = make_batch([shapes[k] for k in g], max_parts=config.max_parts, dtype=config.dtype)
         poses = (predict_samples(params, batch, config, sample_noise(rng, config, samples, batch)) if predict is None
                  else predict(batch)[None])
         parts.append(sample_metrics(poses, batch, protocol, config))
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
+    m.update({k: onp.tile(v, (len(m["scd"]), 1)) for k, v in per_shape.items()})   # [S, B], as every field
     return {"best": summarise(best_of(m, protocol, batch_size), protocol),
             "single": summarise({k: v[0] for k, v in m.items()}, protocol),
             "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
@@ -816,9 +831,11 @@ def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch
 
 # How evaluate scores, by protocol: the paper's here (Eqs. 16, 17, SCD = d_c, the best of E per shape);
 # appendix C adds the release's test code, SCORING["release"].
-SCORING = {"paper": {"batch_size": 16, "drop_last": False, "truth": matched_truth, "pooled_pa": False,
+SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, "contacts": contact_counts,
+                     "batches": lambda shapes, size: ([onp.arange(len(shapes))[k:k + size]
+                                                       for k in range(0, len(shapes), size)], {}),
                      "scd": lambda pred, gt, pcs, valid, config: shape_loss(pred, gt, pcs, valid),
-                     "contacts": contact_counts, "best_kept": lambda kept, batch_size: kept.max(0)}}
+                     "best": closest_sample}}
 
 
 # ======================================================================================
@@ -988,17 +1005,19 @@ def index_path(data_dir, category, split):
 def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, seed=0, skip_bad=False):
     """One split of the prepared PartNet data -> list of shape records (load_shape). Shapes over
     max_parts are skipped and counted, as the release does; n_points subsamples each part's points
-    (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out."""
+    (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out.
+    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches."""
     path = index_path(data_dir, category, split)
     ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
            f"shape {ids.shape}, dtype {ids.dtype}")
-    shapes, too_big, bad, renormed = [], 0, 0, 0
-    for sid in ids:
+    shapes, too_big, bad, renormed = [], [], 0, 0
+    for k, sid in enumerate(ids):
         try:
             rec, fixed = load_shape(data_dir, sid, level)
+            rec["index"] = (k, len(ids), too_big)              # too_big: filled by the end of the loop
             if len(rec["part_pcs"]) > max_parts:
-                too_big += 1
+                too_big.append(k)
                 continue
             if n_points:
                 rec["part_pcs"] = subsample_points(rec["part_pcs"], n_points, seed + int(sid), f"shape {sid}")
@@ -1009,7 +1028,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
                 raise
             print(f"skipping bad shape: {err}")
             bad += 1
-    print(f"{category}.{split}: {len(shapes)} shapes loaded, {too_big} skipped with more than "
+    print(f"{category}.{split}: {len(shapes)} shapes loaded, {len(too_big)} skipped with more than "
           f"{max_parts} parts, {bad} bad" + (f", {renormed} with quaternions renormalised "
                                             "(|norm - 1| <= 1e-3)" if renormed else ""))
     return shapes
@@ -1117,9 +1136,9 @@ def in_order(shapes, order, seed):
 
 
 def select_parts(shape, keep):
-    """The shape record restricted (and reordered) to the part indices `keep`."""
-    return {**{k: v[keep] for k, v in shape.items() if k not in ("shape_id", "contact_points")},
-            "contact_points": shape["contact_points"][keep][:, keep], "shape_id": shape["shape_id"]}
+    """The shape record restricted (and reordered) to the part indices `keep` (shape_id and index kept)."""
+    per_part = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "index", "contact_points")}
+    return {**shape, **per_part, "contact_points": shape["contact_points"][keep][:, keep]}
 
 
 def drop_smallest_parts(shape, fraction):
@@ -1586,6 +1605,8 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
+    "pooled_v": "at odd iterations the GRU input reads the pooled v_i, with v's own gradient (aliased_pool)",
+    "detach_pose": "f_feat reads T(t) without its gradient: the relation weights send none to earlier poses",
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
     "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (release_shape_chamfer)",
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
@@ -1719,19 +1740,14 @@ def release_truth(poses, batch, config):
     return onp.concatenate(gts[1:])
 
 
-def best_kept_per_batch(kept, batch_size):
-    """The release test's quirk: CA's best sample chosen per batch of batch_size shapes, not per shape.
-    kept [S, B] -> [B]."""
-    chunks = [slice(k, k + batch_size) for k in range(0, kept.shape[1], batch_size)]
-    return onp.concatenate([kept[onp.argmax(kept[:, c].sum(1)), c] for c in chunks])
-
-
-# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
-# ships none): batches of 4, drop_last (so SCD's mean is its mean of batch means), pooled PA, per-metric best
-# of E, mirrored contacts.
-SCORING["release"] = {"batch_size": 4, "drop_last": True, "truth": release_truth, "pooled_pa": True,
-                      "scd": lambda pred, gt, pcs, valid, c: release_shape_chamfer(pred, gt, pcs, valid, c.max_parts),
-                      "contacts": release_contact_counts, "best_kept": best_kept_per_batch}
+def release_best(m, batch_size):
+    """The release test's best of S: each metric's own best sample per shape (min SCD, max parts right), and CA's
+    best sample chosen per batch (m["batch"], release_batches; else batch_size at a time), not per shape, a quirk.
+    [S, B] arrays -> [B] arrays."""
+    ids = m["batch"][0] if "batch" in m else onp.arange(m["kept"].shape[1]) // batch_size
+    kept = [m["kept"][onp.argmax(m["kept"][:, ids == g].sum(1)), ids == g] for g in onp.unique(ids)]
+    return {**{k: v[0] for k, v in m.items()}, "scd": m["scd"].min(0), "right": m["right"].max(0),
+            "kept": onp.concatenate(kept)}
 
 
 def share_release_modules(params):
@@ -1748,18 +1764,50 @@ def release_dropout(rng, config, batch):
     return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
 
 
+def release_batches(shapes, batch_size):
+    """B-DGL's test batches: the raw index (load_split's "index"; else `shapes` as they stand) in batches, drop_last
+    (test_dynamic.py :37-41), its shapes over 20 parts dropped inside each (data_dynamic.py :99-100). -> (per batch,
+    positions in `shapes`; per scored shape its batch and, where sizes differ, its weight in SCD's sum of batch means
+    over every batch, empty ones included: test_dynamic.py :103-104, :136)."""
+    at = [s.get("index") for s in shapes]
+    whole = bool(at) and None not in at and len(at) + len(at[0][2]) == at[0][1]
+    pos, n = (onp.array([a[0] for a in at]), at[0][1]) if whole else (onp.arange(len(at)), len(at))
+    groups = [onp.flatnonzero(pos // batch_size == b) for b in range(n // batch_size)]
+    sizes = onp.array([len(g) for g in groups], int)
+    ids = onp.repeat(onp.arange(len(groups)), sizes)
+    return groups, {"batch": ids, **({"scd_weight": 1 / (sizes[ids] * len(groups))} if len(set(sizes)) > 1 else {})}
+
+
+# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
+# ships none): the raw index in batches of 4, drop_last (release_batches), pooled PA and CA, per-metric
+# best of E, mirrored contacts.
+SCORING["release"] = {"batch_size": 4, "pooled": True, "truth": release_truth, "batches": release_batches,
+                      "scd": lambda pred, gt, pcs, valid, c: release_shape_chamfer(pred, gt, pcs, valid, c.max_parts),
+                      "contacts": release_contact_counts, "best": release_best}
+
+
+def class_max(x, batch):
+    """Each part's maximum over its equivalent parts (same geo id, valid; a padded part: its own). [B, P, C] -> same."""
+    geo, valid = batch["geo_part_ids"], batch["part_valids"]
+    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0) | onp.eye(len(geo[0]), dtype=bool)
+    return max_pool(np.expand_dims(x, 1) + onp.where(same, 0.0, -1e9)[..., None])     # max over j of [B, P(i), P(j), C]
+
+
 def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose features
     and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
-    geo, valid = batch["geo_part_ids"], batch["part_valids"]
     if t % 2 == 0:                                             # even iterations: graph_message itself
-        return graph_message(p, v, pose, valid, t)[0]
-    same = (geo[:, :, None] == geo[:, None, :]) & (valid[:, None, :] > 0)   # [B, P(i), P(j)]: j equivalent to i
-    off = onp.where(same, 0.0, -1e9)[..., None]                             # [B, P, P, 1]
-    pool = lambda x: max_pool(np.expand_dims(x, 1) + off)                   # x [B, P, C] -> max over j [B, P, C]
-    e = edge_messages(p["f_edge"], pool(getval(v)))                          # Eq. 1 on the pooled v_i
-    w = relation_weights(p[f_rel], pool(pose_features(p["f_feat"], pose)))  # Eq. 3 on the pooled f_i
-    return aggregate_messages(e, w, valid)                                   # Eq. 2
+        return graph_message(p, v, pose, batch["part_valids"], t)[0]
+    e = edge_messages(p["f_edge"], class_max(getval(v), batch))                          # Eq. 1 on the pooled v_i
+    w = relation_weights(p[f_rel], class_max(pose_features(p["f_feat"], pose), batch))  # Eq. 3 on the pooled f_i
+    return aggregate_messages(e, w, batch["part_valids"])                                # Eq. 2
+
+
+def aliased_pool(v, batch, t):
+    """v [B, P, F] as the releases' next reader sees it: at odd iterations the no-gradient pooled write into a
+    copy.copy of v shares v's storage (model_Ours.py :395-397, B-DGL model_dynamic.py :235-237), so the GRU input
+    (model_Ours.py :452; B-DGL's node update, :270) reads each class's maximum while the gradient goes to v itself."""
+    return v + (class_max(getval(v), batch) - getval(v)) if t % 2 else v
 
 
 def table2_iterations(params, batch, config, z):
@@ -1777,16 +1825,18 @@ def table2_iterations(params, batch, config, z):
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
-        m = (pooled_graph_message(p, v, pose, batch, t) if "pooling" in rel else graph_message(p, v, pose, valid, t)[0]
+        seen = getval(pose) if "detach_pose" in rel else pose           # release switches "detach_pose", "pooled_v"
+        m = (pooled_graph_message(p, v, seen, batch, t) if "pooling" in rel else graph_message(p, v, seen, valid, t)[0]
              ) if graph_first else 0 * v
-        r = np.concatenate([v, m], axis=-1)                                         # [B, P, 2F]
+        vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
+        r = np.concatenate([vr, m], axis=-1)                                        # [B, P, 2F]
         r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
         a, b = progressive_encoder(p, r, valid, h1)
         a = 0 * a if config.directions == "backward" else a
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
-            v = graph_message(p, v, pose, valid, t)[0]
+            v = graph_message(p, v, seen, valid, t)[0]
         pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
@@ -1801,25 +1851,30 @@ def last_hidden(a, b, valid):
 
 
 def init_dgl(rng, c):
-    """B-DGL: per iteration f_edge, node MLP([m; v]), f_feat, f_rel, f_rel2 (odd ones), f_pose (noise per part)."""
+    """B-DGL: per iteration f_edge, node MLP([m; v]), f_pose (noise per part); as released (model_dynamic.py
+    :199-204), one f_feat (pose_extractor) for all, one f_rel for the even iterations, one f_rel2 for the odd ones."""
     F, dt, rel = c.feat_dim, c.dtype, (2 * c.feat_widths[-1],) + c.rel_widths + (1,)
     return {"iters": [{"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
                        "node": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
-                       "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
-                       "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt),
                        "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + c.part_noise_dim, c)}
-                      for _ in range(5)]}
+                      for _ in range(5)],
+            "f_feat": init_mlp(rng, (7,) + c.feat_widths, dt),
+            "f_rel": init_mlp(rng, rel, dt), "f_rel2": init_mlp(rng, rel, dt)}
 
 
 def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
-    node update v = MLP([m; v]), no GRU. z [B, P, part_noise_dim]: per-part noise for the pose decoder."""
+    node update v = MLP([m; v]) of the pooled v (aliased_pool), no GRU; f_feat reads T(t) without its gradient
+    (copy.copy, model_dynamic.py :227). z [B, P, part_noise_dim]: per-part noise for the pose decoder.
+    NOTE: the aliased write also lands in the saved output of the release's last node-MLP ReLU (by torch's rules,
+    not run here), so its gradient mask reads the pooled values; here v's own."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
     for t, it in enumerate(params["iters"]):
-        m = pooled_graph_message(it, v, pose, batch, t, "f_rel2")        # odd t pooled, with f_rel2
-        v = mlp(it["node"], np.concatenate([m, v], axis=-1))  # [B, P, 2F] -> [B, P, F]
+        p = {**it, **{k: params[k] for k in ("f_feat", "f_rel", "f_rel2")}}    # the shared modules
+        m = pooled_graph_message(p, v, getval(pose), batch, t, "f_rel2")        # odd t pooled, with f_rel2
+        v = mlp(it["node"], np.concatenate([m, aliased_pool(v, batch, t)], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
         poses.append(pose)
     return poses
@@ -1829,29 +1884,31 @@ def init_global(rng, c):
     """B-Global: a PointNet over all the shape's points, and an MLP to max_parts pose slots."""
     F, M, dt = c.feat_dim, c.max_parts, c.dtype
     return {"pointnet_global": init_mlp(rng, (3,) + c.pointnet_widths[:-1] + (F,), dt),
-            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, F, F // 2), dt),
-                       "trans": init_linear(rng, F // 2, 3 * M, dt), "quat": init_linear(rng, F // 2, 4 * M, dt)}}
+            "f_pose": {"hidden": init_mlp(rng, (F + c.part_noise_dim, 2 * F, F), dt),
+                       "trans": init_linear(rng, F, 3 * M, dt), "quat": init_linear(rng, F, 4 * M, dt)}}
 
 
 def forward_global(params, batch, config, z):
     """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
     a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
-    F -> F/2 ReLU layers to max_parts x 7 outputs, slot k being part k's pose. No per-part features.
+    2F -> F ReLU layers to max_parts x 7 outputs, slot k being part k's pose (released: F = feat_len 128, so
+    256 -> 128). No per-part features.
     NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
     g = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))        # [B, F]: over the valid points
-    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F/2]
+    h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F]
     slots = lambda p, k: np.reshape(linear(p, h), (B, M, k))[:, :P]   # [B, P, k]
     return [pose_output(slots(params["f_pose"]["trans"], 3), slots(params["f_pose"]["quat"], 4))]
 
 
 def init_lstm(rng, c):
-    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers, f_pose."""
+    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers 2H + 16 -> H -> F (as released: 256 = H),
+    f_pose."""
     F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
     return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
-            "code": init_mlp(rng, (D, F, F), dt), "f_pose": init_pose_head(rng, F, c)}
+            "code": init_mlp(rng, (D, H, F), dt), "f_pose": init_pose_head(rng, F, c)}
 
 
 def forward_lstm(params, batch, config, z):
@@ -1929,17 +1986,22 @@ RECIPES = {  # name -> the release's switches turned back to the paper's (None: 
     "paper recipe": None, "release recipe": (), "release, shared as the paper": ("shared",),
     "release, training as the paper": ("matching", "shape_loss", "mon_batch", "no_clip")}
 SETTINGS = {  # name -> (Config changes from Config.tiny(), part order)
-    "B-Global": (dict(model="global"), "stored"), "B-LSTM": (dict(model="lstm"), "stored"),
+    "B-Global": (dict(model="global", mon=3), "stored"), "B-LSTM": (dict(model="lstm", mon=3), "stored"),
+    # As their scripts train them (exps/Baseline-*/train.py): MoN 5, F = feat_len 128 = F / 2, B-LSTM unmatched (:29)
+    "B-Global (as released)": (dict(model="global", mon=5, feat_dim=32), "stored"),
+    "B-LSTM (as released)": (dict(model="lstm", mon=5, feat_dim=32, match_points=0), "stored"),
     "B-DGL": (dict(model="dgl", mon=3), "stored"), "RGL-NET w/o MoN": (dict(noise_dim=0), "stored"),
     "RGL-NET": (MON, "stored"), **{n: ({**MON, **c}, o) for n, (c, o) in ABLATIONS.items()},
     **{f"noise {d}": (dict(noise_dim=d, mon=3), "stored") for d in (0, 16, 32, 64)},
     **{n: ({**MON, **({} if back is None else {"release": tuple(s for s in RELEASE_SWITCHES if s not in back)})},
            "stored") for n, back in RECIPES.items()}}
-TABLES = {"table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
+TEST_BATCHES = {"B-LSTM (as released)": 2}   # Baseline-LSTM/scripts/test.sh :13; every other test script: 4
+TABLES = {"table1": (["B-Global", "B-Global (as released)", "B-LSTM", "B-LSTM (as released)", "B-DGL",
+                      "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",))}
 CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
-    "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1]], ("SCD", "PA", "CA")),
+    "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1] if "as released" not in b], ("SCD", "PA", "CA")),
     "table2": ([("complete", v) for v in TABLES["table2"][0][1:]], ("PA", "CA")),
     "table3": ([(b, "without L_t") for b in ("all losses", "without L_s", "without L_r")], ("PA", "CA")),
     "table4": ([(TABLES["table4"][0][0], o) for o in TABLES["table4"][0][1:]] +
@@ -1965,7 +2027,8 @@ def cell_config(ex, name):
 def cell_dir(ex, name, category, seed):
     """Cells are named by what they train, so settings that are the same run once."""
     changes, order = SETTINGS[name]
-    what = json.dumps([sorted(changes.items()), order]) + ("" if ex.base == Config.tiny() else config_to_json(ex.base))
+    what = json.dumps([sorted(changes.items()), order] + ([TEST_BATCHES[name]] if name in TEST_BATCHES else []))
+    what += "" if ex.base == Config.tiny() else config_to_json(ex.base)
     return ex.root / "cells" / f"{category}_{hashlib.sha1(what.encode()).hexdigest()[:8]}_s{seed}_{ex.steps}"
 
 
@@ -2017,7 +2080,8 @@ def run_cell(job):
     t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
                       for s in ("noise", "missing"))
-    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, RELEASE_BATCH).items()} for p in PROTOCOLS}
+    size = TEST_BATCHES.get(name, RELEASE_BATCH)
+    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
     res = sample_results(params, test, config, seed, order, loss=noise)
     result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
               "missing": {str(f): best(sample_results(params, test, config, seed, order, f)) for f in FRACTIONS[1:]}
@@ -2046,15 +2110,15 @@ def mean_std(values, digits=1):
 
 
 def figure(m, metric, protocol="release"):
-    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA (per shape
-    under "paper", pooled under "release"), CA (pooled contacts). -> [...]."""
+    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA and CA pooled
+    under "release", per shape under "paper" (CA over the shapes with contact pairs). -> [...]."""
     m = {k: onp.asarray(v, float) for k, v in m.items()}
     if metric == "SCD":
         return m["scd"].mean(-1)
-    if metric == "PA" and protocol == "paper":
-        return 100 * (m["right"] / m["parts"]).mean(-1)
     hit, total = (m["right"], m["parts"]) if metric == "PA" else (m["kept"], m["pairs"])
-    return 100 * hit.sum(-1) / onp.maximum(total.sum(-1), 1)
+    if SCORING[protocol]["pooled"]:
+        return 100 * hit.sum(-1) / onp.maximum(total.sum(-1), 1)
+    return 100 * (hit / onp.maximum(total, 1)).sum(-1) / onp.maximum((total > 0).sum(-1), 1)
 
 
 def stack(dicts):
@@ -2182,7 +2246,7 @@ def whole_shape(batch, points, rng):
 def exp_tables(key, ex, res, words=VERDICTS):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
     (names, cats), (pairs, metrics), ours = TABLES[key], CLAIMS[key], key not in PAPER   # ours: no paper numbers
-    paper = lambda n, c: PAPER[key].get((n, c), PAPER[key].get(n))
+    paper = lambda n, c: PAPER[key].get((n.removesuffix(" (as released)"), c), PAPER[key].get(n))
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
     rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ([] if ours else ["{} / {} / {}".format(*paper(n, c))])
@@ -2348,8 +2412,9 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
             f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
-            "RGL-NET, B-DGL and the variants of Tables 2-4 train with min-of-3 (noise 32 for RGL-NET), B-Global, "
-            "B-LSTM and RGL-NET w/o MoN with one sample. Each run is evaluated once, best of 10 samples per test "
+            "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the "
+            "baselines \"as released\" (their scripts' MoN 5, widths and matching; the claims read the common-protocol "
+            "rows). Each run is evaluated once, best of 10 samples per test "
             "shape, and scored under both protocols from the same predictions. The verdicts, and the SCD, PA and CA "
             "columns, follow the release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made "
             "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "

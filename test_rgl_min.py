@@ -955,13 +955,33 @@ def test_shape_chamfer_and_the_release_scaling():
     onp.testing.assert_allclose(scd_r, scd * valid.sum(1) / 20)
 
 
-def test_best_of_samples_per_shape_and_the_release_quirk():
-    m = {"scd": onp.array([[1.0, 2], [3, 0.5]]), "right": onp.array([[1, 0], [0, 1]]),
-         "parts": onp.ones((2, 2)), "kept": onp.array([[2, 0], [0, 1]]), "pairs": onp.full((2, 2), 2)}
-    assert list(R.best_of(m, "paper", 16)["kept"]) == [2, 1]       # per shape
-    assert list(R.best_of(m, "release", 16)["kept"]) == [2, 0]     # per batch (a quirk)
-    both = R.summarise(R.best_of(m, "paper", 16), "paper")
-    assert both["PA"] == 100 and both["SCD"] == 0.75
+def test_best_of_e_is_the_closest_sample_by_hand():
+    # Two samples of two shapes. Shape 0: sample 0 is closest (SCD 1 < 3), though sample 1 places more
+    # parts (PA 2/2 against 0/2): §4.3 scores the closest shape, so shape 0 gets PA 0/2 and CA 2/4.
+    # Shape 1: sample 1 is closest (0.5 < 2) and places 1 of 2 parts, CA 1/2.
+    m = {"scd": onp.array([[1.0, 2.0], [3.0, 0.5]]), "right": onp.array([[0, 0], [2, 1]]),
+         "parts": onp.full((2, 2), 2), "kept": onp.array([[2, 0], [4, 1]]), "pairs": onp.array([[4, 2], [4, 2]])}
+    best = R.best_of(m, "paper", 16)
+    assert list(best["scd"]) == [1.0, 0.5] and list(best["right"]) == [0, 1] and list(best["kept"]) == [2, 1]
+    got = R.summarise(best, "paper")
+    assert got["SCD"] == 0.75                                    # (1 + 0.5) / 2
+    assert got["PA"] == 25.0                                     # Eq. 16 per shape: (0/2 + 1/2) / 2
+    assert got["CA"] == 50.0 and got["CA_pooled"] == 50.0       # Eq. 17 per shape: (2/4 + 1/2) / 2; pooled 3/6
+    # The release's test keeps each metric's own best (PA 2/2 for shape 0 from sample 1) and CA's per batch:
+    # batch {0, 1}: sample 1 keeps 4 + 1 = 5 contacts, sample 0 only 2 + 0.
+    rel = R.best_of(m, "release", 16)
+    assert list(rel["right"]) == [2, 1] and list(rel["kept"]) == [4, 1] and list(rel["scd"]) == [1.0, 0.5]
+
+
+def test_connectivity_accuracy_per_shape_against_pooled():
+    # Shape 0 keeps 1 of 1 contact pair, shape 1 keeps 1 of 9, shape 2 has none (left out of Eq. 17's mean):
+    # per shape (1/1 + 1/9) / 2 = 55.6 %; pooled over the split's pairs 2 / 10 = 20 %.
+    m = {"scd": onp.zeros(3), "right": onp.ones(3), "parts": onp.ones(3), "kept": onp.array([1, 1, 0]),
+         "pairs": onp.array([1, 9, 0])}
+    got = R.summarise(m, "paper")
+    assert got["CA"] == pytest.approx(100 * (1 + 1 / 9) / 2) and got["CA_pooled"] == pytest.approx(20.0)
+    assert R.summarise(m, "release")["CA"] == pytest.approx(20.0)            # the release pools
+    assert R.figure(m, "CA", "paper") == pytest.approx(got["CA"])
 
 
 # ---------------------------------------------------------------- Eq. 18: variability V_E
@@ -1564,6 +1584,40 @@ def test_only_rgl_depends_on_the_order_of_the_parts(model):
         onp.testing.assert_allclose(got, want, atol=1e-10)
 
 
+def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_aliased_pool(monkeypatch):
+    config, batch = dataclasses.replace(RELEASE, model="dgl"), release_batch()
+    batch["part_pcs"][:, 1] += 0.1                      # parts 0 and 1: one geo class, not the same points
+    params, F = R.init_params(config, 0), config.feat_dim
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    assert all(set(it) == {"f_edge", "node", "f_pose"} for it in params["iters"])   # f_feat, f_rel, f_rel2: shared
+    base = run(params, batch, config, z)
+    for key, first in (("f_feat", 1), ("f_rel2", 1), ("f_rel", 2)):      # the first iteration that reads each
+        got = run({**params, key: [{k: a + 0.5 for k, a in la.items()} for la in params[key]]}, batch, config, z)
+        onp.testing.assert_array_equal(got[:first], base[:first])
+        assert differs(got[first], base[first], by=1e-13)                 # (the tiny net's w_ij matter little)
+    node = recorded(monkeypatch, "mlp")
+    config.network(params, batch, z)
+    inputs = [[a[1] for a in node if a[0] is params["iters"][t]["node"]][0] for t in (0, 1)]   # [m; v] at t = 0, 1
+    v1 = R.mlp(params["iters"][0]["node"], inputs[0])                                       # v after iteration 1
+    assert differs(v1[:, 0], v1[:, 1])
+    onp.testing.assert_allclose(inputs[1][:, :2, F:], onp.maximum(v1[:, 0], v1[:, 1])[:, None].repeat(2, 1))
+    onp.testing.assert_allclose(inputs[1][:, 2, F:], v1[:, 2])            # a part alone in its class: itself
+    assert pose_to_pose_gradient(config, params, batch, z, 1.0) == 0.0     # f_feat reads T(t) without its gradient
+
+
+def test_match_points_0_trains_and_scores_without_matching_as_b_lstm_scripts_do():
+    batch = release_batch()
+    gt = batch["part_poses"]
+    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free only after matching
+    for match_points, free in ((16, True), (0, False)):
+        config = dataclasses.replace(RELEASE, model="lstm", match_points=match_points)
+        lt = R.assembly_losses([swapped], batch, config)[0]
+        assert (lt.max() < 1e-12) == free
+        for protocol in R.PROTOCOLS:
+            right = R.sample_metrics(swapped[None], batch, protocol, config)["right"]
+            assert (right == 3).all() == free and (right >= 1).all()
+
+
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
     poses = config.network(params, batch, z)[0]
@@ -1594,11 +1648,24 @@ def test_experiment_runner_writes_every_section(tmp_path):
     assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
     assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
     assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
+    assert "| B-LSTM (as released) | Chair |" in report and "0.0131 / 21.77 / 6.8 |" in report   # the paper's B-LSTM
+    assert "vs B-LSTM (as released)" not in report                    # the claims read the common-protocol rows
     noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
     assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
     assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
         assert (tmp_path / fig).stat().st_size > 0
+
+
+def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims():
+    ex = R.Study(pathlib.Path("/nowhere"), 10, (0,), "", R.Config.tiny())
+    lstm, glob = (R.cell_config(ex, f"B-{n} (as released)") for n in ("LSTM", "Global"))
+    assert (lstm.mon, glob.mon, lstm.feat_dim, glob.feat_dim) == (5, 5, 32, 32)     # MoN 5, half-width F
+    assert lstm.match_points == 0 and glob.match_points > 0 and lstm.hidden_dim == R.Config.tiny().hidden_dim
+    assert all(R.cell_config(ex, n).mon == 3 and R.cell_config(ex, n).match_points > 0 for n in ("B-LSTM", "B-Global"))
+    assert R.TEST_BATCHES == {"B-LSTM (as released)": 2}
+    names, pairs = R.TABLES["table1"][0], [b for _, b in R.CLAIMS["table1"][0]]
+    assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
 
 
 # ---------------------------------------------------------------- performance: dtype and bench helpers
@@ -2090,6 +2157,51 @@ def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
     assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape
 
 
+def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each_batch(data_dir, tmp_path):
+    for sub in ("shape_data", "contact_points"):
+        (tmp_path / sub).mkdir()
+    contacts = lambda root, sid: root / f"contact_points/pairs_with_contact_points_{sid}_level3.npy"
+    save = lambda sid, rec, con: (onp.save(tmp_path / f"shape_data/{sid}_level3.npy", rec),
+                                  onp.save(contacts(tmp_path, sid), con))
+    for sid in range(14):                          # data_dir's shapes, as they are (ours: trusted pickles)
+        rec = onp.load(data_dir / f"shape_data/{sid}_level3.npy", allow_pickle=True).item()
+        save(sid, rec, onp.load(contacts(data_dir, sid)))
+        n = 21 // len(rec["part_pcs"]) + 1         # the same chair repeated to more than 20 parts
+        save(100 + sid, {k: v * n if isinstance(v, list) else onp.concatenate([v] * n) for k, v in rec.items()},
+             onp.zeros((n * len(rec["part_pcs"]),) * 2 + (4,), onp.float32))
+    big = {1, 4, 5, 6, 7}                          # batches of 4: [0 _ 2 3], [_ _ _ _], [8 9 10 11], 12 13 dropped
+    index = [100 + k if k in big else k for k in range(14)]
+    onp.save(tmp_path / "Chair.test.npy", onp.array(index))
+    shapes = R.load_split(tmp_path, "Chair", "test", n_points=16)
+    assert [s["shape_id"] for s in shapes] == [k for k in index if k < 100]
+    groups, per_shape = R.release_batches(shapes, 4)
+    assert [list(g) for g in groups] == [[0, 1, 2], [], [3, 4, 5, 6]] and list(per_shape["batch"]) == [0] * 3 + [2] * 4
+    onp.testing.assert_allclose(per_shape["scd_weight"], [1 / 9] * 3 + [1 / 12] * 4)   # 1 / (batch size x 3 batches)
+    config = dataclasses.replace(MICRO, max_parts=20)
+    off = lambda batch: batch["part_poses"] + onp.r_[0.05, 0, 0, 0, 0, 0, 0]
+    r = R.evaluate(None, shapes, config, protocol="release", predict=off)
+    assert (r["shapes"], r["of_shapes"]) == (7, 9)
+    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol="release", predict=off, batch_size=len(g))
+             for g in groups if len(g)]
+    want = sum(a["best"]["SCD"] for a in alone) / 3          # the empty batch counts in the divisor
+    onp.testing.assert_allclose(r["best"]["SCD"], want, rtol=1e-12)
+    stripped = [{k: v for k, v in s.items() if k != "index"} for s in shapes]     # filtered, then batched
+    assert R.evaluate(None, stripped, config, protocol="release", predict=off)["shapes"] == 8
+    m = {"scd": onp.zeros((2, 3)), "right": onp.ones((2, 3)), "parts": onp.ones((2, 3)), "pairs": onp.full((2, 3), 9),
+         "kept": onp.array([[1, 0, 5], [0, 2, 0]]), "batch": onp.array([[0, 0, 2]] * 2)}
+    assert R.best_of(m, "release", 4)["kept"].tolist() == [0, 2, 5]          # CA's best sample per batch
+    assert R.best_of({k: v for k, v in m.items() if k != "batch"}, "release", 4)["kept"].tolist() == [1, 0, 5]
+    pooled = lambda key: sum(a["best"][key] * a["best"]["shapes"] for a in alone) / 7
+    assert abs(r["best"]["PA_per_shape"] - pooled("PA_per_shape")) < 1e-9
+    assert R.release_batches(shapes[:8], 4)[0][1].tolist() == [4, 5, 6, 7]   # not a whole split: as it stands
+    for category in ("Chair", "Table", "Lamp"):    # data_sample/ has no shape over 20 parts: batches as before
+        sample = R.load_split(R.DATA_SAMPLE, category, "test", n_points=16)
+        assert all(s["index"][2] == [] for s in sample)
+        groups, per_shape = R.release_batches(sample, 4)
+        assert [g.tolist() for g in groups] == [[k, k + 1, k + 2, k + 3] for k in range(0, len(sample) - 3, 4)]
+        assert "scd_weight" not in per_shape      # one batch size: SCD is the plain mean, as before
+
+
 # The release recipe: each switch tested for what it means
 RELEASE = dataclasses.replace(MICRO, max_parts=20, part_noise_dim=2)
 
@@ -2161,6 +2273,51 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)[0]
     assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
     onp.testing.assert_allclose(pooled(pose, 0), R.graph_message(params, v, pose, batch["part_valids"], 0)[0])  # t = 0
+
+
+def test_release_pooled_v_feeds_each_class_maximum_to_the_gru_with_v_own_gradient(monkeypatch):
+    batch = release_batch()
+    config = dataclasses.replace(RELEASE, release=("pooled_v",))
+    params, F = R.init_params(config, 0), config.feat_dim
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    gru = recorded(monkeypatch, "progressive_encoder")
+    config.network(params, batch, z)
+    RELEASE.network(params, batch, z)
+    (v0, v1, _), (w0, w1, _) = ([r[..., :F] for _, r, _, _ in gru[k:k + 3]] for k in (0, 3))   # v_i halves of r_i
+    onp.testing.assert_allclose(v0, w0)                                       # t = 0: as the paper
+    onp.testing.assert_allclose(v1[:, 0], v1[:, 1])                           # t = 1: parts 0 and 1 (geo class 1)
+    onp.testing.assert_allclose(v1[:, 0], onp.maximum(w1[:, 0], w1[:, 1]))    # read their maximum
+    onp.testing.assert_allclose(v1[:, 2], w1[:, 2])                           # a part alone in its class: itself
+    assert differs(w1[:, 0], w1[:, 1])
+    v = onp.random.default_rng(1).normal(size=(2, 3, F))
+    for t in (0, 1):                                                          # the gradient is v's own
+        g = R.grad(lambda x: R.np.sum(R.aliased_pool(x, batch, t) * v))(v + 1.0)
+        onp.testing.assert_allclose(g, v)
+
+
+def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
+    """The gradient of T(2)'s sum w.r.t. iteration 1's f_pose, with T(1)'s own input to iteration 2's f_pose cut
+    (its rows zeroed): what is left flows through the relation weights (f_feat of T(1)). -> largest |entry|.
+    Iteration 2's f_edge, f_feat and f_rel (B-DGL's shared f_feat, f_rel2) are scaled by `scale`, so that the
+    weights w_ij matter (RGL-NET's gradient ~1e-4; B-DGL's ~1e-9 at scale 1, its ReLUs die at 3)."""
+    F, params = config.feat_dim, copy.deepcopy(params)
+    params["iters"][1]["f_pose"]["hidden"]["W"][2 * F:2 * F + 7] = 0.0
+    for k in ("f_edge", "f_feat", "f_rel", "f_rel2"):
+        for layer in params["iters"][1].get(k, params.get(k, [])):
+            layer["W"] *= scale
+    g = R.grad(lambda p: R.np.sum(config.network(p, batch, z)[1]))(params)
+    return onp.abs(R.flatten(g["iters"][0]["f_pose"])[0]).max()
+
+
+def test_release_detach_pose_stops_the_relation_weights_gradient_into_earlier_poses():
+    batch = release_batch()
+    config = dataclasses.replace(RELEASE, release=("detach_pose",))
+    params = R.init_params(config, 0)
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    for a, b in zip(config.network(params, batch, z), RELEASE.network(params, batch, z)):
+        onp.testing.assert_allclose(a, b, atol=1e-14)                         # the same poses
+    assert pose_to_pose_gradient(config, params, batch, z) == 0.0
+    assert pose_to_pose_gradient(RELEASE, params, batch, z) > 1e-5          # the paper's: it flows
 
 
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):

@@ -2891,40 +2891,58 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     """The paper's intuition for Eq. 3 as Eq. 2 uses the weights (only their ratios matter there): per shape,
     summed over its parts i that have other parts j of their own class and of another, the share of i's
     weight that goes to its own class, sum_j w_ij [same] / sum_j w_ij (j != i), and the share uniform weights
-    would give; with class ids legs / backs, also each leg's normalised weight w_ij / sum_k w_ik to the other
-    legs and to the backs (their ratio: 1 for uniform weights). w [B, P, P], ids, valid [B, P] -> dict of [B]."""
+    would give; with class ids legs / backs, summed over the legs i with another leg and a back, the ratio of
+    i's mean weight to the other legs over its mean weight to the backs (1 for uniform weights).
+    w [B, P, P], ids, valid [B, P] -> dict of [B]."""
     other = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))          # [B, P, P]: valid j != i
     same = (ids[:, :, None] == ids[:, None, :]) * other
-    wn = w * other / onp.maximum((w * other).sum(-1, keepdims=True), 1e-30)              # [B, P, P]: sum_j = 1
     mixed = ((same.sum(-1) > 0) & ((other - same).sum(-1) > 0)) * valid                  # [B, P]: both kinds
-    out = {"share": ((wn * same).sum(-1) * mixed).sum(-1), "parts": mixed.sum(-1),
+    share = (w * same).sum(-1) / onp.maximum((w * other).sum(-1), 1e-30)                  # [B, P]
+    out = {"share": (share * mixed).sum(-1), "parts": mixed.sum(-1),
            "uniform": (same.sum(-1) / onp.maximum(other.sum(-1), 1) * mixed).sum(-1)}
-    for name, k in (("leg_leg", legs), ("leg_back", backs)):
-        if legs is not None:
-            to = (ids[:, :, None] == legs) & (ids[:, None, :] == k) & (other > 0)          # [B, P, P]
-            out.update({name: (wn * to).sum((1, 2)), name + "_pairs": to.sum((1, 2))})
+    if legs is not None:
+        to = lambda k: (ids[:, None, :] == k) * other                                    # [B, P, P]: j of class k
+        mean_to = lambda k: (w * to(k)).sum(-1) / onp.maximum(to(k).sum(-1), 1)           # [B, P]
+        counted = (ids == legs) * (to(legs).sum(-1) > 0) * (to(backs).sum(-1) > 0)        # [B, P]
+        ratio = mean_to(legs) / onp.maximum(mean_to(backs), 1e-30)
+        out.update({"leg_ratio": (ratio * counted).sum(-1), "legs": counted.sum(-1)})
     return out
 
 
-def relation_weight_means(params, shapes, config, category, seed=0, batch_size=16):
+def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
-    and less influenced by the position of the chair back"), measured: the mean w_ij (t = 1, 2 pooled; one
-    noise sample) over the part pairs i != j of `shapes` between parts of one semantic class, of two classes
-    and, for chairs, leg-leg and leg-back (i a leg, j a leg or back; appendix B's ids). -> {name: mean}."""
+    and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights (attention_shares,
+    one noise sample per shape), pooled over `shapes`, at each t = 1, 2: the own-class share of a part's weight and
+    the share uniform weights would give; for chairs the leg->leg over leg->back ratio of normalised weights (1
+    for uniform ones); and the range of w_ij (i != j). -> {t: {"share", "uniform", "leg ratio", "range"}}."""
     sums, rng = {}, onp.random.default_rng(seed)
+    legs = (CHAIR_IDS["leg"], CHAIR_IDS["back"]) if category == "Chair" else (None, None)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
-        w = onp.stack([s["w"] for s in traced(params, batch, config, sample_noise(rng, config, 1, batch)[0])[1][1:]])
-        ids, valid = batch["part_ids"], batch["part_valids"]
-        pair = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))        # [B, P, P]
-        cls = lambda i, j: (ids[:, :, None] == i) & (ids[:, None, :] == j)
-        same, leg, back = ids[:, :, None] == ids[:, None, :], CHAIR_IDS["leg"], CHAIR_IDS["back"]
-        masks = {"same class": same, "different classes": ~same}
-        if category == "Chair":
-            masks.update({"leg-leg": cls(leg, leg), "leg-back": cls(leg, back)})
-        for name, m in masks.items():
-            sums[name] = sums.get(name, 0) + onp.array([(w * m * pair).sum(), len(w) * (m * pair).sum()])
-    return {name: s[0] / max(s[1], 1) for name, s in sums.items()}
+        its = traced(params, batch, config, sample_noise(rng, config, 1, batch)[0])[1]
+        valid = batch["part_valids"]
+        pairs = (valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(valid.shape[1]))) > 0      # [B, P, P]
+        for t, it in enumerate(its[1:], 1):
+            w, s = getval(it["w"]), sums.setdefault(t, {"range": []})
+            for key, v in attention_shares(w, batch["part_ids"], valid, *legs).items():
+                s[key] = s.get(key, 0) + v.sum()
+            s["range"] += [w[pairs].min(), w[pairs].max()]
+    mean = lambda s, key, n: float(s[key] / s[n]) if s.get(n) else onp.nan
+    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"),
+               "leg ratio": mean(s, "leg_ratio", "legs"),
+               "range": [float(min(s["range"])), float(max(s["range"]))]} for t, s in sums.items()}
+    return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
+
+
+def attention_line(name, att):
+    """train's line on relation_attention's figures, saying what uniform weights would give and when w_ij is flat."""
+    per_t = [f"t = {t}: own-class share {a['share']:.3f} (uniform weights {a['uniform']:.3f})"
+             + (f", leg->leg / leg->back {a['leg ratio']:.3f} (uniform 1)" if "leg ratio" in a else "")
+             for t, a in att.items()]
+    flat = all(a["range"][1] - a["range"][0] < 1e-4 for a in att.values())
+    return (f"Attention (Eqs. 2-3), {name}: " + "; ".join(per_t)
+            + ("; every w_ij within 1e-4 of the others, so Eq. 2 is a plain mean: f_rel has collapsed" if flat
+               else ""))
 
 
 def cmd_explain(args):
@@ -2997,11 +3015,10 @@ def cmd_train(args):
     release = r["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
-    weights = {n: relation_weight_means(p, test_s, config, args.category, args.seed) for n, p in   # Eq. 3's w_ij
+    weights = {n: relation_attention(p, test_s, config, args.category, args.seed) for n, p in   # Eq. 3's w_ij
                (("trained", params), ("untrained", init_params(config, args.seed))) if is_paper_model(config)}
-    for n, w in weights.items():
-        print(f"Mean w_ij (Eq. 3, t = 1, 2) over the test part pairs, {n}: "
-              + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
+    for n, att in weights.items():
+        print(attention_line(n, att))
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
                                       weights, "wall_seconds": wall, "peak_mb": peak})
     plot_losses(out / "loss.png", history)

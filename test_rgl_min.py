@@ -1747,29 +1747,39 @@ def test_forward_trace_is_forward(small_batch):
         onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
 
 
-def test_relation_weight_means_match_a_loop_over_pairs(data_dir):
+def test_relation_attention_matches_a_loop_over_parts(data_dir):
     config = R.Config.tiny()
     shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
-    got = R.relation_weight_means(params, shapes, config, "Chair", seed=5, batch_size=2)
-    sums, rng = {}, onp.random.default_rng(5)
+    got = R.relation_attention(params, shapes, config, "Chair", seed=5, batch_size=2)
+    share, uniform, ratio, rng = {}, {}, {}, onp.random.default_rng(5)
     for k in range(0, len(shapes), 2):
         batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
         its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
         for b, s in enumerate(shapes[k:k + 2]):
             names = R.class_names("Chair", s["part_ids"])
-            for i in range(len(names)):
-                for j in set(range(len(names))) - {i}:
-                    kinds = ["same class" if names[i] == names[j] else "different classes"]
-                    kinds += {("leg", "leg"): ["leg-leg"], ("leg", "back"): ["leg-back"]}.get((names[i], names[j]), [])
-                    for kind in kinds:
-                        sums.setdefault(kind, []).extend(float(it["w"][b, i, j]) for it in its[1:])
-    assert got.keys() == sums.keys()
-    for kind, values in sums.items():
-        assert got[kind] == pytest.approx(onp.mean(values), rel=1e-6)
-
+            for t, it in enumerate(its[1:], 1):
+                for i in range(len(names)):
+                    js = [j for j in range(len(names)) if j != i]
+                    w = {j: float(it["w"][b, i, j]) for j in js}
+                    total, same = sum(w.values()), [j for j in js if names[j] == names[i]]
+                    if same and len(same) < len(js):                     # both kinds of neighbour
+                        share.setdefault(t, []).append(sum(w[j] for j in same) / total)
+                        uniform.setdefault(t, []).append(len(same) / len(js))
+                    legs, backs = ([w[j] for j in js if names[j] == k] for k in ("leg", "back"))
+                    if names[i] == "leg" and legs and backs:
+                        ratio.setdefault(t, []).append(onp.mean(legs) / onp.mean(backs))
+    assert set(got) == {1, 2}
+    for t in (1, 2):
+        assert got[t]["share"] == pytest.approx(onp.mean(share[t]), rel=1e-6)
+        assert got[t]["uniform"] == pytest.approx(onp.mean(uniform[t]), rel=1e-9)
+        assert got[t]["leg ratio"] == pytest.approx(onp.mean(ratio[t]), rel=1e-6)
+        assert got[t]["range"][0] < got[t]["range"][1]                  # untrained: not flat
+    assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
+    flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
+    assert "f_rel has collapsed" in R.attention_line("trained", flat)
 
 def test_attention_shares_by_hand():
-    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 3 is padding.
+    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 4 is padding.
     # Leg 0's weights to parts 1, 2, 3 are 0.6, 0.2, 0.2 (self and padding left out): its own-class share
     # is 0.6 / (0.6 + 0.2 + 0.2) = 0.6, uniform weights would give 1 / 3. Leg 1's are 0.2, 0.2, 0.6 to
     # parts 0, 2, 3: share 0.2 / 1.0 = 0.2. Back and seat have no other part of their class: not counted.
@@ -1779,13 +1789,11 @@ def test_attention_shares_by_hand():
     got = R.attention_shares(w, ids, valid, legs=2, backs=1)
     assert got["parts"][0] == 2
     assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
-    # leg -> leg: 0.6 (leg 0 to 1) + 0.2 (leg 1 to 0) over 2 pairs; leg -> back: 0.2 + 0.2 over 2 pairs
-    assert got["leg_leg"][0] == pytest.approx(0.8) and got["leg_leg_pairs"][0] == 2
-    assert got["leg_back"][0] == pytest.approx(0.4) and got["leg_back_pairs"][0] == 2
+    # leg 0: to the other leg 0.6, to the back 0.2: ratio 3; leg 1: 0.2 / 0.2 = 1; summed over the 2 legs: 4
+    assert got["leg_ratio"][0] == pytest.approx(4.0) and got["legs"][0] == 2
     flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
     assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
-    assert flat["leg_leg"][0] / 2 == pytest.approx(flat["leg_back"][0] / 2)
-
+    assert flat["leg_ratio"][0] == pytest.approx(flat["legs"][0])                      # a ratio of 1 per leg
 
 def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}

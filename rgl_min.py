@@ -1626,6 +1626,8 @@ class Config(PaperConfig):
     sequential_first: bool = False            # Table 2: the GRU before the graph message
     part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
     release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names; () = paper
+    attention: bool = True                    # False: w_ij = 1 at every iteration ("without attention")
+    decoupled_decay: bool = False             # True: weight decay as AdamW's, outside Adam's scaling (not L2)
 
     def __post_init__(self):
         super().__post_init__()
@@ -1635,6 +1637,8 @@ class Config(PaperConfig):
             raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
         if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
             raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"Config: weight_decay {self.weight_decay} must be a number >= 0")
         if self.model != "rgl" and is_variant(self):
             raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
@@ -1660,14 +1664,17 @@ class Config(PaperConfig):
         return release_losses(poses, batch, self, S) if self.release else assembly_losses(poses, batch, self)
 
     def optimiser_step(self, x, g, state):
-        no_clip = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
-        return adam_step(x, g, state, no_clip)
+        c = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
+        if not self.decoupled_decay:
+            return adam_step(x, g, state, c)
+        new, state = adam_step(x, g, state, dataclasses.replace(c, weight_decay=0.0))     # AdamW: x -= lr wd x
+        return new - c.lr * c.lr_decay ** ((state["step"] - 1) // c.decay_every) * c.weight_decay * x, state
 
 
 def is_variant(config):
     """Whether a Table 2 switch or a release switch is set (forward then runs table2_iterations)."""
     return (config.directions != "both" or config.hidden_from_previous or config.noise_in_decoder
-            or not config.graph or config.sequential_first or bool(config.release))
+            or not config.graph or config.sequential_first or not config.attention or bool(config.release))
 
 
 def is_paper_model(config):
@@ -1826,7 +1833,8 @@ def table2_iterations(params, batch, config, z):
     for t, p in enumerate(params["iters"]):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
         seen = getval(pose) if "detach_pose" in rel else pose           # release switches "detach_pose", "pooled_v"
-        m = (pooled_graph_message(p, v, seen, batch, t) if "pooling" in rel else graph_message(p, v, seen, valid, t)[0]
+        tw = t if config.attention else 0                                 # without attention: w = 1, as at t = 0
+        m = (pooled_graph_message(p, v, seen, batch, tw) if "pooling" in rel else graph_message(p, v, seen, valid, tw)[0]
              ) if graph_first else 0 * v
         vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
         r = np.concatenate([vr, m], axis=-1)                                        # [B, P, 2F]
@@ -1836,7 +1844,7 @@ def table2_iterations(params, batch, config, z):
         b = 0 * b if config.directions == "forward" else b
         v = f_concat(p["f_concat"], a, b)
         if config.sequential_first:
-            v = graph_message(p, v, seen, valid, t)[0]
+            v = graph_message(p, v, seen, valid, tw)[0]
         pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
         h_last = last_hidden(a, b, valid)
         h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
@@ -3164,6 +3172,7 @@ def parser():
     t.add_argument("--steps", type=at_least(1), help="training steps (tiny default %d)" % Config.tiny().steps)
     t.add_argument("--batch-size", type=at_least(1), help="shapes per step")
     t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
+    t.add_argument("--weight-decay", type=float, help="weight decay (default 1e-5, as released; 0 = none)")
     t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
     t.add_argument("--order", default="stored", choices=ORDERS, help="part order the GRU walks")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
@@ -3174,6 +3183,8 @@ def parser():
             ("--noise-in-decoder", "noise_in_decoder", True, "Table 2: noise in f_pose, not in h_1"),
             ("--no-graph", "graph", False, "Table 2: without graph learning (m_i = 0)"),
             ("--sequential-first", "sequential_first", True, "Table 2: the GRU before the graph message"),
+            ("--no-attention", "attention", False, "without attention: w_ij = 1 at every iteration (Eqs. 2-3)"),
+            ("--decoupled-decay", "decoupled_decay", True, "weight decay as AdamW's, outside Adam (default: L2)"),
             ("--no-lt", "w_trans", 0.0, "Table 3: without the translation loss L_t"),
             ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),
             ("--no-ls", "w_shape", 0.0, "Table 3: without the shape loss L_s")]:

@@ -1554,6 +1554,33 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
     onp.testing.assert_allclose(base[0], want, atol=1e-12)
 
 
+def test_without_attention_ignores_f_feat_and_f_rel_and_weighs_every_pair_one():
+    config, rng = dataclasses.replace(MICRO, attention=False), onp.random.default_rng(1)
+    batch, params = random_batch(rng, config, [4, 3]), R.init_params(config, 0)
+    z = rng.normal(size=(2, config.noise_dim))
+    moved = copy.deepcopy(params)
+    for it in moved["iters"][1:]:
+        for layer in it["f_rel"] + it["f_feat"]:
+            layer["W"] += 1.0
+    off = [config.network(p, batch, z)[-1] for p in (params, moved)]
+    onp.testing.assert_array_equal(off[0], off[1])                      # w_ij = 1 whatever f_rel says
+    on = [MICRO.network(p, batch, z)[-1] for p in (params, moved)]
+    assert differs(on[0], on[1], by=1e-12)                              # with attention, f_rel matters
+
+
+def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
+    # No loss gradient, weights 2: L2 adds wd x = 2e-5 to the gradient, and Adam's scaling turns it into a step
+    # of lr = 0.1 towards 0; AdamW's decoupled decay takes lr wd x = 0.1 x 1e-5 x 2 = 2e-6 off.
+    x, g = onp.full(3, 2.0), onp.zeros(3)
+    config = R.Config.tiny(lr=0.1, weight_decay=1e-5)
+    l2, _ = config.optimiser_step(x, g, R.adam_init(x))
+    adamw, _ = dataclasses.replace(config, decoupled_decay=True).optimiser_step(x, g, R.adam_init(x))
+    onp.testing.assert_allclose(l2, 2.0 - 0.1 * 2e-5 / (2e-5 + 1e-8), rtol=1e-9)   # (Adam's epsilon 1e-8)
+    onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
+    with pytest.raises(ValueError, match="weight_decay -1"):
+        R.Config.tiny(weight_decay=-1.0)
+
+
 def test_table2_iterations_without_a_switch_is_forward():
     config, params, batch, z = variant()
     poses, h_last = R.table2_iterations(params, batch, config, z)

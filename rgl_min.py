@@ -1239,7 +1239,7 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
     (default a tenth of the run) and at the end; resume continues out_dir's checkpoint. Every draw of step s
     comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not;
     an interrupted validation is redone. A non-finite step leaves the checkpoint of the step before the update
-    that led to it. on_step(step) after each step. -> (params, history)"""
+    that led to it. on_step(step, state) after each step. -> (params, history)"""
     run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
@@ -1251,7 +1251,7 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
         if state["opt"]["step"] % save_every == 0:
             save(*kept[1])
         if on_step:
-            on_step(state["opt"]["step"])
+            on_step(state["opt"]["step"], state)
     arrange = None if order == "stored" else lambda shapes, s: in_order(shapes, order, s)
     with on_stop_signals(stop_training):
         try:
@@ -1986,7 +1986,9 @@ ABLATIONS = {  # Tables 2-4 vary the full RGL-NET (with min-of-N), as the paper'
     "complete": ({}, "stored"), "bottom-to-top": (dict(directions="backward"), "stored"),
     "top-to-bottom": (dict(directions="forward"), "stored"), "hidden from previous": (dict(hidden_from_previous=True), "stored"),
     "noise in decoder": (dict(noise_in_decoder=True), "stored"), "without graph": (dict(graph=False), "stored"),
-    "sequential first": (dict(sequential_first=True), "stored"), "all losses": ({}, "stored"),
+    "sequential first": (dict(sequential_first=True), "stored"), "without attention": (dict(attention=False), "stored"),
+    "all losses": ({}, "stored"), "L2 in Adam (as released)": ({}, "stored"),
+    "decoupled decay": (dict(decoupled_decay=True), "stored"), "no weight decay": (dict(weight_decay=0.0), "stored"),
     "without L_s": (dict(w_shape=0.0), "stored"), "without L_t": (dict(w_trans=0.0), "stored"),
     "without L_r": (dict(w_rot=0.0), "stored"), "stored (top-to-bottom)": ({}, "stored"),
     **{o: ({}, o) for o in ("volume", "group-connectivity", "part-connectivity", "central-connectivity", "random")}}
@@ -2007,14 +2009,19 @@ TEST_BATCHES = {"B-LSTM (as released)": 2}   # Baseline-LSTM/scripts/test.sh :13
 TABLES = {"table1": (["B-Global", "B-Global (as released)", "B-LSTM", "B-LSTM (as released)", "B-DGL",
                       "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
-          "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",))}
+          "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",)),
+          "weight decay": (["L2 in Adam (as released)", "decoupled decay", "no weight decay"], ("Chair",))}
+TABLES["table2"][0].append("without attention")                 # not in the paper's Table 2: do Eqs. 2-3 matter?
 CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
     "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1] if "as released" not in b], ("SCD", "PA", "CA")),
     "table2": ([("complete", v) for v in TABLES["table2"][0][1:]], ("PA", "CA")),
     "table3": ([(b, "without L_t") for b in ("all losses", "without L_s", "without L_r")], ("PA", "CA")),
     "table4": ([(TABLES["table4"][0][0], o) for o in TABLES["table4"][0][1:]] +
                [(o, "random") for o in TABLES["table4"][0][1:-1]], ("PA", "CA")),
-    "recipes": ([(n, "release recipe") for n in RECIPES if n != "release recipe"], ("PA", "CA"))}  # not the paper's
+    "recipes": ([(n, "release recipe") for n in RECIPES if n != "release recipe"], ("PA", "CA")),  # not the paper's
+    "weight decay": ([(n, TABLES["weight decay"][0][0]) for n in TABLES["weight decay"][0][1:]], ("PA", "CA"))}
+CURVE_STEPS = (150, 300, 600, 1200, 2400)   # learning curves: the test split scored after these steps and the last
+EARLY = 150                                 # the claims are also read at this budget, from the same runs' curves
 EXPERIMENT_COUNTS = {"Chair": 430, "Table": 430, "Lamp": 430}   # 70/10/20: 301 train, 86 test shapes each
 PROTOCOLS = ("paper", "release")
 RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sample per batch of 4
@@ -2082,16 +2089,20 @@ def run_cell(job):
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
-    t0 = time.time()
-    params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
-                      seed, order, log_every=10 ** 9)
-    t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
-    noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
-                      for s in ("noise", "missing"))
+    t0, test, curve = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed)), {}
     size = TEST_BATCHES.get(name, RELEASE_BATCH)
     best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
+    score = lambda step, state: curve.update({str(step): best(sample_results(
+        state["unflatten"](state["flat"]), test, config, seed, order))} if step in CURVE_STEPS else {})
+    params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
+                             seed, order, on_step=score, log_every=10 ** 9)
+    t1 = time.time()
+    noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
+                      for s in ("noise", "missing"))
     res = sample_results(params, test, config, seed, order, loss=noise)
     result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
+              "curve": {**curve, str(config.steps): best(res)}, "attention": {str(t): {k: onp.asarray(v).tolist() for k, v in a.items()}
+              for t, a in shape_attention(params, test, config, category, seed).items()} if is_paper_model(config) else None,
               "missing": {str(f): best(sample_results(params, test, config, seed, order, f)) for f in FRACTIONS[1:]}
               if missing else None, "train_seconds": t1 - t0, "seconds": time.time() - t0}
     write_json(out / "result.json", result)
@@ -2162,15 +2173,21 @@ def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
 
 
 def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS,
-                 lead="the paper's better setting is ahead here (positive: as in the paper"):
-    """A table of paired comparisons, with the count of each verdict (the report's first table: the claims)."""
+                 lead="the paper's better setting is ahead here (positive: as in the paper", early=None):
+    """A table of paired comparisons, with the count of each verdict (the report's first table: the claims);
+    early: {(claim, category, metric): verdict} of the same runs at EARLY steps, a column beside the verdict."""
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
+    if early:
+        then = [early.get(tuple(c[1][:3]), "-") for c in claims]
+        claims = [(v, row + [e]) for (v, row), e in zip(claims, then)]
+        count += (f"; at {EARLY} steps of the same runs: " + ", ".join(f"{then.count(v)} {v}" for v in words) +
+                  f"; {sum(e not in (v, '-') for (v, _), e in zip(claims, then))} verdicts changed with training length")
     return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far {lead}; for SCD, lower is better), with its "
             f"95 % paired interval (a t interval over the seeds, widened to a bootstrap over seeds and test shapes "
             f"where that is wider). {words[0]}: the interval is above 0; "
             f"{words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
-            markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"],
-                     [c[1] for c in claims]))
+            markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"]
+                     + ([f"at {EARLY} steps"] if early else []), [c[1] for c in claims]))
 
 
 def per_seed(ex, res, name, category, protocol="release"):
@@ -2184,14 +2201,16 @@ def load_cell(ex, name, category, seed):
 
 
 def figure_lines(path, xs, series, xlabel, ylabel):
-    """A line plot with error bars (mean ± std over seeds): series is {label: [per-seed lists over xs]}.
-    Categories (xs of strings) get points side by side instead of lines."""
+    """Mean ± std over seeds: series is {label: [per-seed lists over xs]}; lines with a band, or for
+    categories (xs of strings) points with error bars side by side."""
     fig, ax = pyplot().subplots(figsize=(5, 3.2))
     named = isinstance(xs[0], str)
     for k, (label, runs) in enumerate(series.items()):
         runs = onp.array(runs)
         at = onp.arange(len(xs)) + 0.15 * k if named else xs
-        ax.errorbar(at, runs.mean(0), runs.std(0), marker="o", capsize=3, label=label, ls="" if named else "-")
+        ax.errorbar(at, runs.mean(0), runs.std(0) * named, marker="o", capsize=3, label=label, ls="" if named else "-")
+        if not named:
+            ax.fill_between(at, runs.mean(0) - runs.std(0), runs.mean(0) + runs.std(0), alpha=0.2)
     if named:
         ax.set_xticks(onp.arange(len(xs)) + 0.15 * (len(series) - 1) / 2, xs)
     ax.set(xlabel=xlabel, ylabel=ylabel)
@@ -2255,16 +2274,22 @@ def exp_tables(key, ex, res, words=VERDICTS):
     """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
     (names, cats), (pairs, metrics), ours = TABLES[key], CLAIMS[key], key not in PAPER   # ours: no paper numbers
     paper = lambda n, c: PAPER[key].get((n.removesuffix(" (as released)"), c), PAPER[key].get(n))
+    said = lambda n, c: "{} / {} / {}".format(*paper(n, c)) if paper(n, c) else "not in the paper"
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
     cols = (("SCD", "release"), ("PA", "release"), ("CA", "release"), ("CA", "paper"))
-    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ([] if ours else ["{} / {} / {}".format(*paper(n, c))])
-            for n in names for c in cats]
-    claims = [claim_row(f"{key}: {a} vs {b}", c, m, "no claim" if ours else
-                        [paper(x, c)[("SCD", "PA", "CA").index(m)] for x in (a, b)],
+    rows = [[n, c] + [cell(n, c, m, p) for m, p in cols] + ([] if ours else [said(n, c)]) for n in names for c in cats]
+    claims = [claim_row(f"{key}: {a} vs {b}", c, m, "no claim" if ours else [paper(x, c)[("SCD", "PA", "CA").index(m)]
+                        for x in (a, b)] if paper(a, c) and paper(b, c) else "not in the paper",
                         per_seed(ex, res, a, c), per_seed(ex, res, b, c), functools.partial(figure, metric=m), words)
               for a, b in pairs for c in cats for m in metrics]
     head = ["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)"]
-    return markdown(head + ([] if ours else ["paper SCD / PA / CA"]), rows), claims
+    steps = sorted(int(k) for k in res[names[0], cats[0], ex.seeds[0]].get("curve", {}))
+    curve = lambda n, s: [float(figure(res[n, cats[0], s]["curve"][str(k)]["release"], "PA")) for k in steps]
+    figure_lines(ex.root / f"curves_{key.replace(' ', '_')}.png", steps, {n: [curve(n, s) for s in ex.seeds] for n in names},
+                 "training steps", f"PA (%), {cats[0]}, release protocol")
+    return (markdown(head + ([] if ours else ["paper SCD / PA / CA"]), rows) +
+            f"\n\n![learning curves](curves_{key.replace(' ', '_')}.png) (test PA along each run, mean ± std over "
+            "seeds)"), claims
 
 
 def exp_noise(ex, res):
@@ -2386,6 +2411,28 @@ def exp_recipes(ex, res):
             "is the RGL-NET cell."), []
 
 
+def exp_attention(ex, res):
+    """Eqs. 2-3 measured (attention_shares, per test chair, one sample), and the weight decay that flattens them:
+    L2 in Adam as released, AdamW's decoupled decay, none."""
+    names = TABLES["weight decay"][0]
+    table, rows = exp_tables("weight decay", ex, res, RECIPE_VERDICTS)
+    at = lambda n, t, k, n_k: [{"share": onp.asarray(res[n, "Chair", s]["attention"][str(t)][k]),
+                                "parts": onp.asarray(res[n, "Chair", s]["attention"][str(t)][n_k])} for s in ex.seeds]
+    stat = lambda m: m["share"].sum(-1) / onp.maximum(m["parts"].sum(-1), 1)
+    claims = [claim_row(f"attention, {n}: {what} at t = {t}", "Chair", "attention", phrase, at(n, t, k, n_k),
+                        [{"share": u["parts"] if k == "leg_ratio" else v["share"], "parts": u["parts"]}
+                         for u, v in zip(at(n, t, k, n_k), at(n, t, "uniform", n_k))], stat)
+              for n in names for t in (1, 2) for what, k, n_k, phrase in (
+                  ("own-class share vs uniform weights", "share", "parts", "same class weighs more"),
+                  ("leg->leg / leg->back vs 1", "leg_ratio", "legs", "legs weigh legs more"))]
+    return (table + "\n\n#" + claims_table(rows, "Paired: each weight decay against L2 in Adam", "comparison",
+                                           RECIPE_VERDICTS, "the first setting is ahead here (positive: ahead") +
+            "\n\nThe attention statistic (attention_shares): per test chair, each part's share of its weight w_ij "
+            "(j != i) that goes to parts of its own class, against the share uniform weights give (only their ratios "
+            "matter in Eq. 2); and each leg's mean weight to the other legs over its mean weight to the backs (1 for "
+            "uniform weights). Its claims are in the first table."), claims
+
+
 SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
     **{k: (functools.partial(exp_tables, k), *TABLES[k]) for k in PAPER},
     "noise": (exp_noise, [f"noise {d}" for d in NOISE_DIMS], ("Chair",)),
@@ -2393,8 +2440,9 @@ SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the setting
     "subparts": (exp_subparts, ["RGL-NET", "B-DGL"], ("Chair",)),
     "recovery": (exp_recovery, ["RGL-NET"], ("Chair",)),
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
-    "recipes": (exp_recipes, *TABLES["recipes"])}
+    "recipes": (exp_recipes, *TABLES["recipes"]), "attention": (exp_attention, *TABLES["weight decay"])}
 EXPERIMENTS = tuple(SECTIONS)
+DEFAULT_EXPERIMENTS = ("table1", "table2", "table3", "attention")   # within the hour; the rest with --only
 
 
 def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None):
@@ -2408,11 +2456,14 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
                   key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
     cells = {cell_dir(*j): j for j in jobs}                    # rows with the same settings share a run
     done = dict(zip(cells, run_cells(list(cells.values()), workers)))
-    res, sections, claims = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], []
+    res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], [], {}
+    at_early = {k: {**r, **r["curve"][str(EARLY)]} for k, r in res.items()} if EARLY < steps else None
     for e in only:
         t = time.time()
         body, rows = SECTIONS[e][0](ex, res)
         claims += rows
+        if at_early and e in TABLES and e not in ("recipes", "weight decay"):      # the claims of the paper's tables
+            early.update({tuple(row[:3]): v for v, row in SECTIONS[e][0](ex, at_early)[1]})
         sections.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
     tests = {c: len(r["release"]["scd"]) for (_, c, _), r in sorted(res.items())}
     data = (f"generated by make-data's write_dataset (seed 0, {dict(counts)} shapes) in {made['seconds']:.0f} s, "
@@ -2432,7 +2483,7 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
             f"in {workers} processes, {train_time / len(done):.0f} s per run).")
-    text = "\n\n".join([head, claims_table(claims)] + sections + [tail])
+    text = "\n\n".join([head, claims_table(claims, early=early)] + sections + [tail])
     atomic_write(root / "REPORT.md", lambda f: f.write(text.encode()))
     return root / "REPORT.md"
 
@@ -2917,13 +2968,10 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     return out
 
 
-def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
-    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
-    and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights (attention_shares,
-    one noise sample per shape), pooled over `shapes`, at each t = 1, 2: the own-class share of a part's weight and
-    the share uniform weights would give; for chairs the leg->leg over leg->back ratio of normalised weights (1
-    for uniform ones); and the range of w_ij (i != j). -> {t: {"share", "uniform", "leg ratio", "range"}}."""
-    sums, rng = {}, onp.random.default_rng(seed)
+def shape_attention(params, shapes, config, category, seed=0, batch_size=16):
+    """attention_shares of every shape (one noise sample each) at t = 1, 2, and the range of w_ij (i != j):
+    -> {t: {name: [len(shapes)] array, "range": [min, max]}}; for chairs also the legs' ratios."""
+    out, rng = {}, onp.random.default_rng(seed)
     legs = (CHAIR_IDS["leg"], CHAIR_IDS["back"]) if category == "Chair" else (None, None)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(shapes[k:k + batch_size], max_parts=config.max_parts, dtype=config.dtype)
@@ -2931,14 +2979,23 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
         valid = batch["part_valids"]
         pairs = (valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(valid.shape[1]))) > 0      # [B, P, P]
         for t, it in enumerate(its[1:], 1):
-            w, s = getval(it["w"]), sums.setdefault(t, {"range": []})
+            w, o = getval(it["w"]), out.setdefault(t, {"range": []})
             for key, v in attention_shares(w, batch["part_ids"], valid, *legs).items():
-                s[key] = s.get(key, 0) + v.sum()
-            s["range"] += [w[pairs].min(), w[pairs].max()]
-    mean = lambda s, key, n: float(s[key] / s[n]) if s.get(n) else onp.nan
+                o[key] = onp.concatenate([o.get(key, []), v])
+            o["range"] = [min(o["range"] + [w[pairs].min()]), max(o["range"] + [w[pairs].max()])]
+    return out
+
+
+def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
+    """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
+    and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights, pooled over
+    `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
+    weights would give; for chairs the legs' mean ratio of weight to legs over weight to backs (1 for uniform
+    weights); and the range of w_ij. -> {t: {"share", "uniform", "leg ratio", "range"}}."""
+    mean = lambda s, key, n: float(s[key].sum() / s[n].sum()) if n in s and s[n].sum() else onp.nan
     out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"),
-               "leg ratio": mean(s, "leg_ratio", "legs"),
-               "range": [float(min(s["range"])), float(max(s["range"]))]} for t, s in sums.items()}
+               "leg ratio": mean(s, "leg_ratio", "legs"), "range": [float(x) for x in s["range"]]}
+           for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
     return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
 
 
@@ -3134,7 +3191,7 @@ def cmd_bench(args):
 
 
 def cmd_experiments(args):
-    only = args.only.split(",") if args.only else list(EXPERIMENTS)
+    only = args.only.split(",") if args.only else list(DEFAULT_EXPERIMENTS)
     if unknown := [e for e in only if e not in EXPERIMENTS]:
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
     path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers)
@@ -3218,8 +3275,9 @@ def parser():
     m.add_argument("--counts", type=category_counts, help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
     r = sub.add_parser("experiments", help="the paper's tables and figures in miniature -> REPORT.md")
     r.add_argument("--tiny", action="store_true", help="Config.tiny() runs (the only size offered)")
-    r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)}")
-    r.add_argument("--seeds", type=at_least(1), default=3, help="seeds per setting (mean ± std are reported)")
+    r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)} "
+                                  f"(default {','.join(DEFAULT_EXPERIMENTS)})")
+    r.add_argument("--seeds", type=at_least(1), default=5, help="seeds per setting (the unit of the intervals)")
     r.add_argument("--steps", type=at_least(1), default=150, help="training steps per run, equal for every setting")
     r.add_argument("--workers", type=at_least(1), default=2, help="training processes at once")
     r.add_argument("--data-dir", help="prepared data to use (default: generate %s shapes under --out, once)"

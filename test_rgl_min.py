@@ -1335,7 +1335,7 @@ def test_checkpoint_round_trip_and_interrupted_resume(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=8)
     whole, _ = R.run_training(config, micro_data, [], tmp_path / "a", seed=1, log_every=100)
 
-    def stop(step):
+    def stop(step, state):
         if step == 5:
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
@@ -1662,7 +1662,9 @@ def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
 
 
 # ---------------------------------------------------------------- experiments (the runner)
-def test_experiment_runner_writes_every_section(tmp_path):
+def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
+    monkeypatch.setattr(R, "CURVE_STEPS", (1,))
+    monkeypatch.setattr(R, "EARLY", 1)                       # the claims again after 1 of the 2 steps
     base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
                          rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
     counts = {"Chair": 10, "Table": 3, "Lamp": 3}
@@ -1680,7 +1682,14 @@ def test_experiment_runner_writes_every_section(tmp_path):
     noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
     assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
     assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
-    for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png"):
+    assert "| table2: complete vs without attention | Chair | PA | not in the paper |" in report
+    assert "| attention, no weight decay: own-class share vs uniform weights at t = 2 | Chair | attention |" in report
+    assert "| at 1 steps |" in report and "verdicts changed with training length" in report
+    rgl = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "RGL-NET", "Chair", 0) / "result.json").read_text())
+    assert sorted(rgl["curve"]) == ["1", "2"] and rgl["curve"]["2"]["paper"] == rgl["paper"]
+    assert rgl["curve"]["1"]["paper"] != rgl["paper"] and len(rgl["attention"]["1"]["share"]) == 2
+    for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
+                "curves_table1.png", "curves_table4.png", "curves_weight_decay.png"):
         assert (tmp_path / fig).stat().st_size > 0
 
 
@@ -1962,7 +1971,7 @@ def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_pa
 
 
 def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
-    def killed(step):
+    def killed(step, state):
         if step == 5:
             raise SystemExit("killed")                        # no handler runs, as on kill -9
     with pytest.raises(SystemExit):
@@ -2466,6 +2475,8 @@ def test_every_claim_is_the_papers_direction():
     for key, (pairs, metrics) in [(k, v) for k, v in R.CLAIMS.items() if k in R.PAPER]:   # recipes: no claim
         for a, b, c, m in [(a, b, c, m) for a, b in pairs for c in R.TABLES[key][1] for m in metrics]:
             k, (pa, pb) = "SCD PA CA".split().index(m), [R.PAPER[key].get((n, c), R.PAPER[key].get(n)) for n in (a, b)]
+            if pb is None:                                   # without attention: a row the paper does not have
+                continue
             assert (pa[k] < pb[k]) if m == "SCD" else (pa[k] > pb[k]), (key, a, b, c, m)
 
 

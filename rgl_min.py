@@ -17,7 +17,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
     PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
-    APPENDIX A  data files and checkpoints (not in the paper)
+    APPENDIX A  parameters (init_params), data files and checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
     APPENDIX C  Table 1 baselines and the Table 2 variants
     APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
@@ -83,7 +83,7 @@ from scipy.spatial.transform import Rotation
 # Read Parts 1-3 beside the paper: they are its whole method.
 # ======================================================================================
 
-# ---- Config and parameters -----------------------------------------------------------
+# ---- Config --------------------------------------------------------------------------
 class DataError(ValueError):
     """Bad input (a file, a flag); the message names it, what was expected and what was found."""
 
@@ -132,11 +132,8 @@ class Config:
         return cls(**{**small, **changes})
 
     # What a run calls, the paper's. The Config users see (appendix C) adds the fields of the Table 1
-    # baselines, the Table 2 variants and the release's reading, and chooses their functions here.
-    def init_network(self, rng):
-        """The weights after the PointNet's: {"iters": [one dict per iteration]}."""
-        return {"iters": [init_iteration(rng, self, t) for t in range(self.n_iters)]}
-
+    # baselines, the Table 2 variants and the release's reading, and chooses their functions here
+    # and their weights (init_network; the weights: init_params, appendix A).
     def network(self, params, batch, z):
         """The poses after each iteration (forward)."""
         return forward(params, batch, self, z)
@@ -155,56 +152,6 @@ class Config:
 
     def optimiser_step(self, x, g, state):
         return adam_step(x, g, state, self)
-
-
-def init_linear(rng, n_in, n_out, dtype):
-    """One dense layer {"W": [n_in, n_out], "b": [n_out]}, PyTorch's default uniform init."""
-    bound = 1.0 / onp.sqrt(n_in)
-    return {"W": rng.uniform(-bound, bound, (n_in, n_out)).astype(dtype),
-            "b": rng.uniform(-bound, bound, n_out).astype(dtype)}
-
-
-def init_mlp(rng, widths, dtype):
-    """A list of dense layers through `widths` = (in, hidden..., out)."""
-    return [init_linear(rng, a, b, dtype) for a, b in zip(widths[:-1], widths[1:])]
-
-
-def init_gru(rng, n_in, hidden, dtype):
-    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n."""
-    bound = 1.0 / onp.sqrt(hidden)
-    u = lambda *s: rng.uniform(-bound, bound, s).astype(dtype)
-    return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
-
-
-def init_iteration(rng, c, t, extra_inputs=0):
-    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
-    widens f_pose's input (a variant's noise, appendix C).
-    NOTE: paper: f_feat and f_concat written without t (not stated); here: each iteration's own (the release
-    shares them)."""
-    F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
-    it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
-          "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
-          "f_concat": init_linear(rng, 2 * H, F, dt),
-          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + extra_inputs, c)}
-    if t > 0:
-        it["f_feat"] = init_mlp(rng, (7,) + c.feat_widths, dt)
-        it["f_rel"] = init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt)
-    return it
-
-
-def init_pose_head(rng, n_in, c):
-    """f_pose: a hidden layer, then the translation and quaternion heads."""
-    return {"hidden": init_linear(rng, n_in, c.pose_width, c.dtype),
-            "trans": init_linear(rng, c.pose_width, 3, c.dtype),
-            "quat": init_linear(rng, c.pose_width, 4, c.dtype)}
-
-
-def init_params(config, seed=0):
-    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]} for RGL-NET
-    (config.init_network: the baselines' and the release's own layouts, appendix C)."""
-    rng, c = onp.random.default_rng(seed), config
-    params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
-    return {**params, **config.init_network(rng)}
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
@@ -750,7 +697,7 @@ def variability(values):
     return values.max(0) - values.min(0)
 
 
-# ---- Best of E samples per shape ---------------------------------------------------
+# ---- Best of E samples per shape -----------------------------------------------------
 def predict_samples(params, batch, config, z):
     """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
     S, B = z.shape[:2]
@@ -839,11 +786,64 @@ SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, 
 
 
 # ======================================================================================
-# APPENDIX A  DATA FILES AND CHECKPOINTS (not in the paper)
+# APPENDIX A  PARAMETERS, DATA FILES AND CHECKPOINTS (not in the paper)
 # The prepared PartNet layout, read safely and validated:
 #   <data_dir>/<Category>.<split>.npy, shape_data/<id>_level<L>.npy (a pickled dict),
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
+
+# ---- Parameters: one nested dict, PyTorch's default initialisation -------------------
+def init_linear(rng, n_in, n_out, dtype):
+    """One dense layer {"W": [n_in, n_out], "b": [n_out]}, PyTorch's default uniform init."""
+    bound = 1.0 / onp.sqrt(n_in)
+    return {"W": rng.uniform(-bound, bound, (n_in, n_out)).astype(dtype),
+            "b": rng.uniform(-bound, bound, n_out).astype(dtype)}
+
+
+def init_mlp(rng, widths, dtype):
+    """A list of dense layers through `widths` = (in, hidden..., out)."""
+    return [init_linear(rng, a, b, dtype) for a, b in zip(widths[:-1], widths[1:])]
+
+
+def init_gru(rng, n_in, hidden, dtype):
+    """PyTorch nn.GRU layout: rows of W_ih [3H, D], W_hh [3H, H] in gate order r, z, n."""
+    bound = 1.0 / onp.sqrt(hidden)
+    u = lambda *s: rng.uniform(-bound, bound, s).astype(dtype)
+    return {"W_ih": u(3 * hidden, n_in), "W_hh": u(3 * hidden, hidden), "b_ih": u(3 * hidden), "b_hh": u(3 * hidden)}
+
+
+def init_iteration(rng, c, t, extra_inputs=0):
+    """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
+    widens f_pose's input (a variant's noise, appendix C).
+    NOTE: paper: f_feat and f_concat written without t (not stated); here: each iteration's own (the release
+    shares them)."""
+    F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
+    it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
+          "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
+          "f_concat": init_linear(rng, 2 * H, F, dt),
+          "f_pose": init_pose_head(rng, 2 * F + 7 + c.max_parts + extra_inputs, c)}
+    if t > 0:
+        it["f_feat"] = init_mlp(rng, (7,) + c.feat_widths, dt)
+        it["f_rel"] = init_mlp(rng, (2 * c.feat_widths[-1],) + c.rel_widths + (1,), dt)
+    return it
+
+
+def init_pose_head(rng, n_in, c):
+    """f_pose: a hidden layer, then the translation and quaternion heads."""
+    return {"hidden": init_linear(rng, n_in, c.pose_width, c.dtype),
+            "trans": init_linear(rng, c.pose_width, 3, c.dtype),
+            "quat": init_linear(rng, c.pose_width, 4, c.dtype)}
+
+
+def init_params(config, seed=0):
+    """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]} for RGL-NET
+    (config.init_network, appendix C: the weights after the PointNet's, a baseline's or the release's own)."""
+    rng, c = onp.random.default_rng(seed), config
+    params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
+    return {**params, **config.init_network(rng)}
+
+
+# ---- Data files ----------------------------------------------------------------------
 NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
 
 
@@ -1639,6 +1639,7 @@ class Config(PaperConfig):
             raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
     def init_network(self, rng):
+        """The weights after the PointNet's: {"iters": [one dict per iteration]}, or a baseline's own."""
         if self.model != "rgl":
             return BASELINE_INITS[self.model](rng, self)
         extra = self.noise_dim * self.noise_in_decoder            # f_pose's input widened by z

@@ -17,9 +17,9 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
     PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
-    APPENDIX A  parameters (init_params), data files and checkpoints (not in the paper)
+    APPENDIX A  parameters (init_params, adam_init), data files and checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
-    APPENDIX C  Table 1 baselines and the Table 2 variants
+    APPENDIX C  Table 1 baselines, the Table 2 variants, the release's reading; the Config users see (tiny)
     APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
     APPENDIX E  bench (not in the paper)
     APPENDIX F  speed-ups: primitives with hand-written gradients (not in the paper)
@@ -121,19 +121,9 @@ class Config:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
 
-    @classmethod
-    def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
-        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
-        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
-        small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
-                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
-                     match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
-        return cls(**{**small, **changes})
-
-    # What a run calls, the paper's. The Config users see (appendix C) adds the fields of the Table 1
-    # baselines, the Table 2 variants and the release's reading, and chooses their functions here
-    # and their weights (init_network; the weights: init_params, appendix A).
+    # What a run calls, the paper's. The Config users see (appendix C; its tiny preset: Config.tiny) adds the
+    # fields of the Table 1 baselines, the Table 2 variants and the release's reading, and chooses their
+    # functions here and their weights (init_network; the weights: init_params, appendix A).
     def network(self, params, batch, z):
         """The poses after each iteration (forward)."""
         return forward(params, batch, self, z)
@@ -155,16 +145,6 @@ class Config:
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
-def quat_mul(q, r):
-    """Hamilton product q * r of quaternions [..., 4] (w, x, y, z)."""
-    w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
-
-
 def quat_normalize(q, eps=1e-12):
     """q / max(|q|, eps), as torch's F.normalize in the release. [..., 4] -> [..., 4]."""
     return q / np.maximum(np.sqrt(np.sum(q * q, axis=-1, keepdims=True)), eps)
@@ -569,11 +549,6 @@ def mon_loss(params, batch, config, z, log=None):
 
 
 # ---- One training step, and the training loop ----------------------------------------
-def adam_init(flat):
-    """Adam's state for the flat parameter vector: zero moments, step 0."""
-    return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
-
-
 def adam_step(x, g, state, config):
     """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
     clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
@@ -792,7 +767,7 @@ SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, 
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
 
-# ---- Parameters: one nested dict, PyTorch's default initialisation -------------------
+# ---- Parameters (PyTorch's default init), Adam's state, the quaternion product -------
 def init_linear(rng, n_in, n_out, dtype):
     """One dense layer {"W": [n_in, n_out], "b": [n_out]}, PyTorch's default uniform init."""
     bound = 1.0 / onp.sqrt(n_in)
@@ -841,6 +816,21 @@ def init_params(config, seed=0):
     rng, c = onp.random.default_rng(seed), config
     params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
     return {**params, **config.init_network(rng)}
+
+
+def adam_init(flat):
+    """Adam's state for the flat parameter vector: zero moments, step 0."""
+    return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
+
+
+def quat_mul(q, r):
+    """Hamilton product q * r of quaternions [..., 4] (w, x, y, z)."""
+    w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
 
 
 # ---- Data files ----------------------------------------------------------------------
@@ -1637,6 +1627,16 @@ class Config(PaperConfig):
             raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if self.model != "rgl" and is_variant(self):
             raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
+
+    @classmethod
+    def tiny(cls, **changes):
+        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
+        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
+        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
+        small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
+                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
+                     match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
+        return cls(**{**small, **changes})
 
     def init_network(self, rng):
         """The weights after the PointNet's: {"iters": [one dict per iteration]}, or a baseline's own."""

@@ -121,11 +121,9 @@ class Config:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
 
-    # What a run calls, the paper's. The Config users see (appendix C; its tiny preset: Config.tiny) adds the
-    # fields of the Table 1 baselines, the Table 2 variants and the release's reading, and chooses their
-    # functions here and their weights (init_network; the weights: init_params, appendix A).
+    # What a run calls, the paper's. The Config users see (appendix C, with Config.tiny) adds the Table 1 baselines',
+    # the Table 2 variants' and the release's fields and chooses their functions and weights (init_params: appendix A).
     def network(self, params, batch, z):
-        """The poses after each iteration (forward)."""
         return forward(params, batch, self, z)
 
     def noise_shape(self, B, P):
@@ -153,13 +151,10 @@ def quat_normalize(q, eps=1e-12):
 def rotation_tensor():
     """C [3, 3, 4, 4] with R(q)_ij = sum_kl C_ijkl q_k q_l, read off the formula
     R = (w^2 - |u|^2) I + 2 u u^T + 2 w [u]_x for q = (w, u), [u]_x the cross-product matrix."""
-    C = onp.zeros((3, 3, 4, 4))
-    for i in range(3):
-        C[i, i, 0, 0] = 1.0                                    # w^2 I
-        C[i, i, 1:, 1:] -= onp.eye(3)                          # -|u|^2 I
-        C[i, :, i + 1, 1:] += 2 * onp.eye(3)                   # 2 u_i u_j
-    for i, j, k, sign in [(0, 1, 3, -1), (0, 2, 2, 1), (1, 0, 3, 1), (1, 2, 1, -1), (2, 0, 2, -1), (2, 1, 1, 1)]:
-        C[i, j, 0, k] = 2.0 * sign                             # 2 w [u]_x
+    I, C = onp.eye(3), onp.zeros((3, 3, 4, 4))
+    C[:, :, 0, 0] = I                                                                      # w^2 I
+    C[:, :, 1:, 1:] = 2 * onp.einsum("ik,jl->ijkl", I, I) - onp.einsum("ij,kl->ijkl", I, I)  # 2 u u^T - |u|^2 I
+    C[:, :, 0, 1:] = 2 * onp.cross(I[None, :], I[:, None])           # 2 w [u]_x: ([u]_x)_ij = (e_j x e_i) . u
     return C
 
 
@@ -179,8 +174,7 @@ def quat_rotate(q, points):
 
 
 def identity_pose(shape, dtype="float64"):
-    """T(0): translation 0 and quaternion (1, 0, 0, 0), as the paper's T_k(0)(P_k) = P_k.
-    Returns [*shape, 7]. (The release starts from all zeros (its f_pose adds (1, 0, 0, 0))."""
+    """T(0) [*shape, 7]: translation 0 and quaternion (1, 0, 0, 0), as the paper's T_k(0)(P_k) = P_k."""
     return onp.broadcast_to(onp.array([0, 0, 0, 1, 0, 0, 0], dtype), tuple(shape) + (7,)).copy()
 
 
@@ -191,8 +185,7 @@ def transform(pose, points):
 
 # ---- Chamfer distance (Eq. 14): the plain one, and neighbours from a k-d tree --------
 def valid_mean(values, mask, axis=-1):
-    """Mean of values over `axis` counting only entries where mask is 1 (0 if none).
-    Every loss averages over valid parts through it: [B, P] x [B, P] -> [B]."""
+    """Mean of values over `axis` where mask is 1 (0 if none); every loss's mean over valid parts: [B, P] x 2 -> [B]."""
     return np.sum(values * mask, axis=axis) / np.maximum(np.sum(mask, axis=axis), 1)
 
 
@@ -212,10 +205,9 @@ def chamfer_reference(x, y, x_valid=None, y_valid=None):
 
 
 def chamfer(x, y, x_valid=None, y_valid=None):
-    """Eq. 14, the Chamfer distance used everywhere: x [..., N, 3], y [..., M, 3] -> [...], the values and
-    masks of chamfer_reference (each pair needs valid points on both sides), with the nearest valid neighbours
-    found by a k-d tree and only the distances |x - y_nn|^2 traced by autograd. Fast path: nearest_valid
-    (appendix F) puts every pair in one tree; its plain twin nearest_valid_loop builds one per pair (tested equal)."""
+    """Eq. 14 as used everywhere: chamfer_reference's values, shapes and masks, the nearest valid neighbours found
+    by a k-d tree and only |x - y_nn|^2 traced. Fast path: nearest_valid (appendix F) puts every pair in one tree;
+    its plain twin nearest_valid_loop builds one per pair (tested equal)."""
     lead, N, M = x.shape[:-2], x.shape[-2], y.shape[-2]
     xf, yf = np.reshape(x, (-1, N, 3)), np.reshape(y, (-1, M, 3))   # [K, N, 3], [K, M, 3]
     xv = onp.ones(xf.shape[:2]) if x_valid is None else onp.reshape(x_valid, (-1, N))
@@ -306,9 +298,8 @@ def aggregate_messages(e, w, valid):
 
 
 def graph_message(params, v, pose, valid, t):
-    """Eqs. 1-3: the attention-weighted message m_i over all part pairs, with e_ij and w_ij.
-    params: one iteration's {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7]
-    -> m [B, P, F], e [B, P, P, F], w [B, P, P]."""
+    """Eqs. 1-3: the attention-weighted message m_i over all part pairs, with e_ij and w_ij. params: one iteration's
+    {"f_edge", "f_feat", "f_rel"}; v [B, P, F], pose [B, P, 7] -> m [B, P, F], e [B, P, P, F], w [B, P, P]."""
     e = edge_messages(params["f_edge"], v)                     # [B, P, P, F]   Eq. 1
     if t == 0:
         w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
@@ -319,8 +310,7 @@ def graph_message(params, v, pose, valid, t):
 
 # ---- §3.2 Eqs. 4-8: progressive encoding, a bidirectional GRU over the parts ---------
 def initial_hidden(z, hidden_size):
-    """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H].
-    (The release puts the zeros first and the noise last.)"""
+    """Eq. 4: h_1 = g_N = [z; 0], the same for both directions. z [B, Z] -> [B, H]."""
     pad = onp.zeros((z.shape[0], hidden_size - z.shape[1]), getval(z).dtype)
     return np.concatenate([z, pad], axis=1)
 
@@ -406,10 +396,9 @@ def iteration(params, v, v0, pose, h1, batch, t):
 
 
 def forward(params, batch, config, z, trace=None):
-    """RGL-NET: part points -> the poses T(1), T(2), T(3) after each iteration; a list `trace` receives each
-    iteration's inputs v, T and what iteration made, and "v_new", "T_new" (explain and the figures read them).
-    batch: "part_pcs" [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise.
-    -> a list of n_iters arrays [B, P, 7]. A run calls config.network (a baseline or variant: its own, appendix C)."""
+    """RGL-NET: part points -> the poses T(1), T(2), T(3), a list of n_iters arrays [B, P, 7]. batch: "part_pcs"
+    [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise. A list `trace` receives
+    each iteration's v, T, what iteration made, "v_new" and "T_new". A run calls config.network (appendix C)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
     # NOTE: paper: not said whether z is drawn again; here: once per shape, reused by every iteration, as the release.
@@ -443,9 +432,7 @@ def rotation_loss(pred, gt, part_pcs, valid):
 
 def shape_loss(pred, gt, part_pcs, valid):
     """Eq. 15: L_s = d_c of the whole assembled prediction and ground truth, padded parts left out.
-    pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B].
-    (The release's is d_c x n / 20 for n parts, with padded points as neighbours, so with w_shape = 1 it weighs
-    L_s 20 / n less: release switch "shape_loss".)"""
+    pred, gt [B, P, 7], part_pcs [B, P, N, 3], valid [B, P] -> [B] (the release's: switch "shape_loss")."""
     B, P, N, _ = part_pcs.shape
     mask = onp.repeat(valid, N, axis=1)                        # [B, P*N]
     whole = lambda pose: np.reshape(transform(pose, part_pcs), (B, P * N, 3))
@@ -453,9 +440,8 @@ def shape_loss(pred, gt, part_pcs, valid):
 
 
 def match_equivalent_parts(pred, gt, batch, n_points):
-    """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian
-    algorithm on the placed parts' Chamfer (n_points points each, no gradient). -> gt reordered [B, P, 7].
-    n_points = 0 (match_points = 0): no matching, as B-LSTM's scripts (appendix D).
+    """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian algorithm on the
+    placed parts' Chamfer (n_points points each, no gradient) -> gt reordered [B, P, 7]; n_points = 0: none (B-LSTM).
     NOTE: paper: not said how equivalent parts meet the losses; here: the release's matching, on the first
     n_points points (the release: 100 random ones)."""
     groups = batch["groups"]
@@ -494,13 +480,10 @@ def pad_stack(arrays, P, fill):
 
 
 def make_batch(shapes, max_parts=20, dtype="float64"):
-    """Pad shapes (parts in the order given) to the batch's largest P -> the dict forward() takes plus
-    ground truth.
-
-    Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P,
-    max_parts]. Ground truth: part_poses [B, P, 7] (identity when padded), part_ids,
-    geo_part_ids [B, P] (-1 when padded), contact_points [B, P, P, 4].
-    groups: (shape index, part indices) of each class of 2+ equivalent parts, for matching."""
+    """Pad shapes (parts in the order given) to the batch's largest P -> the dict forward() takes plus ground
+    truth. Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P, max_parts]. Ground
+    truth: part_poses [B, P, 7] (identity when padded), part_ids, geo_part_ids [B, P] (-1 when padded),
+    contact_points [B, P, P, 4]. groups: (shape index, part indices) of each class of 2+ equivalent parts."""
     P = max(len(s["part_pcs"]) for s in shapes)
     field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
@@ -584,11 +567,10 @@ def train_step(flat, unflatten, opt, batch, z, config):
 
 def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_step=None, log_every=10,
           val_every=100):
-    """The training loop of §4.2 up to config.steps, from state {"flat", "unflatten", "opt", "history"}
-    (updated in place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one
-    train_step; the validation after step s runs before step s + 1. order(shapes, seed) puts each
-    shape's parts in the order the GRU walks (None: as stored). after_step(state) after every step
-    (run_training, appendix A: checkpoints, resume, signals, rollback)."""
+    """The training loop of §4.2 up to config.steps, from state {"flat", "unflatten", "opt", "history"} (updated in
+    place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one train_step; the validation after
+    step s runs before step s + 1. order(shapes, seed) puts each shape's parts in the order the GRU walks (None: as
+    stored). after_step(state) after every step (run_training, appendix A: checkpoints, resume, signals, rollback)."""
     opt, history = state["opt"], state["history"]
     start, t0 = opt["step"], time.time()
     while True:
@@ -640,8 +622,7 @@ def part_correct(pred, gt, part_pcs, valid, tau=0.01):
 
 
 def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
-    """Eq. 16: PA, the fraction of a shape's parts placed within tau (mean-form Chamfer). -> [B].
-    (The release pools part_correct over all parts of the split instead; see summarise.)"""
+    """Eq. 16: PA, the fraction of a shape's parts placed within tau (mean-form Chamfer). -> [B]."""
     return valid_mean(part_correct(pred, gt, part_pcs, valid, tau), valid)
 
 

@@ -1889,10 +1889,9 @@ def init_global(rng, c):
 
 
 def forward_global(params, batch, config, z):
-    """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global):
-    a PointNet (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through
-    2F -> F ReLU layers to max_parts x 7 outputs, slot k being part k's pose (released: F = feat_len 128, so
-    256 -> 128). No per-part features.
+    """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global): a PointNet
+    (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through 2F -> F ReLU layers to
+    max_parts x 7 outputs, slot k being part k's pose (released: F = feat_len 128, so 256 -> 128). No per-part features.
     NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
@@ -1904,8 +1903,7 @@ def forward_global(params, batch, config, z):
 
 
 def init_lstm(rng, c):
-    """B-LSTM: a bidirectional GRU encoder, a GRU decoder, its code layers 2H + 16 -> H -> F (as released: 256 = H),
-    f_pose."""
+    """B-LSTM (forward_lstm): GRU encoder and decoder, code layers 2H + 16 -> H -> F (as released: 256 = H), f_pose."""
     F, H, D, dt = c.feat_dim, c.hidden_dim, 2 * c.hidden_dim + c.part_noise_dim, c.dtype
     return {"gru_fwd": init_gru(rng, F, H, dt), "gru_bwd": init_gru(rng, F, H, dt), "decoder": init_gru(rng, F, D, dt),
             "code": init_mlp(rng, (D, H, F), dt), "f_pose": init_pose_head(rng, F, c)}

@@ -1695,9 +1695,8 @@ def release_losses(poses, batch, config, S):
 
 
 def release_groups(batch):
-    """The groups of equivalent parts the release's matching sees (utils.py match_ids and
-    its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most the first
-    9 groups of a shape are. NOTE: a quirk of the release, used by its protocol and recipe."""
+    """The groups of equivalent parts the release's matching sees, in its protocol and its recipe (utils.py match_ids
+    and its loop i = 1..9): geo class 0 is never matched, nor ids over 57, and at most a shape's first 9 groups are."""
     kept, count = [], {}
     for b, idx in batch["groups"]:
         if 0 < batch["geo_part_ids"][b, idx[0]] < 58 and count.get(b, 0) < 9:

@@ -1434,6 +1434,36 @@ def test_float32_end_to_end():
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
 
 
+def test_flatten_equals_autograds_and_passes_gradients():
+    from autograd.misc import flatten
+    tree = R.init_params(MICRO, 5)
+    (flat, unflatten), (want, want_unflatten) = R.flatten(tree), flatten(tree)
+    onp.testing.assert_array_equal(flat, want)
+    vector = onp.arange(flat.size, dtype=float)
+    onp.testing.assert_array_equal(flatten(unflatten(vector))[0], flatten(want_unflatten(vector))[0])
+    assert list(unflatten(vector)) == list(tree) and R.flatten({})[0].size == 0
+    small = {"b": [onp.ones(2), onp.ones((2, 3))], "a": onp.ones(1)}
+    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2, onp.arange(9.0))
+
+
+def test_traced_weights_and_the_saved_gru_gates_give_the_same_gradient(monkeypatch):
+    batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
+    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
+    fast = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)
+
+    class Forgetful(list):                                         # gru_step's gates never kept: the VJP recomputes
+        def __setitem__(self, k, v):
+            pass
+    monkeypatch.setattr(R, "GRU_GATES", Forgetful([None, None]))
+    monkeypatch.setattr(R, "traced_weights", lambda p: p)          # autograd's own lookups, level by level
+    plain = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)
+    assert fast[0] == plain[0]
+    onp.testing.assert_array_equal(R.flatten(fast[1])[0], R.flatten(plain[1])[0])
+    monkeypatch.undo()
+    tree = {"p": [{"W": onp.ones((2, 2)), "b": onp.arange(2.0)}], "q": onp.ones(3)}
+    rev_check(lambda t: R.np.sum(R.traced_weights(t)["p"][0]["W"] ** 2 * R.traced_weights(t)["p"][0]["b"]), tree)
+
+
 def test_bench_references_agree_with_the_tree_chamfer():
     rng = onp.random.default_rng(18)
     x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))

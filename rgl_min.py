@@ -585,7 +585,7 @@ def mon_loss(params, batch, config, z, log=None):
     per shape as in the paper, the release takes the minimum of batch means.
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
-    tiled = tile_batch(batch, S)
+    params, tiled = traced_weights(params), tile_batch(batch, S)   # traced_weights: one traced lookup per weight (F)
     if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
         tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
     poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))

@@ -585,7 +585,7 @@ def mon_loss(params, batch, config, z, log=None):
     per shape as in the paper, the release takes the minimum of batch means.
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
-    params, tiled = traced_weights(params), tile_batch(batch, S)   # traced_weights: one traced lookup per weight (F)
+    tiled = tile_batch(batch, S)
     if "gru_dropout" in batch:                # the release's dropout masks [S, T, P, 2F], each shared by the B shapes
         tiled["gru_dropout"] = onp.repeat(batch["gru_dropout"], B, axis=0)
     poses = forward(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))
@@ -622,16 +622,15 @@ def adam_step(x, g, state, config):
 
 def train_step(flat, unflatten, opt, batch, z, config):
     """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one Adam step
-    on flat [D]. The gradient is taken on the nested dict unflatten(flat): through unflatten, each parameter
-    array would cost the backward pass one np.add.at into the whole flat vector.
+    on flat [D]. The gradient is taken on flat, through unflatten (flatten's, appendix F: each array a piece whose
+    gradient is added into one [D] vector).
     -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
     FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
-        loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
+        loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log))(flat)
     except FloatingPointError:                                 # NaN poses reach the k-d tree
-        loss, g = onp.nan, {}
-    g = flatten(g)[0]
+        loss, g = onp.nan, flat
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")

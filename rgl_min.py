@@ -69,7 +69,7 @@ import numpy as onp
 from autograd import grad, value_and_grad
 from autograd.extend import SparseObject, defvjp, defvjp_argnums, primitive, vspace
 from autograd.scipy.special import expit
-from autograd.tracer import getval, isbox
+from autograd.tracer import getval
 import scipy.sparse
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import ConvexHull, cKDTree
@@ -2352,62 +2352,39 @@ def bench_table(rows):
 # and the equality. Each casts its incoming gradient to its value's dtype: autograd's VJPs of np.where,
 # np.min and np.maximum turn float32 gradients into float64, which would run the whole backward pass in float64.
 # ======================================================================================
-def tree_leaves(tree, path=()):
-    """[(path, array)] of a nested dict / list of arrays, in autograd.misc.flatten's order (dict keys sorted)."""
-    if isinstance(tree, (dict, list)):
-        keys = sorted(tree) if isinstance(tree, dict) else range(len(tree))
-        return [x for k in keys for x in tree_leaves(tree[k], path + (k,))]
-    return [(path, tree)]
-
-
-def tree_map(f, tree, path=()):
-    """The same nested dicts and lists (same order) with f(path, array) for each array."""
+def tree_map(f, tree):
+    """The same nested dicts and lists with f(array) for each array, called in autograd.misc.flatten's order."""
     if isinstance(tree, dict):
-        return {k: tree_map(f, v, path + (k,)) for k, v in tree.items()}
-    return [tree_map(f, v, path + (k,)) for k, v in enumerate(tree)] if isinstance(tree, list) else f(path, tree)
+        new = {k: tree_map(f, tree[k]) for k in sorted(tree)}
+        return {k: new[k] for k in tree}
+    return [tree_map(f, v) for v in tree] if isinstance(tree, list) else f(tree)
 
 
 def flatten(tree):
-    """autograd.misc.flatten in plain numpy: (flat [D], unflatten) for a nested dict / list of arrays. Autograd's
-    traces the whole tree at every call (train_step calls both each step); unflatten(vector) is one np.split
-    and reshapes, so a gradient passes through it. Tested equal to autograd's."""
-    leaves = tree_leaves(tree)
-    at, cuts = {path: k for k, (path, _) in enumerate(leaves)}, onp.cumsum([onp.size(x) for _, x in leaves])[:-1]
+    """autograd.misc.flatten in plain numpy: (flat [D], unflatten) for nested dicts and lists of arrays, tested equal.
+    Autograd's traces the whole tree at each call; unflatten(vector) takes each array out as one piece, so that
+    train_step's gradient on the flat vector costs one [D] vector in all (autograd's slices: one [D] vector each)."""
+    leaves = []
+    tree_map(leaves.append, tree)
 
     def unflatten(vector):
-        pieces = np.split(vector, cuts)
-        return tree_map(lambda path, x: np.reshape(pieces[at[path]], onp.shape(x)), tree)
-    return onp.concatenate([onp.ravel(x) for _, x in leaves] or [onp.zeros(0)]), unflatten
-
-
-WEIGHT_SPACE = [None, None]           # the params last looked up by weight, and autograd's vector space of them
+        starts = iter(onp.cumsum([0] + [onp.size(x) for x in leaves]))
+        return tree_map(lambda x: piece(vector, int(next(starts)), onp.shape(x)), tree)
+    return onp.concatenate([onp.ravel(x) for x in leaves] or [onp.zeros(0)]), unflatten
 
 
 @primitive
-def weight(params, path):
-    """params[path[0]][path[1]]...: one array of the nested dict, looked up as one traced operation."""
-    return functools.reduce(lambda t, k: t[k], path, params)
+def piece(vector, start, shape):
+    """vector[start:start + n].reshape(shape), n = prod(shape); its gradient is added into the one [D] vector."""
+    return vector[start:start + math.prod(shape)].reshape(shape)
 
 
-def weight_vjp(ans, params, path):
-    """g added in place at `path` of the tree's gradient. Autograd's own lookups trace every level, each building
-    the vector space of its whole container (most of a tiny step's bookkeeping); this one is built once per params."""
-    if WEIGHT_SPACE[0] is not params:
-        WEIGHT_SPACE[:] = params, vspace(params)
-
-    def add_at_path(tree, g):
-        functools.reduce(lambda t, k: t[k], path[:-1], tree)[path[-1]] += g
-        return tree
-    return lambda g: SparseObject(WEIGHT_SPACE[1], lambda tree: add_at_path(tree, g))
+def add_piece(total, start, g):
+    total[start:start + g.size] += g.ravel()
+    return total
 
 
-defvjp(weight, weight_vjp)
-
-
-def traced_weights(params):
-    """Traced params as a plain nested dict of weight(params, path) arrays, so that the model's lookups are plain
-    dict and list ones (mon_loss starts with it); untraced params as they are."""
-    return tree_map(lambda path, x: weight(params, path), getval(params)) if isbox(params) else params
+defvjp(piece, lambda ans, vector, start, shape: lambda g: SparseObject(vspace(vector), lambda t: add_piece(t, start, g)))
 
 
 @primitive
@@ -2516,23 +2493,17 @@ def gru_gates(W_ih, b_ih, W_hh, b_hh, x, h):
     return r, z, n, h_n, n + z * (h - n)                       # n + z (h - n) = (1 - z) n + z h
 
 
-GRU_GATES = [None, None]              # gru_step's last h' and its gates, for the VJP autograd builds right after it
-
-
 @primitive
 def gru_step(W_ih, b_ih, W_hh, b_hh, x, h):
     """gru_cell as one autograd primitive -> h' [B, H]. Its hand-written gradient (gru_step_vjp, checked by
     check_grads in the tests) replaces a step's ~20 traced operations (the recurrence was half of autograd's graph)."""
-    gates = gru_gates(W_ih, b_ih, W_hh, b_hh, x, h)
-    GRU_GATES[:] = gates[-1], gates
-    return gates[-1]
+    return gru_gates(W_ih, b_ih, W_hh, b_hh, x, h)[-1]
 
 
 def gru_step_vjp(argnums, ans, args, kwargs):
-    """d(loss)/d(W_ih, b_ih, W_hh, b_hh, x, h) of gru_step from the gradient g of h'; the gates are gru_step's own
-    (not computed again) when it has just made ans."""
+    """d(loss)/d(W_ih, b_ih, W_hh, b_hh, x, h) of gru_step from the gradient g of h'."""
     W_ih, b_ih, W_hh, b_hh, x, h = args
-    r, z, n, h_n, _ = GRU_GATES[1] if GRU_GATES[0] is ans else gru_gates(*args)
+    r, z, n, h_n, _ = gru_gates(*args)
 
     def vjp(g):
         g = g.astype(ans.dtype, copy=False)

@@ -1443,25 +1443,19 @@ def test_flatten_equals_autograds_and_passes_gradients():
     onp.testing.assert_array_equal(flatten(unflatten(vector))[0], flatten(want_unflatten(vector))[0])
     assert list(unflatten(vector)) == list(tree) and R.flatten({})[0].size == 0
     small = {"b": [onp.ones(2), onp.ones((2, 3))], "a": onp.ones(1)}
-    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2, onp.arange(9.0))
+    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2 * R.flatten(small)[1](v)["a"], onp.arange(9.0))
 
 
-def test_traced_weights_and_the_saved_gru_gates_give_the_same_gradient(monkeypatch):
+def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
+    from autograd.misc import flatten
     batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
     params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
-    fast = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)
-
-    class Forgetful(list):                                         # gru_step's gates never kept: the VJP recomputes
-        def __setitem__(self, k, v):
-            pass
-    monkeypatch.setattr(R, "GRU_GATES", Forgetful([None, None]))
-    monkeypatch.setattr(R, "traced_weights", lambda p: p)          # autograd's own lookups, level by level
-    plain = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)
-    assert fast[0] == plain[0]
-    onp.testing.assert_array_equal(R.flatten(fast[1])[0], R.flatten(plain[1])[0])
-    monkeypatch.undo()
-    tree = {"p": [{"W": onp.ones((2, 2)), "b": onp.arange(2.0)}], "q": onp.ones(3)}
-    rev_check(lambda t: R.np.sum(R.traced_weights(t)["p"][0]["W"] ** 2 * R.traced_weights(t)["p"][0]["b"]), tree)
+    loss, g = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)            # autograd's lookups, level by level
+    flat, unflatten = R.flatten(params)
+    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO)
+    want, _ = R.adam_step(flat, flatten(g)[0], R.adam_init(flat), MICRO)
+    assert got == loss
+    onp.testing.assert_array_equal(new, want)
 
 
 def test_bench_references_agree_with_the_tree_chamfer():

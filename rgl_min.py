@@ -2270,11 +2270,6 @@ def timed(fn, repeats):
     return float(onp.median(times)), min(times), max(times)
 
 
-def loop_chamfer(x, y):
-    """chamfer with one k-d tree per pair, in a Python loop (what batching replaces)."""
-    return np.stack([chamfer(x[k], y[k]) for k in range(len(x))])
-
-
 def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
@@ -2288,56 +2283,38 @@ def bench_batch(config, B, P, N, seed=0):
 
 
 def bench_step(config, B, P, N, mon, repeats):
-    """(forward, forward + backward) timings of one training step's min-of-N loss."""
+    """Timings of one training step's min-of-N loss and its gradient (forward + backward)."""
     batch, params = bench_batch(config, B, P, N), init_params(config, 0)
     z = sample_noise(onp.random.default_rng(0), config, mon, batch)
-    loss = lambda p: mon_loss(p, batch, config, z)
-    return timed(lambda: loss(params), repeats), timed(lambda: value_and_grad(loss)(params), repeats)
+    return timed(lambda: value_and_grad(mon_loss)(params, batch, config, z), repeats)
 
 
-def bench_paper_step():
-    """The paper config's training step (B = 16, P = 20, N = 1000): (forward+backward time, peak MB of its process)."""
-    fwd, both = bench_step(dataclasses.replace(Config(), mon=1), 16, 20, 1000, 1, 1)
-    return both, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def run_bench(repeats=3, paper=True):
-    """Every figure of the bench table: [(what, (median, min, max) seconds or a note)]."""
-    rows, rng = [], onp.random.default_rng(0)
-    value_grad = lambda f, x, y: lambda: grad(lambda a: np.sum(f(a, y)))(x)    # to time: f's value and gradient
-    for N in (128, 1000, 4000, 16000):          # Chamfer: the k-d tree against the dense reference
-        x, y = rng.normal(size=(2, 1, N, 3)) * 0.3
-        if N <= 4000:       # the dense [N, N, 3] differences and their gradient need 16000^2 x 48 B = 12 GB
-            assert abs(float(chamfer(x, y)[0] - chamfer_reference(x, y)[0])) < 1e-9
-        for name, f in (("k-d tree", chamfer), ("brute force", chamfer_reference)):
-            if name == "brute force" and N > 4000:
-                rows.append((f"chamfer N={N} {name}", "skipped: the dense differences need 12 GB"))
-                continue
-            rows.append((f"chamfer N={N} {name} value", timed(lambda: f(x, y), repeats)))
-            rows.append((f"chamfer N={N} {name} value+grad", timed(value_grad(f, x, y), repeats)))
-    x, y = rng.normal(size=(2, 64, 128, 3)) * 0.3        # ... and one batched tree against a loop of trees
-    assert onp.allclose(chamfer(x, y), loop_chamfer(x, y), atol=1e-9)
-    for name, f in (("batched, one tree", chamfer), ("loop of trees", loop_chamfer)):
-        rows.append((f"chamfer 64 pairs x 128 {name} value+grad", timed(value_grad(f, x, y), repeats)))
-    tiny, grid = Config.tiny(), []                       # the training step over a grid of sizes
-    for B, P, N, mon in [(1, 8, 128, 1), (8, 8, 128, 1), (16, 8, 128, 1), (8, 4, 128, 1), (8, 16, 128, 1),
-                         (8, 20, 128, 1), (8, 8, 1000, 1), (8, 8, 128, 5), (4, 13, 64, 1)]:
-        fwd, both = bench_step(dataclasses.replace(tiny, n_points=N), B, P, N, mon, repeats)
-        grid.append((B, P, N, mon, both[0]))
-        rows.append((f"tiny step B={B} P={P} N={N} MoN={mon} forward", fwd))
-        rows.append((f"tiny step B={B} P={P} N={N} MoN={mon} forward+backward ({1 / both[0]:.1f} steps/s, "
-                     f"backward/forward {both[0] / fwd[0] - 1:.2f})", both))
-    fit = lambda pick: onp.polyfit(*onp.log([[g[pick], g[4]] for g in grid if g[0] == 8 and g[3] == 1
-                                             and (g[1] == 8 or pick == 1) and (g[2] == 128 or pick == 2)]).T, 1)[0]
-    rows.append(("step time ~ P^a: fitted a (B=8, N=128, P = 4, 8, 16, 20)", f"{fit(1):.2f}"))
-    rows.append(("step time ~ N^a: fitted a (B=8, P=8, N = 128, 1000)", f"{fit(2):.2f}"))
-    if paper:
-        with concurrent.futures.ProcessPoolExecutor(1, multiprocessing.get_context("fork")) as pool:
-            both, peak = pool.submit(bench_paper_step).result()
-        rows.append((f"paper step B=16 P=20 N=1000 MoN=1 forward+backward (peak {peak:.0f} MB)", both))
+def run_bench(repeats=3):
+    """The bench table: [(what, (median, min, max) seconds or a note)], training steps of Config.tiny() widths."""
+    rows = []
+    for B, P, N in [(4, 13, 64), (8, 13, 64), (16, 13, 64), (8, 8, 128)]:   # the generated chairs' P, N; the twin's mid
+        both = bench_step(Config.tiny(n_points=N), B, P, N, 1, repeats)
+        rows.append((f"tiny step B={B} P={P} N={N} forward+backward ({B / both[0]:.0f} shapes/s)", both))
     mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    rows.append(("peak memory of this process (MB)", f"{mb:.0f}"))
-    return rows
+    return rows + [("peak memory of this process (MB)", f"{mb:.0f}")]
+
+
+def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, seed=0):
+    """bench --time-to-accuracy: wall seconds of train() on make-data's shapes (seed 0, one category) until val PA, the
+    mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or config.steps); then test
+    PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
+    data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
+    train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
+    t0, reached = time.time(), False
+    for steps in range(every, config.steps + 1, every):
+        params, history = train(dataclasses.replace(config, steps=steps), train_s, val_s, data / "time_to_accuracy",
+                                seed, resume=steps > every, val_every=every, save_every=every)
+        pa = [row[2] for row in history["val"]]
+        if reached := len(pa) >= runs and onp.mean(pa[-runs:]) >= target:
+            break
+    seconds, test = time.time() - t0, evaluate(params, test_s, config, 10, seed=seed)["best"]
+    return {"seconds": seconds, "steps": steps, "reached": bool(reached), "target": target, "val_PA": pa,
+            "test_PA": test["PA"], "test_CA": test["CA"], "blas_threads": blas_threads()}
 
 
 def bench_table(rows):
@@ -2943,8 +2920,8 @@ def cmd_export(args):
 
 
 def cmd_bench(args):
-    rows = run_bench(args.repeats, not args.no_paper)
-    print(bench_table(rows))
+    rows = time_to_accuracy(Config.tiny(), "runs", {"Chair": 430}) if args.time_to_accuracy else run_bench(args.repeats)
+    print(json.dumps(rows) if args.time_to_accuracy else bench_table(rows))
     if args.json:
         write_json(args.json, dict(rows))
 
@@ -3041,7 +3018,8 @@ def parser():
     bp = sub.add_parser("bench", help="time the Chamfer distance and training steps on this machine")
     bp.add_argument("--json", help="also write the table as JSON")
     bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
-    bp.add_argument("--no-paper", action="store_true", help="skip the paper-size step (several GB)")
+    bp.add_argument("--time-to-accuracy", action="store_true", help="instead: seconds of train --tiny until val PA "
+                    "reaches 85 %% on make-data's 430 chairs (made once in runs/), then test PA and CA")
     x = sub.add_parser("export", help="one shape's assembled parts as a coloured PLY")
     x.add_argument("--data-dir", default=str(DATA_SAMPLE))
     x.add_argument("--category", default="Chair", help="(for symmetry with the other commands)")

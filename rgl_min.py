@@ -64,6 +64,9 @@ import time
 import timeit
 import zipfile
 
+# Before numpy loads: one BLAS thread unless OPENBLAS_NUM_THREADS or OMP_NUM_THREADS is set (faster here, README).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+
 import autograd.numpy as np
 import numpy as onp
 from autograd import grad, value_and_grad

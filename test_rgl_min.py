@@ -12,12 +12,12 @@ import pathlib
 import pickle
 import re
 
+import rgl_min as R      # first: it sets one BLAS thread before numpy loads (unless the environment sets one)
+
 import numpy as onp
 import pytest
 from autograd.test_util import check_grads
 from scipy.spatial.transform import Rotation
-
-import rgl_min as R
 
 HERE = pathlib.Path(__file__).parent
 MICRO = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=7,

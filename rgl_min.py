@@ -2302,15 +2302,15 @@ def run_bench(repeats=3):
     return rows + [("peak memory of this process (MB)", f"{mb:.0f}")]
 
 
-def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, seed=0):
+def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_steps=2000, seed=0):
     """bench --time-to-accuracy: wall seconds of train() on make-data's shapes (seed 0, one category) until val PA, the
-    mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or config.steps); then test
+    mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps); then test
     PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
     data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
     train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
     t0, reached = time.time(), False
-    for steps in range(every, config.steps + 1, every):
-        params, history = train(dataclasses.replace(config, steps=steps), train_s, val_s, data / "time_to_accuracy",
+    for steps in range(every, max_steps + 1, every):
+        params, history = train(dataclasses.replace(config, steps=steps), train_s, val_s, f"{root}/time_to_accuracy",
                                 seed, resume=steps > every, val_every=every, save_every=every)
         pa = [row[2] for row in history["val"]]
         if reached := len(pa) >= runs and onp.mean(pa[-runs:]) >= target:

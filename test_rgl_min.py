@@ -1459,13 +1459,13 @@ def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
 
 
 def test_time_to_accuracy_stops_at_the_target_and_scores_the_test_split(tmp_path):
-    config = dataclasses.replace(MICRO_TRAIN, steps=6, dtype="float32")
-    hit = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=-1.0, every=2, runs=2)
+    config = dataclasses.replace(MICRO_TRAIN, dtype="float32")
+    hit = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=-1.0, every=2, runs=2, max_steps=6)
     assert hit["reached"] and hit["steps"] == 4 and len(hit["val_PA"]) == 2 and hit["seconds"] > 0
     assert 0 <= hit["test_PA"] <= 100 and 0 <= hit["test_CA"] <= 100
-    miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2)
+    miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2, max_steps=6)
     assert not miss["reached"] and miss["steps"] == 6 and len(miss["val_PA"]) == 3
-    assert miss["val_PA"][:2] == hit["val_PA"]             # the same training, resumed or not
+    assert miss["val_PA"][:2] == hit["val_PA"]             # the same run up to step 4, then on to 6
 
 
 def test_bench_references_agree_with_the_tree_chamfer():

@@ -137,12 +137,12 @@ class Config:
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
-        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
+        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
+        lr 6e-3 halved every 200 steps: of the recipes tried, the fewest seconds to val PA >= 85 % (README).
         NOTE: mon = 1, one noise sample: Eq. 11's min-of-N would double the time (--mon turns it on)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
-                     match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
+                     match_points=32, batch_size=8, mon=1, steps=120, lr=6e-3, lr_decay=0.5, decay_every=200)
         return cls(**{**small, **changes})
 
 

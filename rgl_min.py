@@ -64,11 +64,13 @@ import time
 import timeit
 import zipfile
 
+# Before numpy loads: one BLAS thread unless OPENBLAS_NUM_THREADS or OMP_NUM_THREADS is set (faster here, README).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+
 import autograd.numpy as np
 import numpy as onp
 from autograd import grad, value_and_grad
-from autograd.extend import defvjp, defvjp_argnums, primitive
-from autograd.misc import flatten
+from autograd.extend import SparseObject, defvjp, defvjp_argnums, primitive, vspace
 from autograd.scipy.special import expit
 from autograd.tracer import getval
 import scipy.sparse
@@ -548,16 +550,15 @@ def adam_step(x, g, state, config):
 
 def train_step(flat, unflatten, opt, batch, z, config):
     """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one Adam step
-    on flat [D]. The gradient is taken on the nested dict unflatten(flat): through unflatten, each parameter
-    array would cost the backward pass one np.add.at into the whole flat vector.
+    on flat [D]. The gradient is taken on flat, through unflatten (flatten's, appendix F: each array a piece whose
+    gradient is added into one [D] vector).
     -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
     FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
-        loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
+        loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log))(flat)
     except FloatingPointError:                                 # NaN poses reach the k-d tree
-        loss, g = onp.nan, {}
-    g = flatten(g)[0]
+        loss, g = onp.nan, flat
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")
@@ -1615,12 +1616,12 @@ class Config(PaperConfig):
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 200 steps of 4 shapes (under a
-        minute on 2 cores). lr 3e-3 by val PA (68 % against 62 % with the release's 1e-3).
+        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
+        lr 6e-3 halved every 200 steps: of the recipes tried, the fewest seconds to val PA >= 85 % (README).
         NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
-                     match_points=32, batch_size=4, mon=1, steps=200, lr=3e-3)
+                     match_points=32, batch_size=8, mon=1, steps=120, lr=6e-3, lr_decay=0.5, decay_every=200)
         return cls(**{**small, **changes})
 
     def init_network(self, rng):
@@ -2477,11 +2478,6 @@ def timed(fn, repeats):
     return float(onp.median(times)), min(times), max(times)
 
 
-def loop_chamfer(x, y):
-    """chamfer with one k-d tree per pair, in a Python loop (what batching replaces)."""
-    return np.stack([chamfer(x[k], y[k]) for k in range(len(x))])
-
-
 def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
@@ -2495,56 +2491,39 @@ def bench_batch(config, B, P, N, seed=0):
 
 
 def bench_step(config, B, P, N, mon, repeats):
-    """(forward, forward + backward) timings of one training step's min-of-N loss."""
+    """Timings of one training step's min-of-N loss and its gradient (forward + backward)."""
     batch, params = bench_batch(config, B, P, N), init_params(config, 0)
     z = sample_noise(onp.random.default_rng(0), config, mon, batch)
-    loss = lambda p: mon_loss(p, batch, config, z)
-    return timed(lambda: loss(params), repeats), timed(lambda: value_and_grad(loss)(params), repeats)
+    return timed(lambda: value_and_grad(mon_loss)(params, batch, config, z), repeats)
 
 
-def bench_paper_step():
-    """The paper config's training step (B = 16, P = 20, N = 1000): (forward+backward time, peak MB of its process)."""
-    fwd, both = bench_step(dataclasses.replace(Config(), mon=1), 16, 20, 1000, 1, 1)
-    return both, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def run_bench(repeats=3, paper=True):
-    """Every figure of the bench table: [(what, (median, min, max) seconds or a note)]."""
-    rows, rng = [], onp.random.default_rng(0)
-    value_grad = lambda f, x, y: lambda: grad(lambda a: np.sum(f(a, y)))(x)    # to time: f's value and gradient
-    for N in (128, 1000, 4000, 16000):          # Chamfer: the k-d tree against the dense reference
-        x, y = rng.normal(size=(2, 1, N, 3)) * 0.3
-        if N <= 4000:       # the dense [N, N, 3] differences and their gradient need 16000^2 x 48 B = 12 GB
-            assert abs(float(chamfer(x, y)[0] - chamfer_reference(x, y)[0])) < 1e-9
-        for name, f in (("k-d tree", chamfer), ("brute force", chamfer_reference)):
-            if name == "brute force" and N > 4000:
-                rows.append((f"chamfer N={N} {name}", "skipped: the dense differences need 12 GB"))
-                continue
-            rows.append((f"chamfer N={N} {name} value", timed(lambda: f(x, y), repeats)))
-            rows.append((f"chamfer N={N} {name} value+grad", timed(value_grad(f, x, y), repeats)))
-    x, y = rng.normal(size=(2, 64, 128, 3)) * 0.3        # ... and one batched tree against a loop of trees
-    assert onp.allclose(chamfer(x, y), loop_chamfer(x, y), atol=1e-9)
-    for name, f in (("batched, one tree", chamfer), ("loop of trees", loop_chamfer)):
-        rows.append((f"chamfer 64 pairs x 128 {name} value+grad", timed(value_grad(f, x, y), repeats)))
-    tiny, grid = Config.tiny(), []                       # the training step over a grid of sizes
-    for B, P, N, mon in [(1, 8, 128, 1), (8, 8, 128, 1), (16, 8, 128, 1), (8, 4, 128, 1), (8, 16, 128, 1),
-                         (8, 20, 128, 1), (8, 8, 1000, 1), (8, 8, 128, 5), (4, 13, 64, 1)]:
-        fwd, both = bench_step(dataclasses.replace(tiny, n_points=N), B, P, N, mon, repeats)
-        grid.append((B, P, N, mon, both[0]))
-        rows.append((f"tiny step B={B} P={P} N={N} MoN={mon} forward", fwd))
-        rows.append((f"tiny step B={B} P={P} N={N} MoN={mon} forward+backward ({1 / both[0]:.1f} steps/s, "
-                     f"backward/forward {both[0] / fwd[0] - 1:.2f})", both))
-    fit = lambda pick: onp.polyfit(*onp.log([[g[pick], g[4]] for g in grid if g[0] == 8 and g[3] == 1
-                                             and (g[1] == 8 or pick == 1) and (g[2] == 128 or pick == 2)]).T, 1)[0]
-    rows.append(("step time ~ P^a: fitted a (B=8, N=128, P = 4, 8, 16, 20)", f"{fit(1):.2f}"))
-    rows.append(("step time ~ N^a: fitted a (B=8, P=8, N = 128, 1000)", f"{fit(2):.2f}"))
-    if paper:
-        with concurrent.futures.ProcessPoolExecutor(1, multiprocessing.get_context("fork")) as pool:
-            both, peak = pool.submit(bench_paper_step).result()
-        rows.append((f"paper step B=16 P=20 N=1000 MoN=1 forward+backward (peak {peak:.0f} MB)", both))
+def run_bench(repeats=3):
+    """The bench table: [(what, (median, min, max) seconds or a note)], training steps of Config.tiny() widths."""
+    rows = []
+    for B, P, N in [(4, 13, 64), (8, 13, 64), (16, 13, 64), (8, 8, 128)]:   # the generated chairs' P, N; the twin's mid
+        both = bench_step(Config.tiny(n_points=N), B, P, N, 1, repeats)
+        rows.append((f"tiny step B={B} P={P} N={N} forward+backward ({B / both[0]:.0f} shapes/s)", both))
     mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    rows.append(("peak memory of this process (MB)", f"{mb:.0f}"))
-    return rows
+    return rows + [("peak memory of this process (MB)", f"{mb:.0f}")]
+
+
+def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_steps=2000, seed=0):
+    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val PA, the
+    mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps); then test
+    PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
+    data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
+    train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
+    t0, reached = time.time(), False
+    for steps in range(every, max_steps + 1, every):
+        params, history = run_training(dataclasses.replace(config, steps=steps), train_s, val_s,
+                                       f"{root}/time_to_accuracy", seed, resume=steps > every, val_every=every,
+                                       save_every=every)
+        pa = [row[2] for row in history["val"]]
+        if reached := len(pa) >= runs and onp.mean(pa[-runs:]) >= target:
+            break
+    seconds, test = time.time() - t0, evaluate(params, test_s, config, 10, seed=seed)["best"]
+    return {"seconds": seconds, "steps": steps, "reached": bool(reached), "target": target, "val_PA": pa,
+            "test_PA": test["PA"], "test_CA": test["CA"], "blas_threads": blas_threads()}
 
 
 def bench_table(rows):
@@ -2559,6 +2538,41 @@ def bench_table(rows):
 # and the equality. Each casts its incoming gradient to its value's dtype: autograd's VJPs of np.where,
 # np.min and np.maximum turn float32 gradients into float64, which would run the whole backward pass in float64.
 # ======================================================================================
+def tree_map(f, tree):
+    """The same nested dicts and lists with f(array) for each array, called in autograd.misc.flatten's order."""
+    if isinstance(tree, dict):
+        new = {k: tree_map(f, tree[k]) for k in sorted(tree)}
+        return {k: new[k] for k in tree}
+    return [tree_map(f, v) for v in tree] if isinstance(tree, list) else f(tree)
+
+
+def flatten(tree):
+    """autograd.misc.flatten in plain numpy: (flat [D], unflatten) for nested dicts and lists of arrays, tested equal.
+    Autograd's traces the whole tree at each call; unflatten(vector) takes each array out as one piece, so that
+    train_step's gradient on the flat vector costs one [D] vector in all (autograd's slices: one [D] vector each)."""
+    leaves = []
+    tree_map(leaves.append, tree)
+
+    def unflatten(vector):
+        starts = iter(onp.cumsum([0] + [onp.size(x) for x in leaves]))
+        return tree_map(lambda x: piece(vector, int(next(starts)), onp.shape(x)), tree)
+    return onp.concatenate([onp.ravel(x) for x in leaves] or [onp.zeros(0)]), unflatten
+
+
+@primitive
+def piece(vector, start, shape):
+    """vector[start:start + n].reshape(shape), n = prod(shape); its gradient is added into the one [D] vector."""
+    return vector[start:start + math.prod(shape)].reshape(shape)
+
+
+def add_piece(total, start, g):
+    total[start:start + g.size] += g.ravel()
+    return total
+
+
+defvjp(piece, lambda ans, vector, start, shape: lambda g: SparseObject(vspace(vector), lambda t: add_piece(t, start, g)))
+
+
 @primitive
 def take_rows(a, idx):
     """a[idx] for a [M, D] and integer idx of any shape -> [*idx.shape, D]."""
@@ -3163,8 +3177,8 @@ def cmd_export(args):
 
 
 def cmd_bench(args):
-    rows = run_bench(args.repeats, not args.no_paper)
-    print(bench_table(rows))
+    rows = time_to_accuracy(Config.tiny(), "runs", {"Chair": 430}) if args.time_to_accuracy else run_bench(args.repeats)
+    print(json.dumps(rows) if args.time_to_accuracy else bench_table(rows))
     if args.json:
         write_json(args.json, dict(rows))
 
@@ -3265,7 +3279,8 @@ def parser():
     bp = sub.add_parser("bench", help="time the Chamfer distance and training steps on this machine")
     bp.add_argument("--json", help="also write the table as JSON")
     bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
-    bp.add_argument("--no-paper", action="store_true", help="skip the paper-size step (several GB)")
+    bp.add_argument("--time-to-accuracy", action="store_true", help="instead: seconds of train --tiny until val PA "
+                    "reaches 85 %% on make-data's 430 chairs (made once in runs/), then test PA and CA")
     x = sub.add_parser("export", help="one shape's assembled parts as a coloured PLY")
     x.add_argument("--data-dir", default=str(DATA_SAMPLE))
     x.add_argument("--category", default="Chair", help="(for symmetry with the other commands)")

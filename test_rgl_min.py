@@ -20,12 +20,12 @@ import pathlib
 import pickle
 import re
 
+import rgl_min as R      # first: it sets one BLAS thread before numpy loads (unless the environment sets one)
+
 import numpy as onp
 import pytest
 from autograd.test_util import check_grads
 from scipy.spatial.transform import Rotation
-
-import rgl_min as R
 
 HERE = pathlib.Path(__file__).parent
 MICRO = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=6, hidden_dim=7,
@@ -1714,11 +1714,44 @@ def test_float32_end_to_end():
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
 
 
+def test_flatten_equals_autograds_and_passes_gradients():
+    from autograd.misc import flatten
+    tree = R.init_params(MICRO, 5)
+    (flat, unflatten), (want, want_unflatten) = R.flatten(tree), flatten(tree)
+    onp.testing.assert_array_equal(flat, want)
+    vector = onp.arange(flat.size, dtype=float)
+    onp.testing.assert_array_equal(flatten(unflatten(vector))[0], flatten(want_unflatten(vector))[0])
+    assert list(unflatten(vector)) == list(tree) and R.flatten({})[0].size == 0
+    small = {"b": [onp.ones(2), onp.ones((2, 3))], "a": onp.ones(1)}
+    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2 * R.flatten(small)[1](v)["a"], onp.arange(9.0))
+
+
+def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
+    from autograd.misc import flatten
+    batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
+    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
+    loss, g = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)            # autograd's lookups, level by level
+    flat, unflatten = R.flatten(params)
+    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO)
+    want, _ = R.adam_step(flat, flatten(g)[0], R.adam_init(flat), MICRO)
+    assert got == loss
+    onp.testing.assert_array_equal(new, want)
+
+
+def test_time_to_accuracy_stops_at_the_target_and_scores_the_test_split(tmp_path):
+    config = dataclasses.replace(MICRO_TRAIN, dtype="float32")
+    hit = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=-1.0, every=2, runs=2, max_steps=6)
+    assert hit["reached"] and hit["steps"] == 4 and len(hit["val_PA"]) == 2 and hit["seconds"] > 0
+    assert 0 <= hit["test_PA"] <= 100 and 0 <= hit["test_CA"] <= 100
+    miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2, max_steps=6)
+    assert not miss["reached"] and miss["steps"] == 6 and len(miss["val_PA"]) == 3
+    assert miss["val_PA"][:2] == hit["val_PA"]             # the same run up to step 4, then on to 6
+
+
 def test_bench_references_agree_with_the_tree_chamfer():
     rng = onp.random.default_rng(18)
     x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))
     onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
-    onp.testing.assert_allclose(R.loop_chamfer(x, y), R.chamfer(x, y), atol=1e-12)
     R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)          # runs (its timings cannot be checked)
 
 

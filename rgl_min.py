@@ -44,6 +44,12 @@ Commands:
     python rgl_min.py explain             # one shape through Eqs. 1-18 (--ckpt for trained weights)
     python -m pytest -q                   # the tests
 """
+import signal
+import sys
+if __name__ == "__main__":                 # Ctrl-C or SIGTERM while the modules below load: exit 130, no traceback
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop, lambda signum, frame: sys.exit(130))
+
 import argparse
 import concurrent.futures
 import contextlib
@@ -58,8 +64,6 @@ import pathlib
 import pickle
 import typing
 import resource
-import signal
-import sys
 import time
 import timeit
 import zipfile
@@ -310,8 +314,9 @@ def nearest_valid(x, y, x_valid, y_valid):
     flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
     keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
     tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
-    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
-                      workers=-1 if len(keep) > 50000 else 1)
+    with stop_signals_held():                                  # a Ctrl-C must not leave the query's threads running
+        _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                          workers=-1 if len(keep) > 50000 else 1)
     rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
     rows[keep] = keep[j]                                       # into [x rows; y rows]
     return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
@@ -1249,11 +1254,8 @@ def save_checkpoint(path, flat, opt, run, config, history):
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
               "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
               "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
-    caught = []
-    with on_stop_signals(lambda signum, frame: caught.append(signum)):
+    with stop_signals_held():
         atomic_write(path, lambda f: onp.savez(f, **arrays))
-    for signum in caught[:1]:
-        signal.raise_signal(signum)                            # now as it would have acted
 
 
 def load_checkpoint(path):
@@ -1320,6 +1322,18 @@ def on_stop_signals(handler):
     finally:
         for s, h in zip(STOP_SIGNALS, old):
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def stop_signals_held():
+    """Inside the block SIGINT and SIGTERM wait; after it, the first one caught acts as it would have.
+    Around a checkpoint's write, and around scipy's threaded k-d tree query (nearest_valid): a
+    KeyboardInterrupt in the join of its threads left them running, and at exit they read the freed tree."""
+    caught = []
+    with on_stop_signals(lambda signum, frame: caught.append(signum)):
+        yield
+    for signum in caught[:1]:
+        signal.raise_signal(signum)                            # now as it would have acted
 
 
 def stop_training(signum, frame):

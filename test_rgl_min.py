@@ -1646,6 +1646,35 @@ except KeyboardInterrupt:
     assert sorted(f.name for f in tmp_path.iterdir()) == ["checkpoint.npz", "config.json"]
 
 
+def test_a_signal_during_a_threaded_k_d_tree_query_waits_for_its_threads():
+    """A KeyboardInterrupt raised while scipy joins its query threads left them running, and at exit
+    they read the freed tree (a segfault); the signal now waits for the query to finish."""
+    run = python("""
+import os, signal, threading, numpy as onp, rgl_min as R
+x = onp.random.default_rng(0).normal(size=(4, 100000, 3))        # 800,000 points: threaded queries of 1 s
+for wait in (0.3, 0.8):                             # without the hold: threads left running, a segfault
+    threading.Timer(wait, os.kill, (os.getpid(), signal.SIGINT)).start()
+    try:
+        while True:
+            R.chamfer(x, x + 0.01)
+    except KeyboardInterrupt:
+        print([t.name for t in threading.enumerate() if "_thread_func" in t.name])
+""")
+    assert run.returncode == 0 and run.stdout == "[]\n" * 2, (run.returncode, run.stdout, run.stderr[-2000:])
+
+
+def test_a_signal_while_the_modules_load_exits_130_without_a_traceback():
+    for stop in (R.signal.SIGINT, R.signal.SIGTERM):
+        p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny"], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        caught = lambda: int(re.search(r"SigCgt:\s*(\w+)", pathlib.Path(f"/proc/{p.pid}/status").read_text())[1], 16)
+        while not caught() >> (R.signal.SIGTERM - 1) & 1:       # until the file's first lines ran (imports: ~1 s)
+            R.time.sleep(0.01)
+        p.send_signal(stop)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 130 and err == "", (stop, p.returncode, err)      # not main's "interrupted: ..."
+
+
 def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
     env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}   # each line as printed
     p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny", "--steps", "500", "--batch-size", "2",

@@ -681,7 +681,7 @@ def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", res
                 if (step + 1) % log_every == 0 or step + 1 == config.steps:
                     rate = (step + 1 - start) / (time.time() - t0)
                     print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                          f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
+                          f"  L_s {log['L_s']:.4f}  {rate:.3g} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
                 if (step + 1) % save_every == 0:
                     save()
                 if on_step:
@@ -2802,13 +2802,31 @@ def compare(params, train_shapes, test_shapes, config, seed, samples=10):
             ("mean pose per position", evaluate(None, test_shapes, config, predict=mean_pose))]
 
 
+def size_and_time(config, shapes, seed):
+    """Print the config's size and how long its training will take here: one forward + backward of the
+    largest shape with one noise sample, timed, x B x N samples estimates a step. -> seconds per step."""
+    params, B = init_params(config, seed), min(config.batch_size, len(shapes))
+    batch = make_batch([max(shapes, key=lambda s: len(s["part_pcs"]))], max_parts=config.max_parts, dtype=config.dtype)
+    t0 = time.perf_counter()
+    value_and_grad(mon_loss)(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
+    step = (time.perf_counter() - t0) * B * config.mon
+    hours = step * config.steps / 3600
+    print(f"not the tiny preset: {flatten(params)[0].size:,} parameters, B {B}, P max {batch['part_valids'].size}, "
+          f"N {config.n_points}, min-of-N {config.mon}, {config.steps} steps; about {step:.3g} s per step on this "
+          f"machine (estimated), {f'{hours / 24:.3g} days' if hours > 48 else f'{hours:.3g} hours'} in all. "
+          "--tiny is the CPU preset.", flush=True)
+    return step
+
+
 def cmd_train(args):
     config, t0 = run_config(args), time.time()
     out = pathlib.Path(args.out or f"runs/{args.category.lower()}{'_tiny' if args.tiny else ''}")
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
-    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume, save_every=args.save_every)
+    seconds = 0.0 if args.tiny else size_and_time(config, train_s, args.seed)
+    params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume,
+                            log_every=max(1, min(10, int(10 / max(seconds, 1e-3)))), save_every=args.save_every)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "

@@ -1721,6 +1721,23 @@ def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, mon
     assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
 
 
+def test_a_run_without_tiny_first_prints_its_size_and_time(data_dir, tmp_path, monkeypatch, capsys):
+    """Config() is MICRO_TRAIN here: the paper-size path at a test's size."""
+    fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))
+              for f in dataclasses.fields(R.Config)]
+    monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
+    assert R.main(["train", "--steps", "2", "--data-dir", str(data_dir), "--out", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    k = next(k for k, line in enumerate(lines) if line.startswith("not the tiny preset"))
+    size = R.flatten(R.init_params(MICRO_TRAIN))[0].size
+    P = max(len(s["part_pcs"]) for s in R.load_split(data_dir, "Chair", "train"))
+    m = re.fullmatch(rf"not the tiny preset: {size:,} parameters, B 4, P max {P}, N 16, min-of-N 2, 2 steps; about "
+                     r"(\S+) s per step on this machine \(estimated\), (\S+) hours in all. --tiny is the CPU preset.",
+                     lines[k])
+    assert m and float(m[2]) == pytest.approx(float(m[1]) * 2 / 3600, rel=0.02), lines[k]
+    assert not any(line.startswith("step ") for line in lines[:k]) and lines[k + 1].startswith("step     2")
+
+
 def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
     def interrupted(*args):
         raise KeyboardInterrupt

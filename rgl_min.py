@@ -472,7 +472,8 @@ def pose_head(params, x):
 def pose_output(trans, quat):
     """The pose [tanh(trans); normalise(quat + (1, 0, 0, 0))]: [..., 3], [..., 4] -> [..., 7]."""
     unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(quat).dtype)
-    return np.concatenate([np.tanh(trans), quat_normalize(quat + unit)], axis=-1)
+    tanh = 2 * expit(2 * trans) - 1                            # autograd's np.tanh gradient overflows in cosh
+    return np.concatenate([tanh, quat_normalize(quat + unit)], axis=-1)
 
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
@@ -635,9 +636,9 @@ def train_step(flat, unflatten, opt, batch, z, config):
     log = {}
     try:
         loss, g = value_and_grad(mon_loss)(unflatten(flat), batch, config, z, log)
+        g = flatten(g)[0]
     except FloatingPointError:                                 # NaN poses reach the k-d tree
-        loss, g = onp.nan, {}
-    g = flatten(g)[0]
+        loss, g = onp.nan, None
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")

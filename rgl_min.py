@@ -700,7 +700,7 @@ def validate(params, shapes, config, seed):
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
     m = evaluate(params, shapes, config, samples=1, seed=seed)["single"]
-    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD {m['SCD']:.4f}")
+    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD (shape Chamfer distance) {m['SCD']:.4f}")
     return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
 
 
@@ -2535,15 +2535,18 @@ def scatter_parts(ax, title, parts, ids=None, frame=None):
     ax.set_title(title, fontsize=11)
 
 
-def plot_grid(path, rows, category=None):
+def plot_grid(path, rows, category=None, title=None):
     """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
-    a category, a legend of its class names."""
+    a category, a legend of its class names; title above all."""
     plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
-    fig = plt.figure(figsize=(3.2 * len(rows[0]), 3.2 * len(rows) + 0.4 * bool(category)))
+    inches = 3.2 * len(rows) + 0.4 * bool(category) + 0.5 * bool(title)
+    fig = plt.figure(figsize=(3.2 * len(rows[0]), inches))
     for r, row in enumerate(rows):
         for c, panel in enumerate(row):
             scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"), *panel)
-    fig.subplots_adjust(0, 0.1 / len(rows) * bool(category), 1, 0.95, 0, 0)
+    fig.subplots_adjust(0, 0.35 * bool(category) / inches, 1, 1 - (0.2 + 0.5 * bool(title)) / inches, 0, 0.12)
+    if title:
+        fig.suptitle(title, fontsize=12)
     if category and ids:
         fig.legend([plt.Line2D([], [], ls="", marker="o", color=f"C{k % 10}") for k in ids],
                    class_names(category, ids), loc="lower center", ncol=len(ids), frameon=False)
@@ -2556,6 +2559,8 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
     poses = forward(params, batch, config, z)
+    target = match_equivalent_parts(poses[-1], batch["part_poses"], batch, config.match_points)
+    pa = part_accuracy(poses[-1], target, batch["part_pcs"], batch["part_valids"])       # Eq. 16 of what is drawn
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
     shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
@@ -2565,12 +2570,14 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
         cols, cell = int(onp.ceil(onp.sqrt(P))), (pcs.max(1) - pcs.min(1)).max() * 1.2
         grid = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell  # x across, y down
         panels = (([] if steps else [("input parts", pcs + grid[:, None, :], ids)])
-                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown] + [("ground truth", truth, ids)])
+                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown[:-1]]
+                  + [(f"{shown[-1][0]}: PA {pa[b]:.0%}", transform(shown[-1][1][b, :P], pcs), ids, truth)]
+                  + [("ground truth", truth, ids)])
         rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
 
 
-def plot_losses(path, history):
+def plot_losses(path, history, config, title):
     """loss.png: training loss (and its running mean) and validation loss against step."""
     fig, ax = pyplot().subplots(figsize=(6, 3.5))
     tr = onp.array(history["train"])
@@ -2580,16 +2587,23 @@ def plot_losses(path, history):
     if history["val"]:
         va = onp.array(history["val"])
         ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
-    ax.set(xlabel="step", ylabel="min-of-N loss", yscale="log")
+    ax.set(xlabel="step", yscale="log", title=title, ylabel=f"min-of-N loss (Eq. 11), N = {config.mon}"
+           if config.mon > 1 else "loss of one noise sample (N = 1)")
     ax.legend()
     fig.tight_layout()
     save_figure(fig, path)
 
 
+def model_name(config):
+    """The model as the paper's Table 1 names it ("... variant" with a Table 2 or release switch)."""
+    names = {"rgl": "RGL-NET", "dgl": "B-DGL", "global": "B-Global", "lstm": "B-LSTM"}
+    return names[config.model] + " variant" * is_variant(config)
+
+
 def results_table(rows):
     """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
     cells = lambda m: [f"{m['SCD']:.4f}", f"{m['PA_per_shape']:.1f}", f"{m['PA_pooled']:.1f}", f"{m['CA']:.1f}"]
-    head = ["model", "SCD", "PA (%)", "PA pooled (%)", "CA (%)"]
+    head = ["model", "SCD (shape Chamfer distance)", "PA (%)", "PA pooled (%)", "CA (%)"]
     return markdown(head, [[name] + cells(r["best"]) for name, r in rows])
 
 
@@ -2726,8 +2740,9 @@ def plot_weights(path, params, shape, config, category, seed=0):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
-        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}")
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
+        flat = " (flat: f_rel gives every pair the same weight)" * bool(w.max() - w.min() < 1e-3)
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}{flat}")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="w_ij, Eq. 3")
     save_figure(fig, path)
 
 
@@ -2798,8 +2813,9 @@ def load_splits(args, config, splits):
 def compare(params, train_shapes, test_shapes, config, seed, samples=10):
     """The trained network beside the untrained one and the mean-pose predictor."""
     mean_pose = lambda batch: mean_pose_baseline(train_shapes, batch)
-    return [("RGL-NET (trained)", evaluate(params, test_shapes, config, samples, seed=seed)),
-            ("RGL-NET (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed)),
+    name = model_name(config)
+    return [(f"{name} (trained)", evaluate(params, test_shapes, config, samples, seed=seed)),
+            (f"{name} (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed)),
             ("mean pose per position", evaluate(None, test_shapes, config, predict=mean_pose))]
 
 
@@ -2845,9 +2861,11 @@ def cmd_train(args):
               + ", ".join(f"{k} {v:.4f}" for k, v in w.items()))
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
                                       weights, "wall_seconds": wall, "peak_mb": peak})
-    plot_losses(out / "loss.png", history)
+    title = f"{model_name(config)} after {config.steps} training steps, {args.category}"
+    plot_losses(out / "loss.png", history, config, title)
     drawn = [load_shape(args.data_dir, s["shape_id"])[0] for s in test_s[:4]]
-    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category)
+    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category,
+              f"{title}: test PA {rows[0][1]['best']['PA']:.1f}% (Eq. 16, best of 10 samples); drawn: one sample")
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     if warning := divergence(history, rows[0][1]["best"]["PA"]):
         print(warning, file=sys.stderr)
@@ -2901,15 +2919,16 @@ def chosen_shape(args, config):
 
 
 def cmd_plot(args):
-    params, _, _, config, _ = load_checkpoint(args.ckpt)
+    params, opt, _, config, _ = load_checkpoint(args.ckpt)
     if args.weights:
         expect_plain_model(config, args.ckpt, "--weights walks its equations")
-    shape, _, drawn = chosen_shape(args, config)
+    shape, split, drawn = chosen_shape(args, config)
     out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
     if args.weights:
         plot_weights(out, params, shape, config, args.category, args.seed)
     else:
-        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category)
+        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category,
+                  f"{model_name(config)} after {opt['step']} training steps, {args.category} ({split} split)")
     print(f"wrote {out}")
 
 

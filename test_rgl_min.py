@@ -1214,6 +1214,36 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     assert "no such category/split" in capsys.readouterr().err
 
 
+def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, monkeypatch, capsys):
+    figs, real = {}, R.save_figure
+    keep = lambda fig, path: figs.update({pathlib.Path(path).name: fig}) or real(fig, path)
+    monkeypatch.setattr(R, "save_figure", keep)
+    out, common = tmp_path / "run", ["--data-dir", str(data_dir)]
+    assert R.main(["train", "--tiny", "--model", "dgl", "--steps", "3", "--batch-size", "2", "--out", str(out)]
+                  + common) == 0
+    printed = capsys.readouterr().out
+    pa = json.loads((out / "metrics.json").read_text())["results"]["B-DGL (trained)"]["best"]["PA"]
+    assert "| model | SCD (shape Chamfer distance) |" in printed and "| B-DGL (untrained) |" in printed
+    assert figs["assembly.png"]._suptitle.get_text() == (f"B-DGL after 3 training steps, Chair: test PA {pa:.1f}% "
+                                                         "(Eq. 16, best of 10 samples); drawn: one sample")
+    assert re.fullmatch(r"prediction: PA \d+%", figs["assembly.png"].axes[1].get_title())
+    assert figs["loss.png"].axes[0].get_ylabel() == "loss of one noise sample (N = 1)"
+    R.plot_losses(tmp_path / "l.png", {"train": [[1, 2.0], [2, 1.0]], "val": []}, MICRO_TRAIN, "t")
+    assert figs["l.png"].axes[0].get_ylabel() == "min-of-N loss (Eq. 11), N = 2"
+    sid = micro_data[0]["shape_id"]
+    assert R.main(["plot", "--ckpt", str(out / "checkpoint.npz"), "--shape", str(sid)] + common) == 0
+    assert figs[f"progress_{sid}.png"]._suptitle.get_text() == "B-DGL after 3 training steps, Chair (train split)"
+    assert re.fullmatch(r"T\(5\): PA \d+%", figs[f"progress_{sid}.png"].axes[5].get_title())
+    params = R.init_params(MICRO_TRAIN)
+    for flat, scale in ((False, 10.0), (True, 0.0)):          # 0: f_rel's output layer gives sigmoid(b) to all
+        for it in params["iters"][1:]:
+            it["f_rel"][-1]["W"] = scale * it["f_rel"][-1]["W"]
+        R.plot_weights(tmp_path / "w.png", params, micro_data[0], MICRO_TRAIN, "Chair")
+        titles = [ax.get_title() for ax in figs["w.png"].axes[:2]]
+        assert all(t.endswith("(flat: f_rel gives every pair the same weight)") == flat for t in titles), titles
+        assert figs["w.png"].axes[-1].get_ylabel() == "w_ij, Eq. 3"                   # the colour bar
+
+
 # ---------------------------------------------------------------- baselines and Table 2 variants
 VARIANTS = {"dgl": dict(model="dgl"), "global": dict(model="global"), "lstm": dict(model="lstm"),
             "top-to-bottom": dict(directions="forward"), "bottom-to-top": dict(directions="backward"),
@@ -1485,8 +1515,9 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
         assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
     rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
-    assert [panel[0] for panel in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
-                                          "ground truth"] and rows[0][-1][1].shape == shape["part_pcs"].shape
+    assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
+        f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
+    assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err

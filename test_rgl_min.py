@@ -655,6 +655,7 @@ def test_assembly_losses_sum_the_iterations_after_matching():
     onp.testing.assert_allclose(ls, R.shape_loss(second, gt, pcs, valid), atol=1e-12)
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     rng = onp.random.default_rng(30)
     config = dataclasses.replace(MICRO, mon=2)
@@ -1182,6 +1183,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
     assert onp.all(m["right"] == m["parts"]) and onp.allclose(m["scd"], 0)
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
     with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
@@ -1905,6 +1907,7 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
                                  "expected at least one usable shape, found none")
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):
     _, history = R.train(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "

@@ -1931,7 +1931,7 @@ def run_cell(job):
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0 = time.time()
     params, _ = train(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
-                      seed, order, log_every=10 ** 9)
+                      seed, order, (out / "checkpoint.npz").is_file(), log_every=10 ** 9)   # resumed if interrupted
     t1, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
                       for s in ("noise", "missing"))
@@ -1953,7 +1953,11 @@ def run_cells(jobs, workers):
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     try:
         with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn")) as pool:
-            return list(pool.map(run_cell, jobs))
+            try:
+                return list(pool.map(run_cell, jobs))
+            except KeyboardInterrupt:                          # Ctrl-C: the running cells save, no other starts
+                pool.shutdown(cancel_futures=True)
+                raise
     finally:
         os.environ.clear()
         os.environ.update(saved)

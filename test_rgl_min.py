@@ -1456,6 +1456,29 @@ def test_experiment_runner_writes_every_section(tmp_path):
         assert (tmp_path / fig).stat().st_size > 0
 
 
+def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch):
+    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                         rel_widths=(4,), pose_width=8, batch_size=2)
+    calls, real = [], R.train
+
+    def train(*args, **kw):                                   # Ctrl-C after step 1 of the third cell
+        calls.append(kw.get("resume", args[6] if len(args) > 6 else False))
+        stop = lambda step: step == 1 and len(calls) == 3 and R.signal.raise_signal(R.signal.SIGINT)
+        return real(*args, **kw, on_step=stop)
+    monkeypatch.setattr(R, "train", train)
+    run = lambda: R.run_experiments(["table4"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10})
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    cells = sorted((tmp_path / "cells").iterdir())
+    assert [(c / "result.json").is_file() for c in cells].count(True) == 2 and len(cells) == 3
+    stopped = next(c for c in cells if not (c / "result.json").is_file())
+    assert R.load_checkpoint(stopped / "checkpoint.npz")[1]["step"] == 1
+    done = {c: (c / "result.json").read_bytes() for c in cells if c != stopped}
+    assert "2 runs reused from an earlier call" in run().read_text()
+    assert calls[3] is True and all(resume is False for resume in calls[4:])      # the stopped cell resumed
+    assert all((c / "result.json").read_bytes() == b for c, b in done.items())
+
+
 # ---------------------------------------------------------------- performance: dtype and bench helpers
 def test_float32_end_to_end():
     config = R.Config.tiny()

@@ -872,7 +872,8 @@ def mean_pose_baseline(train_shapes, batch):
     poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
     poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
     seen = ~onp.isnan(poses[..., 0])
-    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
+    mean = onp.nansum(poses, axis=0) / onp.maximum(seen.sum(0), 1)[:, None]      # nanmean, without its warning
+    mean = onp.where(seen.any(0)[:, None], mean, identity_pose((P,)))                 # when no shape has part k
     mean[:, 3:] = quat_normalize(mean[:, 3:])
     return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
@@ -1039,6 +1040,8 @@ SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_
 def index_path(data_dir, category, split):
     """<data_dir>/<Category>.<split>.npy, or an error listing what data_dir holds."""
     path = pathlib.Path(data_dir) / f"{category}.{split}.npy"
+    if not path.parent.is_dir():
+        raise DataError(f"--data-dir {data_dir}: no such directory")
     if not path.is_file():
         found = sorted(p.name[:-4] for p in pathlib.Path(data_dir).glob("*.*.npy"))
         raise DataError(f"{path}: no such category/split; {data_dir} holds: {', '.join(found) or 'none'}")
@@ -1086,6 +1089,8 @@ def load_shape(data_dir, shape_id, level=3):
     for k in SHAPE_FIELDS:
         expect(k in raw, path, k, "the field to be present", f"keys {sorted(raw)}")
     rec = {k: as_array(raw[k], path, k, t) for k, t in SHAPE_FIELDS.items()}
+    big, far = onp.sqrt(onp.finfo(onp.float32).max / 12), onp.abs(rec["part_pcs"]).max()   # 3 (2 |x|)^2 fits
+    expect(far <= big, path, "part_pcs", f"|coordinates| <= {big:.2g} (squared distances within float32)", f"{far:.3g}")
     P = len(rec["part_pcs"])
     expect(P >= 2, path, "part_pcs", "at least 2 parts", f"{P}")
     for k in SHAPE_FIELDS:
@@ -1263,15 +1268,24 @@ def load_checkpoint(path):
     """-> (params, opt, run, config, history). A config field the code does not know, or a
     parameter count that differs from init_params(config)'s, is an error naming it."""
     with reading(path, "checkpoint") as path, onp.load(path, allow_pickle=False) as z:
-        fields, known = json.loads(str(z["config"])), {f.name for f in dataclasses.fields(Config)}
+        fields, known = json_field(z, "config", path), {f.name for f in dataclasses.fields(Config)}
         for k in fields:
             expect(k in known, path, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
         config = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
         flat, unflatten = flatten(init_params(config))
         expect(z["params"].shape == flat.shape, path, "params",
                f"{flat.size} numbers for this config and code", f"{z['params'].size}")
+        expect(onp.isfinite(z["params"]).all(), path, "params", "finite numbers", "NaN or inf")
         opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
-        return unflatten(z["params"]), opt, json.loads(str(z["run"])), config, json.loads(str(z["history"]))
+        return unflatten(z["params"]), opt, json_field(z, "run", path), config, json_field(z, "history", path)
+
+
+def json_field(z, name, path):
+    """Field `name` of the checkpoint z, JSON text, parsed; text that is not JSON is a DataError naming it."""
+    try:
+        return json.loads(str(z[name]))
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: field '{name}': expected JSON, found {err.msg} (character {err.pos})") from None
 
 
 def start_run(out_dir, config, run, resume):

@@ -1850,13 +1850,20 @@ def bad_checkpoints(good, tmp_path):
             "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
                              "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
             "not JSON": (write("json.npz", config=onp.array("{nope")),
-                         "json.npz: not a readable checkpoint (JSONDecodeError"),
+                         "json.npz: field 'config': expected JSON, found"),
+            "history not JSON": (write("history.npz", history=onp.array("[")),
+                                 "history.npz: field 'history': expected JSON"),
+            "NaN": (write("nan.npz", params=arrays["params"] * onp.nan),
+                    "nan.npz: field 'params': expected finite numbers, found NaN or inf"),
+            "inf": (write("inf.npz", params=onp.where(onp.arange(arrays["params"].size) == 3, onp.inf,
+                                                      arrays["params"])),
+                    "inf.npz: field 'params': expected finite numbers, found NaN or inf"),
             "unknown config": (write("unknown.npz", config=onp.array('{"colour": 1}')),
                                "unknown.npz: field 'colour': expected a Config field")}
 
 
 @pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "object array", "not JSON",
-                                  "unknown config"])
+                                  "history not JSON", "NaN", "inf", "unknown config"])
 def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
     path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
     code, err = cli(["eval", "--ckpt", path], capsys)
@@ -1889,6 +1896,8 @@ def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
     code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
     assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
     assert not (tmp_path / "new").exists()
+    code, err = cli(["train", "--tiny", "--data-dir", tmp_path / "nowhere", "--out", tmp_path / "x"], capsys)
+    assert code == 2 and err == f"error: --data-dir {tmp_path / 'nowhere'}: no such directory"
     json_path = tmp_path / "missing" / "r.json"
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
                      "--json", json_path], capsys)
@@ -1914,7 +1923,9 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
         R.read_npy(tmp_path / "huge.npy")
     cases = [(setter("part_pcs", lambda a: a[:, :10]), "n_points = 16 points per part", 16),
              (setter("part_pcs", lambda a: a.astype("float64") * 1e300),
-              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None)]
+              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None),
+             (setter("part_pcs", lambda a: onp.where(onp.arange(a.size).reshape(a.shape) == 7, 1e19, a)),
+              "'part_pcs': expected |coordinates| <= 5.3e+18 (squared distances within float32), found 1e+19", None)]
     for k, (change, message, n_points) in enumerate(cases):
         (tmp_path / str(k)).mkdir()
         bad = broken_copy(data_dir, tmp_path / str(k), change)

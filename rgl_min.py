@@ -647,12 +647,12 @@ def train_step(flat, unflatten, opt, batch, z, config):
 
 
 def train(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-          on_step=None, log_every=10, val_every=100, save_every=None):
+          on_step=None, log_every=10, val_every=100, save_every=None, category=None):
     """The training loop: train_step on batches of train_shapes; writes out_dir/checkpoint.npz (and history)
     every save_every steps (default a tenth of the run) and at the end. Step s draws from default_rng([seed, s]),
     so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; the validation after step s
     runs before step s + 1 (an interrupted one is redone). on_step(step) after each step. -> (params, history)"""
-    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
+    run, save_every = {"seed": seed, "order": order, "category": category}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     save = lambda: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
     start, t0, previous = opt["step"], time.time(), (flat, opt)
@@ -1301,6 +1301,7 @@ def start_run(out_dir, config, run, resume):
                 for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(config, f.name)]
         expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
+        saved_run["category"] = saved_run.get("category") or run.get("category")   # written before it was stored
         expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
         if threads and threads[0] != now[0]:
             print(f"warning: {ckpt} was written with {threads[0]} BLAS threads ({threads[1]}), this run has "
@@ -1308,7 +1309,7 @@ def start_run(out_dir, config, run, resume):
     else:
         params, opt, history = init_params(config, run["seed"]), None, {"train": [], "val": []}
         out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", dataclasses.asdict(config))
+    write_json(out / "config.json", {**dataclasses.asdict(config), "run": run})
     flat, unflatten = flatten(params)
     return ckpt, flat, unflatten, opt or adam_init(flat), history
 
@@ -2788,7 +2789,8 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
 def cmd_explain(args):
     if args.ckpt:
         expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
-        params, _, _, config, _ = load_checkpoint(args.ckpt)
+        params, _, run, config, _ = load_checkpoint(args.ckpt)
+        take_category(args, run)
         expect_plain_model(config, args.ckpt, "explain walks its equations")
         who = f"trained weights from {args.ckpt}"
     else:
@@ -2805,14 +2807,14 @@ def cmd_explain(args):
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 
-def run_config(args):
-    """Config.tiny() or the paper's Config, with the command line's overrides (the parser stores
-    the Table 2 and 3 switches under their Config fields' names)."""
-    base = Config.tiny() if args.tiny else Config()
+def run_config(args, saved=None):
+    """Config.tiny(), or the checkpoint's config `saved` (--resume), or the paper's Config, with the command line's
+    overrides (the parser stores the Table 2 and 3 switches under their Config fields' names)."""
+    base = Config.tiny() if args.tiny else saved or Config()
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
     changes = {k: v for k, v in given.items() if v is not None}
-    if args.recipe == "release":
-        changes["release"] = tuple(RELEASE_SWITCHES)
+    if args.recipe:
+        changes["release"] = tuple(RELEASE_SWITCHES) if args.recipe == "release" else ()
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
@@ -2853,15 +2855,26 @@ def size_and_time(config, shapes, seed):
     return step
 
 
+def resumed(args, out):
+    """--resume: the config in out/checkpoint.npz, and its run's seed, order and category where no flag gives
+    them; a flag given that disagrees with the checkpoint is then refused by start_run, by name."""
+    _, _, run, config, _ = load_checkpoint(out / "checkpoint.npz")
+    vars(args).update({k: run.get(k, v) for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})
+    args.category = args.category or RUN_DEFAULTS["category"]                # written before it was stored
+    return config
+
+
 def cmd_train(args):
-    config, t0 = run_config(args), time.time()
-    out = pathlib.Path(args.out or f"runs/{args.category.lower()}{'_tiny' if args.tiny else ''}")
+    out = pathlib.Path(args.out or f"runs/{(args.category or RUN_DEFAULTS['category']).lower()}"
+                       f"{'_tiny' if args.tiny else ''}")
+    config, t0 = run_config(args, resumed(args, out) if args.resume else None), time.time()
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
     seconds = 0.0 if args.tiny else size_and_time(config, train_s, args.seed)
     params, history = train(config, train_s, val_s, out, args.seed, args.order, args.resume,
-                            log_every=max(1, min(10, int(10 / max(seconds, 1e-3)))), save_every=args.save_every)
+                            log_every=max(1, min(10, int(10 / max(seconds, 1e-3)))), save_every=args.save_every,
+                            category=args.category)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
@@ -2899,7 +2912,8 @@ def divergence(history, pa):
 
 
 def cmd_eval(args):
-    params, _, _, config, _ = load_checkpoint(args.ckpt)
+    params, _, run, config, _ = load_checkpoint(args.ckpt)
+    take_category(args, run)
     (shapes,) = load_splits(args, config, (args.split,))
     r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
     print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
@@ -2913,6 +2927,18 @@ def scored(r):
     """How many shapes an evaluate() result scored, of how many, in batches of how many."""
     return f"{r['shapes']} of {r['of_shapes']} shapes scored in batches of {r['batch_size']}" + (
         " (drop_last, as the release)" if r["protocol"] == "release" else "")
+
+
+def take_category(args, run):
+    """--category, if not given, is the one the checkpoint was trained on; given, it must be that one unless
+    --category-mismatch-ok. A checkpoint that does not record it (written before it was stored) is not checked."""
+    trained = run.get("category")
+    args.category = args.category or trained or RUN_DEFAULTS["category"]
+    if trained is None:
+        print(f"note: {args.ckpt} does not record its category; --category {args.category} is not checked",
+              file=sys.stderr)
+    expect(trained in (None, args.category) or args.category_mismatch_ok, args.ckpt, "run",
+           f"a model of --category {args.category} (--category-mismatch-ok: use it anyway)", f"one of {trained}")
 
 
 def expect_plain_model(config, ckpt, why):
@@ -2937,7 +2963,8 @@ def chosen_shape(args, config):
 
 
 def cmd_plot(args):
-    params, opt, _, config, _ = load_checkpoint(args.ckpt)
+    params, opt, run, config, _ = load_checkpoint(args.ckpt)
+    take_category(args, run)
     if args.weights:
         expect_plain_model(config, args.ckpt, "--weights walks its equations")
     shape, split, drawn = chosen_shape(args, config)
@@ -2966,17 +2993,26 @@ def cmd_make_data(args):
 
 
 def cmd_export(args):
-    """The shape's assembled parts as an ASCII PLY, coloured per part as the figures' C0-C9."""
-    shape, _ = load_shape(args.data_dir, args.shape)
-    parts = transform(shape["part_poses"], shape["part_pcs"])                          # [P, N, 3]
+    """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
+    or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it)."""
+    params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
+    if args.ckpt:
+        params, _, run, config, _ = load_checkpoint(args.ckpt)
+        take_category(args, run)
+    shape, _, drawn = chosen_shape(args, config)
+    panels = assembly_rows(params, [shape], config, args.seed, drawn=[drawn])[0] if args.ckpt else None
+    parts = panels[1][1] if args.ckpt else transform(drawn["part_poses"], drawn["part_pcs"])   # [P, N, 3]
     tab10 = "1f77b4 ff7f0e 2ca02c d62728 9467bd 8c564b e377c2 7f7f7f bcbd22 17becf"    # matplotlib's C0-C9
     colours = [bytes.fromhex(c) for c in tab10.split()]
     rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
             for r, g, b in [colours[k % 10]] for x, y, z in pts]
     header = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
               + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
-    atomic_write(args.out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
-    print(f"wrote {args.out}: {len(parts)} parts")
+    out = pathlib.Path(args.out or (pathlib.Path(args.ckpt).with_name(f"prediction_{args.shape}.ply") if args.ckpt
+                                    else f"runs/shape_{args.shape}.ply"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
+    print(f"wrote {out}: {len(parts)} parts placed by {'the prediction of ' + args.ckpt if args.ckpt else 'the truth'}")
 
 
 def cmd_bench(args):
@@ -3017,8 +3053,8 @@ def parser():
     sub = p.add_subparsers(dest="command", required=True)
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--data-dir", default=str(DATA_SAMPLE), help="prepared PartNet layout (default: data_sample/)")
-    data.add_argument("--category", default="Chair", help="Chair, Table, Lamp ... (default Chair)")
-    data.add_argument("--seed", type=at_least(0), default=0, help="seed of weights, batches, noise, point subsampling")
+    data.add_argument("--category", help="Chair, Table, Lamp ... (default: a checkpoint's, or Chair)")
+    data.add_argument("--seed", type=at_least(0), help="seed of weights, batches, noise, point subsampling (default 0)")
     data.add_argument("--skip-bad", action="store_true", help="report bad shapes and go on instead of stopping")
     t = sub.add_parser("train", parents=[data], help="train RGL-NET, then evaluate on the test split")
     t.add_argument("--tiny", action="store_true", help="the small CPU preset Config.tiny()")
@@ -3026,7 +3062,7 @@ def parser():
     t.add_argument("--batch-size", type=at_least(1), help="shapes per step")
     t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
     t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
-    t.add_argument("--order", default="stored", choices=ORDERS, help="part order the GRU walks")
+    t.add_argument("--order", choices=ORDERS, help="part order the GRU walks (default stored)")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
                    help="Table 2: bidirectional GRU, or top-to-bottom / bottom-to-top only")
@@ -3039,11 +3075,11 @@ def parser():
             ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),
             ("--no-ls", "w_shape", 0.0, "Table 3: without the shape loss L_s")]:
         t.add_argument(flag, dest=field, action="store_const", const=value, help=text)   # a Config field's value
-    t.add_argument("--recipe", default="paper", choices=("paper", "release"),
+    t.add_argument("--recipe", choices=("paper", "release"),
                    help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
     again = t.add_mutually_exclusive_group()
-    again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
+    again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz, with its settings")
     again.add_argument("--overwrite", action="store_true", help="replace the run in <out> (else refused)")
     t.add_argument("--save-every", type=at_least(1), help="checkpoint every N steps (default a tenth of the run)")
     e = sub.add_parser("eval", parents=[data], help="SCD / PA / CA of a checkpoint")
@@ -3063,7 +3099,7 @@ def parser():
     w.add_argument("--ckpt", help="a checkpoint (default: untrained Config.tiny() weights)")
     w.add_argument("--shape", type=int, help="shape id (default: the first test shape)")
     m = sub.add_parser("make-data", help="write the synthetic PartNet-style data set")
-    m.add_argument("--out", required=True)
+    m.add_argument("--out", default="runs/data", help="where to write it (default runs/data)")
     m.add_argument("--seed", type=at_least(0), default=0)
     m.add_argument("--counts", type=category_counts, help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
     r = sub.add_parser("experiments", help="the paper's tables and figures in miniature -> REPORT.md")
@@ -3079,16 +3115,22 @@ def parser():
     bp.add_argument("--json", help="also write the table as JSON")
     bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
     bp.add_argument("--no-paper", action="store_true", help="skip the paper-size step (several GB)")
-    x = sub.add_parser("export", help="one shape's assembled parts as a coloured PLY")
-    x.add_argument("--data-dir", default=str(DATA_SAMPLE))
-    x.add_argument("--category", default="Chair", help="(for symmetry with the other commands)")
-    x.add_argument("--shape", type=int, required=True)
-    x.add_argument("--out", required=True)
+    x = sub.add_parser("export", parents=[data], help="one shape's parts assembled, as a coloured PLY point cloud")
+    x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
+    x.add_argument("--shape", type=int, required=True, help="shape id")
+    x.add_argument("--out", help="PLY path (default runs/shape_<id>.ply, with --ckpt beside it: prediction_<id>.ply)")
+    for q in (e, g, w, x):
+        q.add_argument("--category-mismatch-ok", action="store_true", help="use the checkpoint on another category")
     return p
+
+
+RUN_DEFAULTS = {"seed": 0, "order": "stored", "category": "Chair"}   # or the checkpoint's (--resume; --ckpt: category)
 
 
 def main(argv=None):
     args = parser().parse_args(argv)
+    later = RUN_DEFAULTS if getattr(args, "resume", False) else ["category"] * bool(getattr(args, "ckpt", None))
+    vars(args).update({k: v for k, v in RUN_DEFAULTS.items() if getattr(args, k, v) is None and k not in later})
     run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:

@@ -1543,6 +1543,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
         f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
     assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
+    capsys.readouterr()
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
@@ -1868,6 +1869,62 @@ def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
     path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
     code, err = cli(["eval", "--ckpt", path], capsys)
     assert code == 2 and err.startswith(f"error: {path}") and message in err
+
+
+def test_the_category_is_stored_and_checked(micro_data, data_dir, tmp_path, capsys):
+    out, sid = tmp_path / "run", micro_data[0]["shape_id"]
+    R.train(dataclasses.replace(MICRO_TRAIN, steps=1), micro_data, [], out, category="Chair", log_every=100)
+    assert json.loads((out / "config.json").read_text())["run"]["category"] == "Chair"
+    ckpt = out / "checkpoint.npz"
+    assert R.load_checkpoint(ckpt)[2]["category"] == "Chair"
+    common = ["--ckpt", ckpt, "--data-dir", data_dir, "--category", "Table"]
+    for argv in (["eval", "--samples", "1"], ["plot", "--shape", sid], ["explain"], ["export", "--shape", sid]):
+        assert cli(argv + common, capsys) == (2, f"error: {ckpt}: field 'run': expected a model of --category Table "
+                                                 "(--category-mismatch-ok: use it anyway), found one of Chair"), argv
+    assert R.main(["eval", "--samples", "1", "--category-mismatch-ok"] + [str(a) for a in common]) == 0
+    assert "Table test:" in capsys.readouterr().out
+    with onp.load(ckpt) as z:                                 # as an older rgl_min wrote it: no category
+        arrays = dict(z, run=onp.array(json.dumps({"seed": 0, "order": "stored"})))
+    onp.savez(tmp_path / "old.npz", **arrays)
+    assert R.main(["eval", "--samples", "1", "--ckpt", str(tmp_path / "old.npz"), "--data-dir", str(data_dir)]) == 0
+    printed = capsys.readouterr()
+    assert "Chair test:" in printed.out and "old.npz does not record its category; --category Chair is not checked" in (
+        printed.err)
+
+
+def test_resume_takes_the_runs_settings_from_its_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
+    fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))
+              for f in dataclasses.fields(R.Config)]
+    monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
+    common = ["--data-dir", str(data_dir), "--out", str(tmp_path)]
+    assert R.main(["train", "--steps", "2", "--mon", "1", "--seed", "3", "--order", "random"] + common) == 0
+    assert R.main(["train", "--resume", "--steps", "3"] + common) == 0
+    _, opt, run, config, _ = R.load_checkpoint(tmp_path / "checkpoint.npz")
+    assert opt["step"] == 3 and config.mon == 1 and config.steps == 3
+    assert {k: run[k] for k in ("seed", "order", "category")} == {"seed": 3, "order": "random", "category": "Chair"}
+    code, err = cli(["train", "--resume", "--steps", "4", "--mon", "2"] + common, capsys)
+    assert code == 2 and "field 'config': expected the same config as this run, found mon: 1 (this run: 2)" in err
+    code, err = cli(["train", "--resume", "--steps", "4", "--seed", "4"] + common, capsys)
+    assert code == 2 and "field 'run': expected" in err and '"seed": 4' in err
+
+
+def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_runs(micro_run, micro_data, data_dir,
+                                                                                   tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    sid, ckpt = micro_data[0]["shape_id"], micro_run / "checkpoint.npz"
+    common = ["--shape", str(sid), "--data-dir", str(data_dir)]
+    assert R.main(["export"] + common) == 0 and R.main(["export", "--ckpt", str(ckpt), "--out", "p.ply"] + common) == 0
+    points = lambda path: onp.loadtxt(path, skiprows=10)[:, :3]
+    shape = R.load_shape(data_dir, sid)[0]
+    onp.testing.assert_allclose(points(tmp_path / "runs" / f"shape_{sid}.ply"), R.transform(
+        shape["part_poses"], shape["part_pcs"]).reshape(-1, 3), atol=1e-6)
+    params, _, _, config, _ = R.load_checkpoint(ckpt)
+    picked = dict(shape, part_pcs=R.subsample_points(shape["part_pcs"], config.n_points, sid, ""))
+    predicted = R.assembly_rows(params, [picked], config, 0, drawn=[shape])[0][1][1]
+    onp.testing.assert_allclose(points("p.ply"), predicted.reshape(-1, 3), atol=1e-6)
+    assert R.main(["make-data", "--counts", "Chair=3"]) == 0
+    assert (tmp_path / "runs" / "data" / "Chair.test.npy").is_file()
+    assert "runs/" in (ROOT / ".gitignore").read_text().split()
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -2788,9 +2788,7 @@ def relation_weight_means(params, shapes, config, category, seed=0, batch_size=1
 
 def cmd_explain(args):
     if args.ckpt:
-        expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
-        params, _, run, config, _ = load_checkpoint(args.ckpt)
-        take_category(args, run)
+        params, _, config = checkpoint(args)
         expect_plain_model(config, args.ckpt, "explain walks its equations")
         who = f"trained weights from {args.ckpt}"
     else:
@@ -2859,14 +2857,12 @@ def resumed(args, out):
     """--resume: the config in out/checkpoint.npz, and its run's seed, order and category where no flag gives
     them; a flag given that disagrees with the checkpoint is then refused by start_run, by name."""
     _, _, run, config, _ = load_checkpoint(out / "checkpoint.npz")
-    vars(args).update({k: run.get(k, v) for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})
-    args.category = args.category or RUN_DEFAULTS["category"]                # written before it was stored
+    vars(args).update({k: run.get(k) or v for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})  # or: older
     return config
 
 
 def cmd_train(args):
-    out = pathlib.Path(args.out or f"runs/{(args.category or RUN_DEFAULTS['category']).lower()}"
-                       f"{'_tiny' if args.tiny else ''}")
+    out = pathlib.Path(args.out or f"runs/{(args.category or RUN_DEFAULTS['category']).lower()}{'_tiny' * args.tiny}")
     config, t0 = run_config(args, resumed(args, out) if args.resume else None), time.time()
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
@@ -2912,8 +2908,7 @@ def divergence(history, pa):
 
 
 def cmd_eval(args):
-    params, _, run, config, _ = load_checkpoint(args.ckpt)
-    take_category(args, run)
+    params, _, config = checkpoint(args)
     (shapes,) = load_splits(args, config, (args.split,))
     r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
     print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
@@ -2929,16 +2924,17 @@ def scored(r):
         " (drop_last, as the release)" if r["protocol"] == "release" else "")
 
 
-def take_category(args, run):
-    """--category, if not given, is the one the checkpoint was trained on; given, it must be that one unless
-    --category-mismatch-ok. A checkpoint that does not record it (written before it was stored) is not checked."""
+def checkpoint(args):
+    """--ckpt's (params, Adam state, config). --category, if not given, is the one it was trained on; given, it must
+    be that one unless --category-mismatch-ok. A checkpoint that does not record it (older) is not checked."""
+    params, opt, run, config, _ = load_checkpoint(args.ckpt)
     trained = run.get("category")
     args.category = args.category or trained or RUN_DEFAULTS["category"]
     if trained is None:
-        print(f"note: {args.ckpt} does not record its category; --category {args.category} is not checked",
-              file=sys.stderr)
+        print(f"note: {args.ckpt} records no category; --category {args.category} is not checked", file=sys.stderr)
     expect(trained in (None, args.category) or args.category_mismatch_ok, args.ckpt, "run",
            f"a model of --category {args.category} (--category-mismatch-ok: use it anyway)", f"one of {trained}")
+    return params, opt, config
 
 
 def expect_plain_model(config, ckpt, why):
@@ -2963,8 +2959,7 @@ def chosen_shape(args, config):
 
 
 def cmd_plot(args):
-    params, opt, run, config, _ = load_checkpoint(args.ckpt)
-    take_category(args, run)
+    params, opt, config = checkpoint(args)
     if args.weights:
         expect_plain_model(config, args.ckpt, "--weights walks its equations")
     shape, split, drawn = chosen_shape(args, config)
@@ -2997,8 +2992,7 @@ def cmd_export(args):
     or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it)."""
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
     if args.ckpt:
-        params, _, run, config, _ = load_checkpoint(args.ckpt)
-        take_category(args, run)
+        params, _, config = checkpoint(args)
     shape, _, drawn = chosen_shape(args, config)
     panels = assembly_rows(params, [shape], config, args.seed, drawn=[drawn])[0] if args.ckpt else None
     parts = panels[1][1] if args.ckpt else transform(drawn["part_poses"], drawn["part_pcs"])   # [P, N, 3]

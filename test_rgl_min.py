@@ -1548,7 +1548,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
     assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
-    assert capsys.readouterr().err.startswith("error: --ckpt")
+    assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
 
 
 def test_walk_is_forward(small_batch):
@@ -1888,7 +1888,7 @@ def test_the_category_is_stored_and_checked(micro_data, data_dir, tmp_path, caps
     onp.savez(tmp_path / "old.npz", **arrays)
     assert R.main(["eval", "--samples", "1", "--ckpt", str(tmp_path / "old.npz"), "--data-dir", str(data_dir)]) == 0
     printed = capsys.readouterr()
-    assert "Chair test:" in printed.out and "old.npz does not record its category; --category Chair is not checked" in (
+    assert "Chair test:" in printed.out and "old.npz records no category; --category Chair is not checked" in (
         printed.err)
 
 

@@ -46,9 +46,10 @@ Commands:
 """
 import signal
 import sys
-if __name__ == "__main__":                 # Ctrl-C or SIGTERM while the modules below load: exit 130, no traceback
+STOPPED = []                                # SIGINT or SIGTERM while the modules below load: main() then exits 130
+if __name__ == "__main__":                  # (an exception raised here could be lost inside the import machinery)
     for stop in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(stop, lambda signum, frame: sys.exit(130))
+        signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
 
 import argparse
 import concurrent.futures
@@ -3129,6 +3130,8 @@ def main(argv=None):
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
+            if STOPPED:                                        # one came while the modules loaded
+                raise KeyboardInterrupt
             run(args)
         return 0
     except (DataError, FloatingPointError) as err:

@@ -1729,7 +1729,14 @@ def test_a_signal_while_the_modules_load_exits_130_without_a_traceback():
             R.time.sleep(0.01)
         p.send_signal(stop)
         out, err = p.communicate(timeout=60)
-        assert p.returncode == 130 and err == "", (stop, p.returncode, err)      # not main's "interrupted: ..."
+        assert p.returncode == 130 and "Traceback" not in err and out == "", (stop, p.returncode, out, err)
+
+
+def test_a_signal_recorded_while_the_modules_loaded_stops_the_command(data_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(R, "STOPPED", [R.signal.SIGINT])
+    assert cli(["train", "--tiny", "--data-dir", data_dir, "--out", tmp_path / "run"], capsys) == (
+        130, "interrupted: no file is left half-written; train --resume continues a run")
+    assert not (tmp_path / "run").exists()
 
 
 def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):

@@ -1969,11 +1969,12 @@ def run_cells(jobs, workers):
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     try:
         with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn")) as pool:
-            try:
-                return list(pool.map(run_cell, jobs))
-            except KeyboardInterrupt:                          # Ctrl-C: the running cells save, no other starts
-                pool.shutdown(cancel_futures=True)
-                raise
+            futures = []
+            for job in jobs:                                   # `workers` cells at a time: after Ctrl-C none is queued
+                if len(busy := [f for f in futures if not f.done()]) >= workers:
+                    concurrent.futures.wait(busy, return_when=concurrent.futures.FIRST_COMPLETED)
+                futures.append(pool.submit(run_cell, job))
+            return [f.result() for f in futures]
     finally:
         os.environ.clear()
         os.environ.update(saved)

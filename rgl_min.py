@@ -44,6 +44,13 @@ Commands:
     python rgl_min.py explain             # one shape through Eqs. 1-18 (--ckpt for trained weights)
     python -m pytest -q                   # the tests
 """
+import signal
+import sys
+STOPPED = []                                # SIGINT or SIGTERM while the modules below load: main() then exits 130
+if __name__ == "__main__":                  # (an exception raised here could be lost inside the import machinery)
+    for stop in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
+
 import argparse
 import concurrent.futures
 import contextlib
@@ -58,8 +65,6 @@ import pathlib
 import pickle
 import typing
 import resource
-import signal
-import sys
 import time
 import timeit
 import zipfile
@@ -381,7 +386,8 @@ def pose_head(params, x):
 def pose_output(trans, quat):
     """The pose [tanh(trans); normalise(quat + (1, 0, 0, 0))]: [..., 3], [..., 4] -> [..., 7]."""
     unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(quat).dtype)
-    return np.concatenate([np.tanh(trans), quat_normalize(quat + unit)], axis=-1)
+    tanh = 2 * expit(2 * trans) - 1                            # autograd's np.tanh gradient overflows in cosh
+    return np.concatenate([tanh, quat_normalize(quat + unit)], axis=-1)
 
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
@@ -594,7 +600,7 @@ def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_ste
         if (step + 1) % log_every == 0 or step + 1 == config.steps:
             rate = (step + 1 - start) / (time.time() - t0)
             print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                  f"  L_s {log['L_s']:.4f}  {rate:.1f} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
+                  f"  L_s {log['L_s']:.4f}  {rate:.3g} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
 
 
 def validate(params, shapes, config, seed):
@@ -602,7 +608,7 @@ def validate(params, shapes, config, seed):
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
     m = evaluate(params, shapes, config, samples=1, seed=seed)["single"]
-    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD {m['SCD']:.4f}")
+    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD (shape Chamfer distance) {m['SCD']:.4f}")
     return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
 
 
@@ -968,6 +974,8 @@ SHAPE_FIELDS = {"part_pcs": (None, 3), "part_poses": (7,), "part_ids": (), "geo_
 def index_path(data_dir, category, split):
     """<data_dir>/<Category>.<split>.npy, or an error listing what data_dir holds."""
     path = pathlib.Path(data_dir) / f"{category}.{split}.npy"
+    if not path.parent.is_dir():
+        raise DataError(f"--data-dir {data_dir}: no such directory")
     if not path.is_file():
         found = sorted(p.name[:-4] for p in pathlib.Path(data_dir).glob("*.*.npy"))
         raise DataError(f"{path}: no such category/split; {data_dir} holds: {', '.join(found) or 'none'}")
@@ -1017,6 +1025,8 @@ def load_shape(data_dir, shape_id, level=3):
     for k in SHAPE_FIELDS:
         expect(k in raw, path, k, "the field to be present", f"keys {sorted(raw)}")
     rec = {k: as_array(raw[k], path, k, t) for k, t in SHAPE_FIELDS.items()}
+    big, far = onp.sqrt(onp.finfo(onp.float32).max / 12), onp.abs(rec["part_pcs"]).max()   # 3 (2 |x|)^2 fits
+    expect(far <= big, path, "part_pcs", f"|coordinates| <= {big:.2g} (squared distances within float32)", f"{far:.3g}")
     P = len(rec["part_pcs"])
     expect(P >= 2, path, "part_pcs", "at least 2 parts", f"{P}")
     for k in SHAPE_FIELDS:
@@ -1158,26 +1168,32 @@ def save_checkpoint(path, flat, opt, run, config, history):
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
               "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
               "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
-    caught = []
-    with on_stop_signals(lambda signum, frame: caught.append(signum)):
+    with stop_signals_held():
         atomic_write(path, lambda f: onp.savez(f, **arrays))
-    for signum in caught[:1]:
-        signal.raise_signal(signum)                            # now as it would have acted
 
 
 def load_checkpoint(path):
     """-> (params, opt, run, config, history). A config field the code does not know, or a
     parameter count that differs from init_params(config)'s, is an error naming it."""
     with reading(path, "checkpoint") as path, onp.load(path, allow_pickle=False) as z:
-        fields, known = json.loads(str(z["config"])), {f.name for f in dataclasses.fields(Config)}
+        fields, known = json_field(z, "config", path), {f.name for f in dataclasses.fields(Config)}
         for k in fields:
             expect(k in known, path, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
         config = Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
         flat, unflatten = flatten(init_params(config))
         expect(z["params"].shape == flat.shape, path, "params",
                f"{flat.size} numbers for this config and code", f"{z['params'].size}")
+        expect(onp.isfinite(z["params"]).all(), path, "params", "finite numbers", "NaN or inf")
         opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
-        return unflatten(z["params"]), opt, json.loads(str(z["run"])), config, json.loads(str(z["history"]))
+        return unflatten(z["params"]), opt, json_field(z, "run", path), config, json_field(z, "history", path)
+
+
+def json_field(z, name, path):
+    """Field `name` of the checkpoint z, JSON text, parsed; text that is not JSON is a DataError naming it."""
+    try:
+        return json.loads(str(z[name]))
+    except json.JSONDecodeError as err:
+        raise DataError(f"{path}: field '{name}': expected JSON, found {err.msg} (character {err.pos})") from None
 
 
 def start_run(out_dir, config, run, resume):
@@ -1193,6 +1209,7 @@ def start_run(out_dir, config, run, resume):
                 for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(config, f.name)]
         expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
+        saved_run["category"] = saved_run.get("category") or run.get("category")   # written before it was stored
         expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
         if threads and threads[0] != now[0]:
             print(f"warning: {ckpt} was written with {threads[0]} BLAS threads ({threads[1]}), this run has "
@@ -1200,19 +1217,19 @@ def start_run(out_dir, config, run, resume):
     else:
         params, opt, history = init_params(config, run["seed"]), None, {"train": [], "val": []}
         out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", dataclasses.asdict(config))
+    write_json(out / "config.json", {**dataclasses.asdict(config), "run": run})
     flat, unflatten = flatten(params)
     return ckpt, flat, unflatten, opt or adam_init(flat), history
 
 
 def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
-                 on_step=None, log_every=10, val_every=100, save_every=None):
-    """train (Part 2) with its plumbing: writes out_dir/checkpoint.npz (and history) every save_every steps
+                 on_step=None, log_every=10, val_every=100, save_every=None, category=None):
+    """train (Part 2) with its plumbing (category: recorded with the run's seed and order): writes out_dir/checkpoint.npz (and history) every save_every steps
     (default a tenth of the run) and at the end; resume continues out_dir's checkpoint. Every draw of step s
     comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not;
     an interrupted validation is redone. A non-finite step leaves the checkpoint of the step before the update
     that led to it. on_step(step, state) after each step. -> (params, history)"""
-    run, save_every = {"seed": seed, "order": order}, save_every or max(1, config.steps // 10)
+    run, save_every = {"seed": seed, "order": order, "category": category}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
     kept = [(flat, opt)] * 2                                   # the states before and after the last update
@@ -1264,6 +1281,18 @@ def on_stop_signals(handler):
     finally:
         for s, h in zip(STOP_SIGNALS, old):
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def stop_signals_held():
+    """Inside the block SIGINT and SIGTERM wait; after it, the first one caught acts as it would have.
+    Around a checkpoint's write, and around scipy's threaded k-d tree query (nearest_valid): a
+    KeyboardInterrupt in the join of its threads left them running, and at exit they read the freed tree."""
+    caught = []
+    with on_stop_signals(lambda signum, frame: caught.append(signum)):
+        yield
+    for signum in caught[:1]:
+        signal.raise_signal(signum)                            # now as it would have acted
 
 
 def stop_training(signum, frame):
@@ -1927,7 +1956,8 @@ def mean_pose_baseline(train_shapes, batch):
     poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
     poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
     seen = ~onp.isnan(poses[..., 0])
-    mean = onp.where(seen.any(0)[:, None], onp.nanmean(poses, axis=0), identity_pose((P,)))
+    mean = onp.nansum(poses, axis=0) / onp.maximum(seen.sum(0), 1)[:, None]      # nanmean, without its warning
+    mean = onp.where(seen.any(0)[:, None], mean, identity_pose((P,)))                 # when no shape has part k
     mean[:, 3:] = quat_normalize(mean[:, 3:])
     return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
@@ -2069,13 +2099,17 @@ def run_cell(job):
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
     if (out / "result.json").is_file():
         return {**json.loads((out / "result.json").read_text()), "reused": True}
-    t0, test, curve = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed)), {}
-    size = TEST_BATCHES.get(name, RELEASE_BATCH)
+    t0, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
+    size, kept = TEST_BATCHES.get(name, RELEASE_BATCH), out / "curve.json"       # the curve survives an interrupt
     best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
-    score = lambda step, state: curve.update({str(step): best(sample_results(
-        state["unflatten"](state["flat"]), test, config, seed, order))} if step in CURVE_STEPS else {})
+    curve = json.loads(kept.read_text()) if (out / "checkpoint.npz").is_file() and kept.is_file() else {}
+
+    def score(step, state):
+        if step in CURVE_STEPS:
+            curve[str(step)] = best(sample_results(state["unflatten"](state["flat"]), test, config, seed, order))
+            write_json(kept, curve)
     params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
-                             seed, order, on_step=score, log_every=10 ** 9)
+                             seed, order, (out / "checkpoint.npz").is_file(), on_step=score, log_every=10 ** 9)
     t1 = time.time()
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
                       for s in ("noise", "missing"))
@@ -2098,7 +2132,12 @@ def run_cells(jobs, workers):
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     try:
         with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn")) as pool:
-            return list(pool.map(run_cell, jobs))
+            futures = []
+            for job in jobs:                                   # `workers` cells at a time: after Ctrl-C none is queued
+                if len(busy := [f for f in futures if not f.done()]) >= workers:
+                    concurrent.futures.wait(busy, return_when=concurrent.futures.FIRST_COMPLETED)
+                futures.append(pool.submit(run_cell, job))
+            return [f.result() for f in futures]
     finally:
         os.environ.clear()
         os.environ.update(saved)
@@ -2665,8 +2704,9 @@ def nearest_valid(x, y, x_valid, y_valid):
     flat = lambda a, b: onp.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])   # [K N + K M, 3]
     keep = onp.flatnonzero(onp.concatenate([x_valid.reshape(-1), y_valid.reshape(-1)]))
     tree = cKDTree(flat(x + shift[K:], y + shift[:K])[keep], balanced_tree=False, compact_nodes=False)
-    _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
-                      workers=-1 if len(keep) > 50000 else 1)
+    with stop_signals_held():                                  # a Ctrl-C must not leave the query's threads running
+        _, j = tree.query(flat(x + shift[:K], y + shift[K:])[keep],  # threads pay off on big queries only
+                          workers=-1 if len(keep) > 50000 else 1)
     rows = onp.zeros(len(x_valid.reshape(-1)) + len(y_valid.reshape(-1)), int)
     rows[keep] = keep[j]                                       # into [x rows; y rows]
     return onp.maximum(rows[:K * N] - K * N, 0).reshape(K, N), rows[K * N:].reshape(y.shape[:2])
@@ -2753,15 +2793,18 @@ def scatter_parts(ax, title, parts, ids=None, frame=None):
     ax.set_title(title, fontsize=11)
 
 
-def plot_grid(path, rows, category=None):
+def plot_grid(path, rows, category=None, title=None):
     """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
-    a category, a legend of its class names."""
+    a category, a legend of its class names; title above all."""
     plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
-    fig = plt.figure(figsize=(3.2 * len(rows[0]), 3.2 * len(rows) + 0.4 * bool(category)))
+    inches = 3.2 * len(rows) + 0.4 * bool(category) + 0.5 * bool(title)
+    fig = plt.figure(figsize=(3.2 * len(rows[0]), inches))
     for r, row in enumerate(rows):
         for c, panel in enumerate(row):
             scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"), *panel)
-    fig.subplots_adjust(0, 0.1 / len(rows) * bool(category), 1, 0.95, 0, 0)
+    fig.subplots_adjust(0, 0.35 * bool(category) / inches, 1, 1 - (0.2 + 0.5 * bool(title)) / inches, 0, 0.12)
+    if title:
+        fig.suptitle(title, fontsize=12)
     if category and ids:
         fig.legend([plt.Line2D([], [], ls="", marker="o", color=f"C{k % 10}") for k in ids],
                    class_names(category, ids), loc="lower center", ncol=len(ids), frameon=False)
@@ -2774,6 +2817,8 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
     poses = config.network(params, batch, z)
+    target = match_equivalent_parts(poses[-1], batch["part_poses"], batch, config.match_points)
+    pa = part_accuracy(poses[-1], target, batch["part_pcs"], batch["part_valids"])       # Eq. 16 of what is drawn
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
     shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
@@ -2783,12 +2828,14 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
         cols, cell = int(onp.ceil(onp.sqrt(P))), (pcs.max(1) - pcs.min(1)).max() * 1.2
         grid = onp.stack([onp.arange(P) % cols, -(onp.arange(P) // cols), onp.zeros(P)], -1) * cell  # x across, y down
         panels = (([] if steps else [("input parts", pcs + grid[:, None, :], ids)])
-                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown] + [("ground truth", truth, ids)])
+                  + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown[:-1]]
+                  + [(f"{shown[-1][0]}: PA {pa[b]:.0%}", transform(shown[-1][1][b, :P], pcs), ids, truth)]
+                  + [("ground truth", truth, ids)])
         rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
 
 
-def plot_losses(path, history):
+def plot_losses(path, history, config, title):
     """loss.png: training loss (and its running mean) and validation loss against step."""
     fig, ax = pyplot().subplots(figsize=(6, 3.5))
     tr = onp.array(history["train"])
@@ -2798,16 +2845,23 @@ def plot_losses(path, history):
     if history["val"]:
         va = onp.array(history["val"])
         ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
-    ax.set(xlabel="step", ylabel="min-of-N loss", yscale="log")
+    ax.set(xlabel="step", yscale="log", title=title, ylabel=f"min-of-N loss (Eq. 11), N = {config.mon}"
+           if config.mon > 1 else "loss of one noise sample (N = 1)")
     ax.legend()
     fig.tight_layout()
     save_figure(fig, path)
 
 
+def model_name(config):
+    """The model as the paper's Table 1 names it ("... variant" with a Table 2 or release switch)."""
+    names = {"rgl": "RGL-NET", "dgl": "B-DGL", "global": "B-Global", "lstm": "B-LSTM"}
+    return names[config.model] + " variant" * is_variant(config)
+
+
 def results_table(rows):
     """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
     cells = lambda m: [f"{m['SCD']:.4f}", f"{m['PA_per_shape']:.1f}", f"{m['PA_pooled']:.1f}", f"{m['CA']:.1f}"]
-    head = ["model", "SCD", "PA (%)", "PA pooled (%)", "CA (%)"]
+    head = ["model", "SCD (shape Chamfer distance)", "PA (%)", "PA pooled (%)", "CA (%)"]
     return markdown(head, [[name] + cells(r["best"]) for name, r in rows])
 
 
@@ -2934,8 +2988,9 @@ def plot_weights(path, params, shape, config, category, seed=0):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
-        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}")
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8)
+        flat = " (flat: f_rel gives every pair the same weight)" * bool(w.max() - w.min() < 1e-3)
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}{flat}")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="w_ij, Eq. 3")
     save_figure(fig, path)
 
 
@@ -3005,8 +3060,7 @@ def attention_line(name, att):
 
 def cmd_explain(args):
     if args.ckpt:
-        expect(pathlib.Path(args.ckpt).is_file(), "--ckpt", "path", "a checkpoint file", args.ckpt)
-        params, _, _, config, _ = load_checkpoint(args.ckpt)
+        params, _, config = checkpoint(args)
         expect_plain_model(config, args.ckpt, "explain walks its equations")
         who = f"trained weights from {args.ckpt}"
     else:
@@ -3024,14 +3078,14 @@ def cmd_explain(args):
                     + explain_lines(params, batch, config, zs, class_names(args.category, shape["part_ids"]))))
 
 
-def run_config(args):
-    """Config.tiny() or the paper's Config, with the command line's overrides (the parser stores
-    the Table 2 and 3 switches under their Config fields' names)."""
-    base = Config.tiny() if args.tiny else Config()
+def run_config(args, saved=None):
+    """Config.tiny(), or the checkpoint's config `saved` (--resume), or the paper's Config, with the command line's
+    overrides (the parser stores the Table 2 and 3 switches under their Config fields' names)."""
+    base = Config.tiny() if args.tiny else saved or Config()
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
     changes = {k: v for k, v in given.items() if v is not None}
-    if args.recipe == "release":
-        changes["release"] = tuple(RELEASE_SWITCHES)
+    if args.recipe:
+        changes["release"] = tuple(RELEASE_SWITCHES) if args.recipe == "release" else ()
     try:
         return dataclasses.replace(base, **changes)
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
@@ -3050,19 +3104,46 @@ def load_splits(args, config, splits):
 def compare(params, train_shapes, test_shapes, config, seed, samples=10):
     """The trained network beside the untrained one and the mean-pose predictor."""
     mean_pose = lambda batch: mean_pose_baseline(train_shapes, batch)
-    return [("RGL-NET (trained)", evaluate(params, test_shapes, config, samples, seed=seed)),
-            ("RGL-NET (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed)),
+    name = model_name(config)
+    return [(f"{name} (trained)", evaluate(params, test_shapes, config, samples, seed=seed)),
+            (f"{name} (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed)),
             ("mean pose per position", evaluate(None, test_shapes, config, predict=mean_pose))]
 
 
+def size_and_time(config, shapes, seed):
+    """Print the config's size and how long its training will take here: one forward + backward of the
+    largest shape with one noise sample, timed, x B x N samples estimates a step. -> seconds per step."""
+    params, B = init_params(config, seed), min(config.batch_size, len(shapes))
+    batch = make_batch([max(shapes, key=lambda s: len(s["part_pcs"]))], max_parts=config.max_parts, dtype=config.dtype)
+    t0 = time.perf_counter()
+    value_and_grad(mon_loss)(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
+    step = (time.perf_counter() - t0) * B * config.mon
+    hours = step * config.steps / 3600
+    print(f"not the tiny preset: {flatten(params)[0].size:,} parameters, B {B}, P max {batch['part_valids'].size}, "
+          f"N {config.n_points}, min-of-N {config.mon}, {config.steps} steps; about {step:.3g} s per step on this "
+          f"machine (estimated), {f'{hours / 24:.3g} days' if hours > 48 else f'{hours:.3g} hours'} in all. "
+          "--tiny is the CPU preset.", flush=True)
+    return step
+
+
+def resumed(args, out):
+    """--resume: the config in out/checkpoint.npz, and its run's seed, order and category where no flag gives
+    them; a flag given that disagrees with the checkpoint is then refused by start_run, by name."""
+    _, _, run, config, _ = load_checkpoint(out / "checkpoint.npz")
+    vars(args).update({k: run.get(k) or v for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})  # or: older
+    return config
+
+
 def cmd_train(args):
-    config, t0 = run_config(args), time.time()
-    out = pathlib.Path(args.out or f"runs/{args.category.lower()}{'_tiny' if args.tiny else ''}")
+    out = pathlib.Path(args.out or f"runs/{(args.category or RUN_DEFAULTS['category']).lower()}{'_tiny' * args.tiny}")
+    config, t0 = run_config(args, resumed(args, out) if args.resume else None), time.time()
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
         raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
+    seconds = 0.0 if args.tiny else size_and_time(config, train_s, args.seed)
     params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume,
-                                   save_every=args.save_every)
+                                   log_every=max(1, min(10, int(10 / max(seconds, 1e-3)))),
+                                   save_every=args.save_every, category=args.category)
     rows = compare(params, train_s, test_s, config, args.seed)
     wall, peak = time.time() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\n{args.category} test split, {rows[0][1]['shapes']} shapes, best of 10 samples "
@@ -3079,9 +3160,11 @@ def cmd_train(args):
         print(attention_line(n, att))
     write_json(out / "metrics.json", {"results": dict(rows), "release_protocol": release, "relation_weights":
                                       weights, "wall_seconds": wall, "peak_mb": peak})
-    plot_losses(out / "loss.png", history)
+    title = f"{model_name(config)} after {config.steps} training steps, {args.category}"
+    plot_losses(out / "loss.png", history, config, title)
     drawn = [load_shape(args.data_dir, s["shape_id"])[0] for s in test_s[:4]]
-    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category)
+    plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category,
+              f"{title}: test PA {rows[0][1]['best']['PA']:.1f}% (Eq. 16, best of 10 samples); drawn: one sample")
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     if warning := divergence(history, rows[0][1]["best"]["PA"]):
         print(warning, file=sys.stderr)
@@ -3097,7 +3180,7 @@ def divergence(history, pa):
 
 
 def cmd_eval(args):
-    params, _, _, config, _ = load_checkpoint(args.ckpt)
+    params, _, config = checkpoint(args)
     (shapes,) = load_splits(args, config, (args.split,))
     r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
     print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
@@ -3111,6 +3194,19 @@ def scored(r):
     """How many shapes an evaluate() result scored, of how many, in batches of how many."""
     return f"{r['shapes']} of {r['of_shapes']} shapes scored in batches of {r['batch_size']}" + (
         " (drop_last, as the release)" if r["protocol"] == "release" else "")
+
+
+def checkpoint(args):
+    """--ckpt's (params, Adam state, config). --category, if not given, is the one it was trained on; given, it must
+    be that one unless --category-mismatch-ok. A checkpoint that does not record it (older) is not checked."""
+    params, opt, run, config, _ = load_checkpoint(args.ckpt)
+    trained = run.get("category")
+    args.category = args.category or trained or RUN_DEFAULTS["category"]
+    if trained is None:
+        print(f"note: {args.ckpt} records no category; --category {args.category} is not checked", file=sys.stderr)
+    expect(trained in (None, args.category) or args.category_mismatch_ok, args.ckpt, "run",
+           f"a model of --category {args.category} (--category-mismatch-ok: use it anyway)", f"one of {trained}")
+    return params, opt, config
 
 
 def expect_plain_model(config, ckpt, why):
@@ -3135,15 +3231,16 @@ def chosen_shape(args, config):
 
 
 def cmd_plot(args):
-    params, _, _, config, _ = load_checkpoint(args.ckpt)
+    params, opt, config = checkpoint(args)
     if args.weights:
         expect_plain_model(config, args.ckpt, "--weights walks its equations")
-    shape, _, drawn = chosen_shape(args, config)
+    shape, split, drawn = chosen_shape(args, config)
     out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
     if args.weights:
         plot_weights(out, params, shape, config, args.category, args.seed)
     else:
-        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category)
+        plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category,
+                  f"{model_name(config)} after {opt['step']} training steps, {args.category} ({split} split)")
     print(f"wrote {out}")
 
 
@@ -3163,17 +3260,25 @@ def cmd_make_data(args):
 
 
 def cmd_export(args):
-    """The shape's assembled parts as an ASCII PLY, coloured per part as the figures' C0-C9."""
-    shape, _ = load_shape(args.data_dir, args.shape)
-    parts = transform(shape["part_poses"], shape["part_pcs"])                          # [P, N, 3]
+    """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
+    or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it)."""
+    params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
+    if args.ckpt:
+        params, _, config = checkpoint(args)
+    shape, _, drawn = chosen_shape(args, config)
+    panels = assembly_rows(params, [shape], config, args.seed, drawn=[drawn])[0] if args.ckpt else None
+    parts = panels[1][1] if args.ckpt else transform(drawn["part_poses"], drawn["part_pcs"])   # [P, N, 3]
     tab10 = "1f77b4 ff7f0e 2ca02c d62728 9467bd 8c564b e377c2 7f7f7f bcbd22 17becf"    # matplotlib's C0-C9
     colours = [bytes.fromhex(c) for c in tab10.split()]
     rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
             for r, g, b in [colours[k % 10]] for x, y, z in pts]
     header = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
               + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
-    atomic_write(args.out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
-    print(f"wrote {args.out}: {len(parts)} parts")
+    out = pathlib.Path(args.out or (pathlib.Path(args.ckpt).with_name(f"prediction_{args.shape}.ply") if args.ckpt
+                                    else f"runs/shape_{args.shape}.ply"))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
+    print(f"wrote {out}: {len(parts)} parts placed by {'the prediction of ' + args.ckpt if args.ckpt else 'the truth'}")
 
 
 def cmd_bench(args):
@@ -3214,8 +3319,8 @@ def parser():
     sub = p.add_subparsers(dest="command", required=True)
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--data-dir", default=str(DATA_SAMPLE), help="prepared PartNet layout (default: data_sample/)")
-    data.add_argument("--category", default="Chair", help="Chair, Table, Lamp ... (default Chair)")
-    data.add_argument("--seed", type=at_least(0), default=0, help="seed of weights, batches, noise, point subsampling")
+    data.add_argument("--category", help="Chair, Table, Lamp ... (default: a checkpoint's, or Chair)")
+    data.add_argument("--seed", type=at_least(0), help="seed of weights, batches, noise, point subsampling (default 0)")
     data.add_argument("--skip-bad", action="store_true", help="report bad shapes and go on instead of stopping")
     t = sub.add_parser("train", parents=[data], help="train RGL-NET, then evaluate on the test split")
     t.add_argument("--tiny", action="store_true", help="the small CPU preset Config.tiny()")
@@ -3224,7 +3329,7 @@ def parser():
     t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
     t.add_argument("--weight-decay", type=float, help="weight decay (default 1e-5, as released; 0 = none)")
     t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
-    t.add_argument("--order", default="stored", choices=ORDERS, help="part order the GRU walks")
+    t.add_argument("--order", choices=ORDERS, help="part order the GRU walks (default stored)")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
                    help="Table 2: bidirectional GRU, or top-to-bottom / bottom-to-top only")
@@ -3239,11 +3344,11 @@ def parser():
             ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),
             ("--no-ls", "w_shape", 0.0, "Table 3: without the shape loss L_s")]:
         t.add_argument(flag, dest=field, action="store_const", const=value, help=text)   # a Config field's value
-    t.add_argument("--recipe", default="paper", choices=("paper", "release"),
+    t.add_argument("--recipe", choices=("paper", "release"),
                    help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
     t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
     again = t.add_mutually_exclusive_group()
-    again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz")
+    again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz, with its settings")
     again.add_argument("--overwrite", action="store_true", help="replace the run in <out> (else refused)")
     t.add_argument("--save-every", type=at_least(1), help="checkpoint every N steps (default a tenth of the run)")
     e = sub.add_parser("eval", parents=[data], help="SCD / PA / CA of a checkpoint")
@@ -3263,7 +3368,7 @@ def parser():
     w.add_argument("--ckpt", help="a checkpoint (default: untrained Config.tiny() weights)")
     w.add_argument("--shape", type=int, help="shape id (default: the first test shape)")
     m = sub.add_parser("make-data", help="write the synthetic PartNet-style data set")
-    m.add_argument("--out", required=True)
+    m.add_argument("--out", default="runs/data", help="where to write it (default runs/data)")
     m.add_argument("--seed", type=at_least(0), default=0)
     m.add_argument("--counts", type=category_counts, help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
     r = sub.add_parser("experiments", help="the paper's tables and figures in miniature -> REPORT.md")
@@ -3281,20 +3386,28 @@ def parser():
     bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
     bp.add_argument("--time-to-accuracy", action="store_true", help="instead: seconds of train --tiny until val PA "
                     "reaches 85 %% on make-data's 430 chairs (made once in runs/), then test PA and CA")
-    x = sub.add_parser("export", help="one shape's assembled parts as a coloured PLY")
-    x.add_argument("--data-dir", default=str(DATA_SAMPLE))
-    x.add_argument("--category", default="Chair", help="(for symmetry with the other commands)")
-    x.add_argument("--shape", type=int, required=True)
-    x.add_argument("--out", required=True)
+    x = sub.add_parser("export", parents=[data], help="one shape's parts assembled, as a coloured PLY point cloud")
+    x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
+    x.add_argument("--shape", type=int, required=True, help="shape id")
+    x.add_argument("--out", help="PLY path (default runs/shape_<id>.ply, with --ckpt beside it: prediction_<id>.ply)")
+    for q in (e, g, w, x):
+        q.add_argument("--category-mismatch-ok", action="store_true", help="use the checkpoint on another category")
     return p
+
+
+RUN_DEFAULTS = {"seed": 0, "order": "stored", "category": "Chair"}   # or the checkpoint's (--resume; --ckpt: category)
 
 
 def main(argv=None):
     args = parser().parse_args(argv)
+    later = RUN_DEFAULTS if getattr(args, "resume", False) else ["category"] * bool(getattr(args, "ckpt", None))
+    vars(args).update({k: v for k, v in RUN_DEFAULTS.items() if getattr(args, k, v) is None and k not in later})
     run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
            "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
+            if STOPPED:                                        # one came while the modules loaded
+                raise KeyboardInterrupt
             run(args)
         return 0
     except (DataError, FloatingPointError) as err:

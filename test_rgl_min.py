@@ -828,6 +828,7 @@ def test_one_adam_step_by_hand():
     assert state["step"] == 1
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     rng = onp.random.default_rng(30)
     config = dataclasses.replace(MICRO, mon=2)
@@ -1379,6 +1380,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
     assert onp.all(m["right"] == m["parts"]) and onp.allclose(m["scd"], 0)
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_nan_loss_stops_with_the_step_and_keeps_a_checkpoint(micro_data, tmp_path):
     bad = [{**s, "part_poses": s["part_poses"] * onp.nan} for s in micro_data]
     with pytest.raises(FloatingPointError, match="step 1: the loss went non-finite"):
@@ -1409,6 +1411,36 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     assert (tmp_path / "s.ply").read_text().startswith("ply\nformat ascii 1.0")
     assert R.main(["eval", "--ckpt", ckpt, "--split", "nope"] + common) == 2
     assert "no such category/split" in capsys.readouterr().err
+
+
+def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, monkeypatch, capsys):
+    figs, real = {}, R.save_figure
+    keep = lambda fig, path: figs.update({pathlib.Path(path).name: fig}) or real(fig, path)
+    monkeypatch.setattr(R, "save_figure", keep)
+    out, common = tmp_path / "run", ["--data-dir", str(data_dir)]
+    assert R.main(["train", "--tiny", "--model", "dgl", "--steps", "3", "--batch-size", "2", "--out", str(out)]
+                  + common) == 0
+    printed = capsys.readouterr().out
+    pa = json.loads((out / "metrics.json").read_text())["results"]["B-DGL (trained)"]["best"]["PA"]
+    assert "| model | SCD (shape Chamfer distance) |" in printed and "| B-DGL (untrained) |" in printed
+    assert figs["assembly.png"]._suptitle.get_text() == (f"B-DGL after 3 training steps, Chair: test PA {pa:.1f}% "
+                                                         "(Eq. 16, best of 10 samples); drawn: one sample")
+    assert re.fullmatch(r"prediction: PA \d+%", figs["assembly.png"].axes[1].get_title())
+    assert figs["loss.png"].axes[0].get_ylabel() == "loss of one noise sample (N = 1)"
+    R.plot_losses(tmp_path / "l.png", {"train": [[1, 2.0], [2, 1.0]], "val": []}, MICRO_TRAIN, "t")
+    assert figs["l.png"].axes[0].get_ylabel() == "min-of-N loss (Eq. 11), N = 2"
+    sid = micro_data[0]["shape_id"]
+    assert R.main(["plot", "--ckpt", str(out / "checkpoint.npz"), "--shape", str(sid)] + common) == 0
+    assert figs[f"progress_{sid}.png"]._suptitle.get_text() == "B-DGL after 3 training steps, Chair (train split)"
+    assert re.fullmatch(r"T\(5\): PA \d+%", figs[f"progress_{sid}.png"].axes[5].get_title())
+    params = R.init_params(MICRO_TRAIN)
+    for flat, scale in ((False, 10.0), (True, 0.0)):          # 0: f_rel's output layer gives sigmoid(b) to all
+        for it in params["iters"][1:]:
+            it["f_rel"][-1]["W"] = scale * it["f_rel"][-1]["W"]
+        R.plot_weights(tmp_path / "w.png", params, micro_data[0], MICRO_TRAIN, "Chair")
+        titles = [ax.get_title() for ax in figs["w.png"].axes[:2]]
+        assert all(t.endswith("(flat: f_rel gives every pair the same weight)") == flat for t in titles), titles
+        assert figs["w.png"].axes[-1].get_ylabel() == "w_ij, Eq. 3"                   # the colour bar
 
 
 # ---------------------------------------------------------------- baselines and Table 2 variants
@@ -1704,6 +1736,34 @@ def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims
     assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
 
 
+def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch):
+    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                         rel_widths=(4,), pose_width=8, batch_size=2)
+    calls, real = [], R.run_training
+
+    def run_training(*args, **kw):                            # Ctrl-C after step 1 of the third cell
+        calls.append(kw.get("resume", args[6] if len(args) > 6 else False))
+        inner = kw.pop("on_step")
+
+        def stop(step, state):
+            inner(step, state)
+            if step == 1 and len(calls) == 3:
+                R.signal.raise_signal(R.signal.SIGINT)
+        return real(*args, **kw, on_step=stop)
+    monkeypatch.setattr(R, "run_training", run_training)
+    run = lambda: R.run_experiments(["table4"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10})
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    cells = sorted((tmp_path / "cells").iterdir())
+    assert [(c / "result.json").is_file() for c in cells].count(True) == 2 and len(cells) == 3
+    stopped = next(c for c in cells if not (c / "result.json").is_file())
+    assert R.load_checkpoint(stopped / "checkpoint.npz")[1]["step"] == 1
+    done = {c: (c / "result.json").read_bytes() for c in cells if c != stopped}
+    assert "2 runs reused from an earlier call" in run().read_text()
+    assert calls[3] is True and all(resume is False for resume in calls[4:])      # the stopped cell resumed
+    assert all((c / "result.json").read_bytes() == b for c, b in done.items())
+
+
 # ---------------------------------------------------------------- performance: dtype and bench helpers
 def test_float32_end_to_end():
     config = R.Config.tiny()
@@ -1798,13 +1858,15 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
         assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
     rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
-    assert [panel[0] for panel in rows[0]] == [f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "T(3)",
-                                          "ground truth"] and rows[0][-1][1].shape == shape["part_pcs"].shape
+    assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
+        f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
+    assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
+    capsys.readouterr()
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
     assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
-    assert capsys.readouterr().err.startswith("error: --ckpt")
+    assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
 
 
 def test_forward_trace_is_forward(small_batch):
@@ -1986,6 +2048,42 @@ except KeyboardInterrupt:
     assert sorted(f.name for f in tmp_path.iterdir()) == ["checkpoint.npz", "config.json"]
 
 
+def test_a_signal_during_a_threaded_k_d_tree_query_waits_for_its_threads():
+    """A KeyboardInterrupt raised while scipy joins its query threads left them running, and at exit
+    they read the freed tree (a segfault); the signal now waits for the query to finish."""
+    run = python("""
+import os, signal, threading, numpy as onp, rgl_min as R
+x = onp.random.default_rng(0).normal(size=(4, 100000, 3))        # 800,000 points: threaded queries of 1 s
+for wait in (0.3, 0.8):                             # without the hold: threads left running, a segfault
+    threading.Timer(wait, os.kill, (os.getpid(), signal.SIGINT)).start()
+    try:
+        while True:
+            R.chamfer(x, x + 0.01)
+    except KeyboardInterrupt:
+        print([t.name for t in threading.enumerate() if "_thread_func" in t.name])
+""")
+    assert run.returncode == 0 and run.stdout == "[]\n" * 2, (run.returncode, run.stdout, run.stderr[-2000:])
+
+
+def test_a_signal_while_the_modules_load_exits_130_without_a_traceback():
+    for stop in (R.signal.SIGINT, R.signal.SIGTERM):
+        p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny"], cwd=ROOT, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        caught = lambda: int(re.search(r"SigCgt:\s*(\w+)", pathlib.Path(f"/proc/{p.pid}/status").read_text())[1], 16)
+        while not caught() >> (R.signal.SIGTERM - 1) & 1:       # until the file's first lines ran (imports: ~1 s)
+            R.time.sleep(0.01)
+        p.send_signal(stop)
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 130 and "Traceback" not in err and out == "", (stop, p.returncode, out, err)
+
+
+def test_a_signal_recorded_while_the_modules_loaded_stops_the_command(data_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(R, "STOPPED", [R.signal.SIGINT])
+    assert cli(["train", "--tiny", "--data-dir", data_dir, "--out", tmp_path / "run"], capsys) == (
+        130, "interrupted: no file is left half-written; train --resume continues a run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
     env = {**R.os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}   # each line as printed
     p = subprocess.Popen([sys.executable, "rgl_min.py", "train", "--tiny", "--steps", "500", "--batch-size", "2",
@@ -2030,6 +2128,23 @@ def test_an_interrupted_validation_is_redone_on_resume(micro_data, tmp_path, mon
                                        log_every=100)
     onp.testing.assert_array_equal(R.flatten(whole)[0], R.flatten(resumed)[0])
     assert resumed_history == whole_history and [row[0] for row in whole_history["val"]] == [2, 4]
+
+
+def test_a_run_without_tiny_first_prints_its_size_and_time(data_dir, tmp_path, monkeypatch, capsys):
+    """Config() is MICRO_TRAIN here: the paper-size path at a test's size."""
+    fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))
+              for f in dataclasses.fields(R.Config)]
+    monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
+    assert R.main(["train", "--steps", "2", "--data-dir", str(data_dir), "--out", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    k = next(k for k, line in enumerate(lines) if line.startswith("not the tiny preset"))
+    size = R.flatten(R.init_params(MICRO_TRAIN))[0].size
+    P = max(len(s["part_pcs"]) for s in R.load_split(data_dir, "Chair", "train"))
+    m = re.fullmatch(rf"not the tiny preset: {size:,} parameters, B 4, P max {P}, N 16, min-of-N 2, 2 steps; about "
+                     r"(\S+) s per step on this machine \(estimated\), (\S+) hours in all. --tiny is the CPU preset.",
+                     lines[k])
+    assert m and float(m[2]) == pytest.approx(float(m[1]) * 2 / 3600, rel=0.02), lines[k]
+    assert not any(line.startswith("step ") for line in lines[:k]) and lines[k + 1].startswith("step     2")
 
 
 def test_an_interrupted_final_evaluation_leaves_a_finished_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
@@ -2088,17 +2203,80 @@ def bad_checkpoints(good, tmp_path):
             "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
                              "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
             "not JSON": (write("json.npz", config=onp.array("{nope")),
-                         "json.npz: not a readable checkpoint (JSONDecodeError"),
+                         "json.npz: field 'config': expected JSON, found"),
+            "history not JSON": (write("history.npz", history=onp.array("[")),
+                                 "history.npz: field 'history': expected JSON"),
+            "NaN": (write("nan.npz", params=arrays["params"] * onp.nan),
+                    "nan.npz: field 'params': expected finite numbers, found NaN or inf"),
+            "inf": (write("inf.npz", params=onp.where(onp.arange(arrays["params"].size) == 3, onp.inf,
+                                                      arrays["params"])),
+                    "inf.npz: field 'params': expected finite numbers, found NaN or inf"),
             "unknown config": (write("unknown.npz", config=onp.array('{"colour": 1}')),
                                "unknown.npz: field 'colour': expected a Config field")}
 
 
 @pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "object array", "not JSON",
-                                  "unknown config"])
+                                  "history not JSON", "NaN", "inf", "unknown config"])
 def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
     path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
     code, err = cli(["eval", "--ckpt", path], capsys)
     assert code == 2 and err.startswith(f"error: {path}") and message in err
+
+
+def test_the_category_is_stored_and_checked(micro_data, data_dir, tmp_path, capsys):
+    out, sid = tmp_path / "run", micro_data[0]["shape_id"]
+    R.run_training(dataclasses.replace(MICRO_TRAIN, steps=1), micro_data, [], out, category="Chair", log_every=100)
+    assert json.loads((out / "config.json").read_text())["run"]["category"] == "Chair"
+    ckpt = out / "checkpoint.npz"
+    assert R.load_checkpoint(ckpt)[2]["category"] == "Chair"
+    common = ["--ckpt", ckpt, "--data-dir", data_dir, "--category", "Table"]
+    for argv in (["eval", "--samples", "1"], ["plot", "--shape", sid], ["explain"], ["export", "--shape", sid]):
+        assert cli(argv + common, capsys) == (2, f"error: {ckpt}: field 'run': expected a model of --category Table "
+                                                 "(--category-mismatch-ok: use it anyway), found one of Chair"), argv
+    assert R.main(["eval", "--samples", "1", "--category-mismatch-ok"] + [str(a) for a in common]) == 0
+    assert "Table test:" in capsys.readouterr().out
+    with onp.load(ckpt) as z:                                 # as an older rgl_min wrote it: no category
+        arrays = dict(z, run=onp.array(json.dumps({"seed": 0, "order": "stored"})))
+    onp.savez(tmp_path / "old.npz", **arrays)
+    assert R.main(["eval", "--samples", "1", "--ckpt", str(tmp_path / "old.npz"), "--data-dir", str(data_dir)]) == 0
+    printed = capsys.readouterr()
+    assert "Chair test:" in printed.out and "old.npz records no category; --category Chair is not checked" in (
+        printed.err)
+
+
+def test_resume_takes_the_runs_settings_from_its_checkpoint(data_dir, tmp_path, monkeypatch, capsys):
+    fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))
+              for f in dataclasses.fields(R.Config)]
+    monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
+    common = ["--data-dir", str(data_dir), "--out", str(tmp_path)]
+    assert R.main(["train", "--steps", "2", "--mon", "1", "--seed", "3", "--order", "random"] + common) == 0
+    assert R.main(["train", "--resume", "--steps", "3"] + common) == 0
+    _, opt, run, config, _ = R.load_checkpoint(tmp_path / "checkpoint.npz")
+    assert opt["step"] == 3 and config.mon == 1 and config.steps == 3
+    assert {k: run[k] for k in ("seed", "order", "category")} == {"seed": 3, "order": "random", "category": "Chair"}
+    code, err = cli(["train", "--resume", "--steps", "4", "--mon", "2"] + common, capsys)
+    assert code == 2 and "field 'config': expected the same config as this run, found mon: 1 (this run: 2)" in err
+    code, err = cli(["train", "--resume", "--steps", "4", "--seed", "4"] + common, capsys)
+    assert code == 2 and "field 'run': expected" in err and '"seed": 4' in err
+
+
+def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_runs(micro_run, micro_data, data_dir,
+                                                                                   tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    sid, ckpt = micro_data[0]["shape_id"], micro_run / "checkpoint.npz"
+    common = ["--shape", str(sid), "--data-dir", str(data_dir)]
+    assert R.main(["export"] + common) == 0 and R.main(["export", "--ckpt", str(ckpt), "--out", "p.ply"] + common) == 0
+    points = lambda path: onp.loadtxt(path, skiprows=10)[:, :3]
+    shape = R.load_shape(data_dir, sid)[0]
+    onp.testing.assert_allclose(points(tmp_path / "runs" / f"shape_{sid}.ply"), R.transform(
+        shape["part_poses"], shape["part_pcs"]).reshape(-1, 3), atol=1e-6)
+    params, _, _, config, _ = R.load_checkpoint(ckpt)
+    picked = dict(shape, part_pcs=R.subsample_points(shape["part_pcs"], config.n_points, sid, ""))
+    predicted = R.assembly_rows(params, [picked], config, 0, drawn=[shape])[0][1][1]
+    onp.testing.assert_allclose(points("p.ply"), predicted.reshape(-1, 3), atol=1e-6)
+    assert R.main(["make-data", "--counts", "Chair=3"]) == 0
+    assert (tmp_path / "runs" / "data" / "Chair.test.npy").is_file()
+    assert "runs/" in (ROOT / ".gitignore").read_text().split()
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -2127,6 +2305,8 @@ def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
     code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
     assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
     assert not (tmp_path / "new").exists()
+    code, err = cli(["train", "--tiny", "--data-dir", tmp_path / "nowhere", "--out", tmp_path / "x"], capsys)
+    assert code == 2 and err == f"error: --data-dir {tmp_path / 'nowhere'}: no such directory"
     json_path = tmp_path / "missing" / "r.json"
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
                      "--json", json_path], capsys)
@@ -2152,7 +2332,9 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
         R.read_npy(tmp_path / "huge.npy")
     cases = [(setter("part_pcs", lambda a: a[:, :10]), "n_points = 16 points per part", 16),
              (setter("part_pcs", lambda a: a.astype("float64") * 1e300),
-              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None)]
+              "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None),
+             (setter("part_pcs", lambda a: onp.where(onp.arange(a.size).reshape(a.shape) == 7, 1e19, a)),
+              "'part_pcs': expected |coordinates| <= 5.3e+18 (squared distances within float32), found 1e+19", None)]
     for k, (change, message, n_points) in enumerate(cases):
         (tmp_path / str(k)).mkdir()
         bad = broken_copy(data_dir, tmp_path / str(k), change)
@@ -2168,6 +2350,7 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
                                  "expected at least one usable shape, found none")
 
 
+@pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):
     _, history = R.run_training(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "

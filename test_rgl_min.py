@@ -1815,7 +1815,7 @@ def test_bench_references_agree_with_the_tree_chamfer():
     R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)          # runs (its timings cannot be checked)
 
 
-# ---- issue 14: teach with it
+# ---------------------------------------------------------------- explain and the relation weights
 def check_explained(out, data_dir, config):
     """explain names §3.1 and Eqs. 1-18 in order, and every shape it prints is the real one."""
     lines = out.splitlines()
@@ -1936,7 +1936,7 @@ def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all
 
 
-# ---- issue 12: nothing crashes, nothing is lost
+# ---------------------------------------------------------------- nothing crashes, nothing is lost
 import resource
 import subprocess
 import sys
@@ -2358,7 +2358,7 @@ def test_a_diverging_run_is_flagged(micro_data, tmp_path):
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
 
 
-# ---- issue 10: paper and release
+# ---------------------------------------------------------------- the paper and the release
 def test_noise_in_decoder_is_part_wise():
     config = dataclasses.replace(MICRO, noise_in_decoder=True)
     batch = random_batch(onp.random.default_rng(30), config, [3, 2])
@@ -2643,7 +2643,7 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     rev_check(lambda p: config.network(p, batch, z)[0], params)   # (pooling stops gradients at t = 1)
 
 
-# ---- issue 11: experiments that can decide
+# ---------------------------------------------------------------- experiments that can decide
 def test_paired_interval_removes_the_shape_spread():
     rng = onp.random.default_rng(11)
     b = [{"x": rng.normal(size=30)} for _ in range(3)]                  # 3 seeds x 30 shapes, widely spread
@@ -2711,7 +2711,7 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
     assert code == 2 and "--seeds: expected an integer >= 1, found '0'" in err and not list(tmp_path.iterdir())
 
 
-# ---------------------------------------------------------------- issue 13: performance
+# ---------------------------------------------------------------- speed-ups
 def test_fast_primitives_equal_the_plain_layers():
     rng = onp.random.default_rng(13)
     W, b, x = rng.normal(size=(5, 6)), rng.normal(size=6), rng.normal(size=(2, 3, 7, 5))
@@ -2750,7 +2750,7 @@ def test_recipe_settings_turn_back_the_named_switches():
                                                                                          "mon_batch", "no_clip"}
 
 
-# ---- issue 9 (lean): plot and explain share chosen_shape's checks
+# ---------------------------------------------------------------- plot and explain share chosen_shape's checks
 def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):
     sid = micro_data[0]["shape_id"]
     for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, graph=False)),

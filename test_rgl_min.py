@@ -9,7 +9,8 @@ points, reference_forward below, scipy), a property (symmetry, padding changes n
 check. A last group checks that the README and the docstrings number the equations as the paper does.
 
 Then what is not in the paper, each section titled by its subject: data (files, validation, part
-orders, batches), training and checkpoints, the command line, the baselines and Table 2 variants,
+orders, batches), training and checkpoints, the command line, nothing crashes or is lost, the baselines
+and Table 2 variants,
 the release reading, the experiments, speed-ups and the bench, explain and the relation weights."""
 import copy
 import dataclasses
@@ -1264,7 +1265,7 @@ def test_too_many_parts_are_skipped_and_counted(data_dir, capsys):
     assert "skipped with more than 8 parts" in capsys.readouterr().out
 
 
-# ---------------------------------------------------------------- part orders and missing parts
+# ---------------------------------------------------------------- data: part orders, missing parts, batches
 def test_orders_are_permutations(data_dir):
     shape = R.load_split(data_dir, "Chair", "train")[0]
     P = len(shape["part_pcs"])
@@ -1443,497 +1444,30 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
         assert figs["w.png"].axes[-1].get_ylabel() == "w_ij, Eq. 3"                   # the colour bar
 
 
-# ---------------------------------------------------------------- baselines and Table 2 variants
-VARIANTS = {"dgl": dict(model="dgl"), "global": dict(model="global"), "lstm": dict(model="lstm"),
-            "top-to-bottom": dict(directions="forward"), "bottom-to-top": dict(directions="backward"),
-            "hidden-from-previous": dict(hidden_from_previous=True),
-            "noise-in-decoder": dict(noise_in_decoder=True), "without-graph": dict(graph=False),
-            "sequential-first": dict(sequential_first=True)}
-
-
-@pytest.mark.parametrize("name", VARIANTS)
-def test_variant_forward_shapes_gradients_and_padding(name):
-    config = dataclasses.replace(MICRO, part_noise_dim=2, **VARIANTS[name])
-    rng = onp.random.default_rng(17)
-    params = R.init_params(config, 7)
-    batch = random_batch(rng, config, [3, 2])
-    batch["geo_part_ids"] = onp.array([[0, 1, 1], [0, 0, -1]])
-    z = R.sample_noise(rng, config, 1, batch)[0]
-    poses = config.network(params, batch, z)
-    assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
-    assert all(p.shape == (2, 3, 7) for p in poses)
-    # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
-    # so finite differences and the gradient agree only on its first iteration's poses;
-    # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
-    last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
-    rev_check(lambda params: config.network(params, batch, z)[last][:, :parts], params)
-    alone = part_of(batch, slice(1, None), slice(0, 2))
-    onp.testing.assert_allclose(config.network(params, alone, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
-                                poses[-1][1, :2], atol=1e-10)
-
-
-@pytest.mark.parametrize("name", VARIANTS)
-def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
-    config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, part_noise_dim=2, **VARIANTS[name])
-    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
-    losses = onp.array(history["train"])[:, 1]
-    assert losses[-5:].mean() < 0.85 * losses[:5].mean()
-
-
-def variant(seed=40, **changes):
-    """(config, params, batch of 4, 2 and 3 parts padded to 4, z) for MICRO with `changes`."""
-    config = dataclasses.replace(MICRO, part_noise_dim=2, **changes)
-    rng = onp.random.default_rng(seed)
-    batch = random_batch(rng, config, [4, 2, 3])
-    z = R.sample_noise(rng, config, 1, batch)[0]
-    return config, R.init_params(config, seed), batch, z
-
-
-def moved(params, *keys, edit=None):
-    """A copy of params in which every array under params["iters"][t][key] is moved by
-    noise (or by edit(array, rng) when given)."""
-    rng, new = onp.random.default_rng(41), copy.deepcopy(params)
-    edit = edit or (lambda a, rng: a + 0.5 * rng.normal(size=a.shape))
-    walk = lambda t: {k: walk(v) for k, v in t.items()} if isinstance(t, dict) else \
-        [walk(v) for v in t] if isinstance(t, list) else edit(t, rng)
-    for it in new["iters"]:
-        for key in keys:
-            if key in it:
-                it[key] = walk(it[key])
-    return new
-
-
-def run(params, batch, config, z):
-    return onp.stack(config.network(params, batch, z))            # [T, B, P, 7]
-
-
-def last_states(a, b, valid):
-    """The forward state after each shape's last part, the backward state after part 1."""
-    n = valid.sum(1).astype(int)
-    return a[onp.arange(len(a)), n - 1], b[:, 0]
-
-
-@pytest.mark.parametrize("directions, unused, used", [("forward", "gru_bwd", "gru_fwd"),
-                                                      ("backward", "gru_fwd", "gru_bwd")])
-def test_one_direction_ignores_the_other_gru(directions, unused, used):
-    config, params, batch, z = variant(directions=directions)
-    base = run(params, batch, config, z)
-    onp.testing.assert_allclose(run(moved(params, unused), batch, config, z), base, atol=1e-12)
-    assert differs(run(moved(params, used), batch, config, z), base)
-
-
-def test_without_graph_ignores_f_edge_f_rel_and_f_feat():
-    config, params, batch, z = variant(graph=False)
-    base = run(params, batch, config, z)
-    graph_weights = moved(params, "f_edge", "f_rel", "f_feat")
-    onp.testing.assert_allclose(run(graph_weights, batch, config, z), base, atol=1e-12)
-    complete = dataclasses.replace(config, graph=True)
-    assert differs(run(graph_weights, batch, complete, z), run(params, batch, complete, z))
-
-
-def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
-    config, params, batch, z = variant(noise_in_decoder=True, n_iters=1)
-    other = z + 1.0
-    poses, h_last = R.table2_iterations(params, batch, config, z)
-    poses2, h_last2 = R.table2_iterations(params, batch, config, other)
-    assert differs(poses[-1], poses2[-1])                                # z reaches the poses
-    onp.testing.assert_allclose(h_last, h_last2, atol=1e-12)             # but not the GRU
-    it, valid = params["iters"][0], batch["part_valids"]
-    v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
-    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)[0]
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
-    for got, want in zip(h_last, last_states(a, b, valid)):
-        onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
-    config, params, batch, z = variant(n_iters=1)
-    assert differs(R.table2_iterations(params, batch, config, z)[1],
-                   R.table2_iterations(params, batch, config, z + 1.0)[1])   # the complete model's do
-
-
-def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
-    config, params, batch, z = variant(hidden_from_previous=True)
-    got = config.network(params, batch, z)
-    complete = MICRO.network(params, batch, z)
-    onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
-    assert differs(got[1], complete[1])
-    it, valid = params["iters"][0], batch["part_valids"]
-    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
-    h1 = R.initial_hidden(z, config.hidden_dim)
-    m = R.graph_message(it, v0, T0, valid, 0)[0]
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
-    v1, T1, _ = R.iteration(it, v0, v0, T0, h1, batch, 0)
-    _, T2, _ = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
-    onp.testing.assert_allclose(got[1], T2, atol=1e-12)
-
-
-def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
-    config, params, batch, z = variant(sequential_first=True)
-    F = config.feat_dim
-
-    def message_half(a, rng):                                    # the GRU weights that read m_i
-        return onp.concatenate([a[:, :F], a[:, F:] + rng.normal(size=a[:, F:].shape)], 1) if a.ndim == 2 \
-            and a.shape[1] == 2 * F else a
-    base = run(params, batch, config, z)
-    onp.testing.assert_allclose(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, config, z),
-                                base, atol=1e-12)               # r_i = [v_i; 0]
-    assert differs(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, MICRO, z),
-                   run(params, batch, MICRO, z))
-    assert differs(run(moved(params, "f_edge"), batch, config, z), base)   # the graph still acts
-    it, valid = params["iters"][0], batch["part_valids"]
-    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
-    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)[0]   # our reading
-    want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
-    onp.testing.assert_allclose(base[0], want, atol=1e-12)
-
-
-def test_without_attention_ignores_f_feat_and_f_rel_and_weighs_every_pair_one():
-    config, rng = dataclasses.replace(MICRO, attention=False), onp.random.default_rng(1)
-    batch, params = random_batch(rng, config, [4, 3]), R.init_params(config, 0)
-    z = rng.normal(size=(2, config.noise_dim))
-    moved = copy.deepcopy(params)
-    for it in moved["iters"][1:]:
-        for layer in it["f_rel"] + it["f_feat"]:
-            layer["W"] += 1.0
-    off = [config.network(p, batch, z)[-1] for p in (params, moved)]
-    onp.testing.assert_array_equal(off[0], off[1])                      # w_ij = 1 whatever f_rel says
-    on = [MICRO.network(p, batch, z)[-1] for p in (params, moved)]
-    assert differs(on[0], on[1], by=1e-12)                              # with attention, f_rel matters
-
-
-def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
-    # No loss gradient, weights 2: L2 adds wd x = 2e-5 to the gradient, and Adam's scaling turns it into a step
-    # of lr = 0.1 towards 0; AdamW's decoupled decay takes lr wd x = 0.1 x 1e-5 x 2 = 2e-6 off.
-    x, g = onp.full(3, 2.0), onp.zeros(3)
-    config = R.Config.tiny(lr=0.1, weight_decay=1e-5)
-    l2, _ = config.optimiser_step(x, g, R.adam_init(x))
-    adamw, _ = dataclasses.replace(config, decoupled_decay=True).optimiser_step(x, g, R.adam_init(x))
-    onp.testing.assert_allclose(l2, 2.0 - 0.1 * 2e-5 / (2e-5 + 1e-8), rtol=1e-9)   # (Adam's epsilon 1e-8)
-    onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
-    with pytest.raises(ValueError, match="weight_decay -1"):
-        R.Config.tiny(weight_decay=-1.0)
-
-
-def test_table2_iterations_without_a_switch_is_forward():
-    config, params, batch, z = variant()
-    poses, h_last = R.table2_iterations(params, batch, config, z)
-    for a, b in zip(poses, config.network(params, batch, z)):
-        onp.testing.assert_array_equal(a, b)
-    assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
-
-
-def permuted(batch, z, model, seed=42):
-    """The batch with each shape's valid parts in a random order, and that order [B, P]."""
-    rng, valid = onp.random.default_rng(seed), batch["part_valids"]
-    P = valid.shape[1]
-    order = onp.stack([onp.concatenate([rng.permutation(int(n)), onp.arange(int(n), P)]) for n in valid.sum(1)])
-    take = lambda x: onp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
-    return {k: take(batch[k]) for k in NET_KEYS}, (take(z) if model == "dgl" else z), order
-
-
-@pytest.mark.parametrize("model", ["dgl", "rgl"])
-def test_only_rgl_depends_on_the_order_of_the_parts(model):
-    config, params, batch, z = variant(model=model)
-    poses = config.network(params, batch, z)[-1]
-    shuffled, z2, order = permuted(batch, z, model)
-    got = config.network(params, shuffled, z2)[-1]
-    want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
-    if model == "rgl":
-        assert differs(got, want)                                        # the GRU reads a sequence
-    else:
-        onp.testing.assert_allclose(got, want, atol=1e-10)
-
-
-def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_aliased_pool(monkeypatch):
-    config, batch = dataclasses.replace(RELEASE, model="dgl"), release_batch()
-    batch["part_pcs"][:, 1] += 0.1                      # parts 0 and 1: one geo class, not the same points
-    params, F = R.init_params(config, 0), config.feat_dim
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    assert all(set(it) == {"f_edge", "node", "f_pose"} for it in params["iters"])   # f_feat, f_rel, f_rel2: shared
-    base = run(params, batch, config, z)
-    for key, first in (("f_feat", 1), ("f_rel2", 1), ("f_rel", 2)):      # the first iteration that reads each
-        got = run({**params, key: [{k: a + 0.5 for k, a in la.items()} for la in params[key]]}, batch, config, z)
-        onp.testing.assert_array_equal(got[:first], base[:first])
-        assert differs(got[first], base[first], by=1e-13)                 # (the tiny net's w_ij matter little)
-    node = recorded(monkeypatch, "mlp")
-    config.network(params, batch, z)
-    inputs = [[a[1] for a in node if a[0] is params["iters"][t]["node"]][0] for t in (0, 1)]   # [m; v] at t = 0, 1
-    v1 = R.mlp(params["iters"][0]["node"], inputs[0])                                       # v after iteration 1
-    assert differs(v1[:, 0], v1[:, 1])
-    onp.testing.assert_allclose(inputs[1][:, :2, F:], onp.maximum(v1[:, 0], v1[:, 1])[:, None].repeat(2, 1))
-    onp.testing.assert_allclose(inputs[1][:, 2, F:], v1[:, 2])            # a part alone in its class: itself
-    assert pose_to_pose_gradient(config, params, batch, z, 1.0) == 0.0     # f_feat reads T(t) without its gradient
-
-
-def test_match_points_0_trains_and_scores_without_matching_as_b_lstm_scripts_do():
-    batch = release_batch()
-    gt = batch["part_poses"]
-    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free only after matching
-    for match_points, free in ((16, True), (0, False)):
-        config = dataclasses.replace(RELEASE, model="lstm", match_points=match_points)
-        lt = R.assembly_losses([swapped], batch, config)[0]
-        assert (lt.max() < 1e-12) == free
-        for protocol in R.PROTOCOLS:
-            right = R.sample_metrics(swapped[None], batch, protocol, config)["right"]
-            assert (right == 3).all() == free and (right >= 1).all()
-
-
-def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
-    config, params, batch, z = variant(model="lstm")
-    poses = config.network(params, batch, z)[0]
-    later = {k: batch[k].copy() for k in NET_KEYS}
-    later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
-    assert differs(config.network(params, later, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
-    mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
-    for d in ("gru_fwd", "gru_bwd"):
-        mute[d] = {k: 0 * v for k, v in mute[d].items()}
-    second = {k: batch[k].copy() for k in NET_KEYS}
-    second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
-    a, b = (config.network(mute, x, z)[0][0] for x in (batch, second))
-    onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
-    assert differs(a[2], b[2]) and differs(a[3], b[3])
-
-
-# ---------------------------------------------------------------- experiments (the runner)
-def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
-    monkeypatch.setattr(R, "CURVE_STEPS", (1,))
-    monkeypatch.setattr(R, "EARLY", 1)                       # the claims again after 1 of the 2 steps
-    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
-                         rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
-    counts = {"Chair": 10, "Table": 3, "Lamp": 3}
-    report = R.run_experiments(R.EXPERIMENTS, (0,), 2, tmp_path, workers=1, base=base, counts=counts).read_text()
-    assert report.startswith("# rgl_min") and report.index("## The paper's claims, tested") < report.index("## table1")
-    for section in R.EXPERIMENTS:
-        assert f"## {section}\n" in report
-    assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
-    assert "| release, training as the paper | Chair |" in report and "| comparison | category |" in report
-    assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
-    assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
-    assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
-    assert "| B-LSTM (as released) | Chair |" in report and "0.0131 / 21.77 / 6.8 |" in report   # the paper's B-LSTM
-    assert "vs B-LSTM (as released)" not in report                    # the claims read the common-protocol rows
-    noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
-    assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
-    assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
-    assert "| table2: complete vs without attention | Chair | PA | not in the paper |" in report
-    assert "| attention, no weight decay: own-class share vs uniform weights at t = 2 | Chair | attention |" in report
-    assert "| at 1 steps |" in report and "verdicts changed with training length" in report
-    rgl = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "RGL-NET", "Chair", 0) / "result.json").read_text())
-    assert sorted(rgl["curve"]) == ["1", "2"] and rgl["curve"]["2"]["paper"] == rgl["paper"]
-    assert rgl["curve"]["1"]["paper"] != rgl["paper"] and len(rgl["attention"]["1"]["share"]) == 2
-    for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
-                "curves_table1.png", "curves_table4.png", "curves_weight_decay.png"):
-        assert (tmp_path / fig).stat().st_size > 0
-
-
-def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims():
-    ex = R.Study(pathlib.Path("/nowhere"), 10, (0,), "", R.Config.tiny())
-    lstm, glob = (R.cell_config(ex, f"B-{n} (as released)") for n in ("LSTM", "Global"))
-    assert (lstm.mon, glob.mon, lstm.feat_dim, glob.feat_dim) == (5, 5, 32, 32)     # MoN 5, half-width F
-    assert lstm.match_points == 0 and glob.match_points > 0 and lstm.hidden_dim == R.Config.tiny().hidden_dim
-    assert all(R.cell_config(ex, n).mon == 3 and R.cell_config(ex, n).match_points > 0 for n in ("B-LSTM", "B-Global"))
-    assert R.TEST_BATCHES == {"B-LSTM (as released)": 2}
-    names, pairs = R.TABLES["table1"][0], [b for _, b in R.CLAIMS["table1"][0]]
-    assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
-
-
-def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch):
-    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
-                         rel_widths=(4,), pose_width=8, batch_size=2)
-    calls, real = [], R.run_training
-
-    def run_training(*args, **kw):                            # Ctrl-C after step 1 of the third cell
-        calls.append(kw.get("resume", args[6] if len(args) > 6 else False))
-        inner = kw.pop("on_step")
-
-        def stop(step, state):
-            inner(step, state)
-            if step == 1 and len(calls) == 3:
-                R.signal.raise_signal(R.signal.SIGINT)
-        return real(*args, **kw, on_step=stop)
-    monkeypatch.setattr(R, "run_training", run_training)
-    run = lambda: R.run_experiments(["table4"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10})
-    with pytest.raises(KeyboardInterrupt):
-        run()
-    cells = sorted((tmp_path / "cells").iterdir())
-    assert [(c / "result.json").is_file() for c in cells].count(True) == 2 and len(cells) == 3
-    stopped = next(c for c in cells if not (c / "result.json").is_file())
-    assert R.load_checkpoint(stopped / "checkpoint.npz")[1]["step"] == 1
-    done = {c: (c / "result.json").read_bytes() for c in cells if c != stopped}
-    assert "2 runs reused from an earlier call" in run().read_text()
-    assert calls[3] is True and all(resume is False for resume in calls[4:])      # the stopped cell resumed
-    assert all((c / "result.json").read_bytes() == b for c, b in done.items())
-
-
-# ---------------------------------------------------------------- performance: dtype and bench helpers
-def test_float32_end_to_end():
-    config = R.Config.tiny()
-    batch = R.bench_batch(config, 2, 5, config.n_points)
-    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    assert all(p.dtype == onp.float32 for p in config.network(params, batch, z[0]))
-    loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
-    assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
-
-
-def test_flatten_equals_autograds_and_passes_gradients():
-    from autograd.misc import flatten
-    tree = R.init_params(MICRO, 5)
-    (flat, unflatten), (want, want_unflatten) = R.flatten(tree), flatten(tree)
-    onp.testing.assert_array_equal(flat, want)
-    vector = onp.arange(flat.size, dtype=float)
-    onp.testing.assert_array_equal(flatten(unflatten(vector))[0], flatten(want_unflatten(vector))[0])
-    assert list(unflatten(vector)) == list(tree) and R.flatten({})[0].size == 0
-    small = {"b": [onp.ones(2), onp.ones((2, 3))], "a": onp.ones(1)}
-    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2 * R.flatten(small)[1](v)["a"], onp.arange(9.0))
-
-
-def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
-    from autograd.misc import flatten
-    batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
-    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
-    loss, g = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)            # autograd's lookups, level by level
-    flat, unflatten = R.flatten(params)
-    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO)
-    want, _ = R.adam_step(flat, flatten(g)[0], R.adam_init(flat), MICRO)
-    assert got == loss
-    onp.testing.assert_array_equal(new, want)
-
-
-def test_time_to_accuracy_stops_at_the_target_and_scores_the_test_split(tmp_path):
-    config = dataclasses.replace(MICRO_TRAIN, dtype="float32")
-    hit = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=-1.0, every=2, runs=2, max_steps=6)
-    assert hit["reached"] and hit["steps"] == 4 and len(hit["val_PA"]) == 2 and hit["seconds"] > 0
-    assert 0 <= hit["test_PA"] <= 100 and 0 <= hit["test_CA"] <= 100
-    miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2, max_steps=6)
-    assert not miss["reached"] and miss["steps"] == 6 and len(miss["val_PA"]) == 3
-    assert miss["val_PA"][:2] == hit["val_PA"]             # the same run up to step 4, then on to 6
-
-
-def test_bench_references_agree_with_the_tree_chamfer():
-    rng = onp.random.default_rng(18)
-    x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))
-    onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
-    R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)          # runs (its timings cannot be checked)
-
-
-# ---------------------------------------------------------------- explain and the relation weights
-def check_explained(out, data_dir, config):
-    """explain names §3.1 and Eqs. 1-18 in order, and every shape it prints is the real one."""
-    lines = out.splitlines()
-    numbers = []
-    for a, b in re.findall(r"^Eqs?\. (\d+)(?:-(\d+))?", out, re.M):
-        numbers += range(int(a), int(b or a) + 1)
-    assert numbers == list(range(1, 19)) and len(lines) <= 80
-    blocks = re.findall(r"^(§3\.1|Eqs?\. [\d-]+)\s.*?(\w+(?:, \w+)*)$", out, re.M)
-    assert len(blocks) == 16
-    for eq, functions in blocks:
-        for name in functions.split(", "):      # each block names the function whose docstring has its number
-            assert eq in getattr(R, name).__doc__.split("\n")[0], (eq, name)
-    shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
-    want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
-            "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
-    assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
-    shown = re.findall(r"\[([A-Z0-9*, ]+)\] = \[([\d, ]+)\]", out)
-    assert len(shown) == 19
-    for dims, real in shown:
-        assert [eval(re.sub(r"(\d)([A-Z])", r"\1*\2", d), dict(want)) for d in dims.split(", ")] \
-            == [int(n) for n in real.split(", ")], (dims, real)
-
-
-def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data, tmp_path, capsys):
-    assert R.main(["explain", "--data-dir", str(data_dir)]) == 0
-    out = capsys.readouterr().out
-    assert "UNTRAINED" in out
-    check_explained(out, data_dir, R.Config.tiny())
-    config = dataclasses.replace(MICRO_TRAIN, steps=3)
-    R.run_training(config, micro_data, [], tmp_path, log_every=100)
-    capsys.readouterr()
-    assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
-                   "--shape", str(micro_data[0]["shape_id"])]) == 0
-    out = capsys.readouterr().out
-    assert "trained weights from" in out and "(train split)" in out
-    check_explained(out, data_dir, config)
-    for flags in ([], ["--weights"]):
-        assert R.main(["plot", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir), "--shape",
-                       str(micro_data[0]["shape_id"]), "--out", str(tmp_path / "p.png")] + flags) == 0
-        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
-    shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
-    rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
-    assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
-        f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
-    assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
-    capsys.readouterr()
-    assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
-    assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
-    assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
-
-
-def test_forward_trace_is_forward(small_batch):
-    config = R.Config.tiny()
-    params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
-    batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
-    _, its = R.traced(params, batch, config, z)
-    for s, want in zip(its, config.network(params, batch, z)):
-        onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
-
-
-def test_relation_attention_matches_a_loop_over_parts(data_dir):
-    config = R.Config.tiny()
-    shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
-    got = R.relation_attention(params, shapes, config, "Chair", seed=5, batch_size=2)
-    share, uniform, ratio, rng = {}, {}, {}, onp.random.default_rng(5)
-    for k in range(0, len(shapes), 2):
-        batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
-        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
-        for b, s in enumerate(shapes[k:k + 2]):
-            names = R.class_names("Chair", s["part_ids"])
-            for t, it in enumerate(its[1:], 1):
-                for i in range(len(names)):
-                    js = [j for j in range(len(names)) if j != i]
-                    w = {j: float(it["w"][b, i, j]) for j in js}
-                    total, same = sum(w.values()), [j for j in js if names[j] == names[i]]
-                    if same and len(same) < len(js):                     # both kinds of neighbour
-                        share.setdefault(t, []).append(sum(w[j] for j in same) / total)
-                        uniform.setdefault(t, []).append(len(same) / len(js))
-                    legs, backs = ([w[j] for j in js if names[j] == k] for k in ("leg", "back"))
-                    if names[i] == "leg" and legs and backs:
-                        ratio.setdefault(t, []).append(onp.mean(legs) / onp.mean(backs))
-    assert set(got) == {1, 2}
-    for t in (1, 2):
-        assert got[t]["share"] == pytest.approx(onp.mean(share[t]), rel=1e-6)
-        assert got[t]["uniform"] == pytest.approx(onp.mean(uniform[t]), rel=1e-9)
-        assert got[t]["leg ratio"] == pytest.approx(onp.mean(ratio[t]), rel=1e-6)
-        assert got[t]["range"][0] < got[t]["range"][1]                  # untrained: not flat
-    assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
-    flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
-    assert "f_rel has collapsed" in R.attention_line("trained", flat)
-
-def test_attention_shares_by_hand():
-    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 4 is padding.
-    # Leg 0's weights to parts 1, 2, 3 are 0.6, 0.2, 0.2 (self and padding left out): its own-class share
-    # is 0.6 / (0.6 + 0.2 + 0.2) = 0.6, uniform weights would give 1 / 3. Leg 1's are 0.2, 0.2, 0.6 to
-    # parts 0, 2, 3: share 0.2 / 1.0 = 0.2. Back and seat have no other part of their class: not counted.
-    ids, valid = onp.array([[2, 2, 1, 0, 9]]), onp.array([[1, 1, 1, 1, 0.]])
-    w = onp.full((1, 5, 5), 0.5)
-    w[0, 0, 1:4], w[0, 1, [0, 2, 3]] = [0.6, 0.2, 0.2], [0.2, 0.2, 0.6]
-    got = R.attention_shares(w, ids, valid, legs=2, backs=1)
-    assert got["parts"][0] == 2
-    assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
-    # leg 0: to the other leg 0.6, to the back 0.2: ratio 3; leg 1: 0.2 / 0.2 = 1; summed over the 2 legs: 4
-    assert got["leg_ratio"][0] == pytest.approx(4.0) and got["legs"][0] == 2
-    flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
-    assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
-    assert flat["leg_ratio"][0] == pytest.approx(flat["legs"][0])                      # a ratio of 1 per leg
-
-def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
-    b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
-    moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]
-    for pred in (b["part_poses"], moved):
-        pairs, kept = R.contact_pairs(pred, b)
-        assert [2 * kept.sum(), 2 * len(pairs)] == [int(x[0]) for x in R.contact_counts(pred, b["contact_points"],
-                                                                                         b["part_valids"])]
-    assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all
+def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):
+    sid = micro_data[0]["shape_id"]
+    for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, graph=False)),
+                         ("points", dataclasses.replace(MICRO_TRAIN, n_points=5000))):   # parts have 1,000 points
+        flat = R.flatten(R.init_params(config))[0]
+        ckpt = tmp_path / f"{name}.npz"
+        R.save_checkpoint(ckpt, flat, R.adam_init(flat), {"seed": 0}, config, {"train": [], "val": []})
+        common = ["plot", "--ckpt", ckpt, "--data-dir", data_dir, "--shape", sid, "--out", tmp_path / "p.png"]
+        code, err = cli(common + (["--weights"] if name == "variant" else []), capsys)     # points: any plot
+        want = "RGL-NET as in the paper" if name == "variant" else "at least n_points = 5000 points per part"
+        assert code == 2 and want in err and "found" in err, err
+    ckpt = tmp_path / "variant.npz"
+    assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
+                   "--out", str(tmp_path / "v.png")]) == 0                   # a variant's progress is drawn
+    assert (tmp_path / "v.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_part_sym_flags_mirror_planes_of_the_canonical_frame():
+    rng = onp.random.default_rng(9)
+    box = rng.uniform(-1, 1, size=(4000, 3)) * [0.5, 0.2, 0.1]                  # symmetric across x, y and z = 0
+    onp.testing.assert_array_equal(R.part_sym(box), [1, 1, 1])
+    u = rng.uniform(0, 1, size=(4000, 3))
+    wedge = onp.stack([u[:, 0], u[:, 0] * u[:, 1], (u[:, 2] - 0.5) * 0.1], 1)   # 0 <= y <= x: no x or y mirror
+    onp.testing.assert_array_equal(R.part_sym(wedge - (wedge.max(0) + wedge.min(0)) / 2), [0, 0, 1])
 
 
 # ---------------------------------------------------------------- nothing crashes, nothing is lost
@@ -2358,7 +1892,257 @@ def test_a_diverging_run_is_flagged(micro_data, tmp_path):
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
 
 
-# ---------------------------------------------------------------- the paper and the release
+# ---------------------------------------------------------------- baselines and Table 2 variants
+VARIANTS = {"dgl": dict(model="dgl"), "global": dict(model="global"), "lstm": dict(model="lstm"),
+            "top-to-bottom": dict(directions="forward"), "bottom-to-top": dict(directions="backward"),
+            "hidden-from-previous": dict(hidden_from_previous=True),
+            "noise-in-decoder": dict(noise_in_decoder=True), "without-graph": dict(graph=False),
+            "sequential-first": dict(sequential_first=True)}
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_variant_forward_shapes_gradients_and_padding(name):
+    config = dataclasses.replace(MICRO, part_noise_dim=2, **VARIANTS[name])
+    rng = onp.random.default_rng(17)
+    params = R.init_params(config, 7)
+    batch = random_batch(rng, config, [3, 2])
+    batch["geo_part_ids"] = onp.array([[0, 1, 1], [0, 0, -1]])
+    z = R.sample_noise(rng, config, 1, batch)[0]
+    poses = config.network(params, batch, z)
+    assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
+    assert all(p.shape == (2, 3, 7) for p in poses)
+    # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
+    # so finite differences and the gradient agree only on its first iteration's poses;
+    # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
+    last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
+    rev_check(lambda params: config.network(params, batch, z)[last][:, :parts], params)
+    alone = part_of(batch, slice(1, None), slice(0, 2))
+    onp.testing.assert_allclose(config.network(params, alone, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
+                                poses[-1][1, :2], atol=1e-10)
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_variant_twenty_steps_lower_the_loss(name, micro_data, tmp_path):
+    config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, part_noise_dim=2, **VARIANTS[name])
+    _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
+    losses = onp.array(history["train"])[:, 1]
+    assert losses[-5:].mean() < 0.85 * losses[:5].mean()
+
+
+def variant(seed=40, **changes):
+    """(config, params, batch of 4, 2 and 3 parts padded to 4, z) for MICRO with `changes`."""
+    config = dataclasses.replace(MICRO, part_noise_dim=2, **changes)
+    rng = onp.random.default_rng(seed)
+    batch = random_batch(rng, config, [4, 2, 3])
+    z = R.sample_noise(rng, config, 1, batch)[0]
+    return config, R.init_params(config, seed), batch, z
+
+
+def moved(params, *keys, edit=None):
+    """A copy of params in which every array under params["iters"][t][key] is moved by
+    noise (or by edit(array, rng) when given)."""
+    rng, new = onp.random.default_rng(41), copy.deepcopy(params)
+    edit = edit or (lambda a, rng: a + 0.5 * rng.normal(size=a.shape))
+    walk = lambda t: {k: walk(v) for k, v in t.items()} if isinstance(t, dict) else \
+        [walk(v) for v in t] if isinstance(t, list) else edit(t, rng)
+    for it in new["iters"]:
+        for key in keys:
+            if key in it:
+                it[key] = walk(it[key])
+    return new
+
+
+def run(params, batch, config, z):
+    return onp.stack(config.network(params, batch, z))            # [T, B, P, 7]
+
+
+def last_states(a, b, valid):
+    """The forward state after each shape's last part, the backward state after part 1."""
+    n = valid.sum(1).astype(int)
+    return a[onp.arange(len(a)), n - 1], b[:, 0]
+
+
+@pytest.mark.parametrize("directions, unused, used", [("forward", "gru_bwd", "gru_fwd"),
+                                                      ("backward", "gru_fwd", "gru_bwd")])
+def test_one_direction_ignores_the_other_gru(directions, unused, used):
+    config, params, batch, z = variant(directions=directions)
+    base = run(params, batch, config, z)
+    onp.testing.assert_allclose(run(moved(params, unused), batch, config, z), base, atol=1e-12)
+    assert differs(run(moved(params, used), batch, config, z), base)
+
+
+def test_without_graph_ignores_f_edge_f_rel_and_f_feat():
+    config, params, batch, z = variant(graph=False)
+    base = run(params, batch, config, z)
+    graph_weights = moved(params, "f_edge", "f_rel", "f_feat")
+    onp.testing.assert_allclose(run(graph_weights, batch, config, z), base, atol=1e-12)
+    complete = dataclasses.replace(config, graph=True)
+    assert differs(run(graph_weights, batch, complete, z), run(params, batch, complete, z))
+
+
+def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
+    config, params, batch, z = variant(noise_in_decoder=True, n_iters=1)
+    other = z + 1.0
+    poses, h_last = R.table2_iterations(params, batch, config, z)
+    poses2, h_last2 = R.table2_iterations(params, batch, config, other)
+    assert differs(poses[-1], poses2[-1])                                # z reaches the poses
+    onp.testing.assert_allclose(h_last, h_last2, atol=1e-12)             # but not the GRU
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
+    m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)[0]
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
+    for got, want in zip(h_last, last_states(a, b, valid)):
+        onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
+    config, params, batch, z = variant(n_iters=1)
+    assert differs(R.table2_iterations(params, batch, config, z)[1],
+                   R.table2_iterations(params, batch, config, z + 1.0)[1])   # the complete model's do
+
+
+def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
+    config, params, batch, z = variant(hidden_from_previous=True)
+    got = config.network(params, batch, z)
+    complete = MICRO.network(params, batch, z)
+    onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
+    assert differs(got[1], complete[1])
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
+    h1 = R.initial_hidden(z, config.hidden_dim)
+    m = R.graph_message(it, v0, T0, valid, 0)[0]
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
+    v1, T1, _ = R.iteration(it, v0, v0, T0, h1, batch, 0)
+    _, T2, _ = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
+    onp.testing.assert_allclose(got[1], T2, atol=1e-12)
+
+
+def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
+    config, params, batch, z = variant(sequential_first=True)
+    F = config.feat_dim
+
+    def message_half(a, rng):                                    # the GRU weights that read m_i
+        return onp.concatenate([a[:, :F], a[:, F:] + rng.normal(size=a[:, F:].shape)], 1) if a.ndim == 2 \
+            and a.shape[1] == 2 * F else a
+    base = run(params, batch, config, z)
+    onp.testing.assert_allclose(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, config, z),
+                                base, atol=1e-12)               # r_i = [v_i; 0]
+    assert differs(run(moved(params, "gru_fwd", "gru_bwd", edit=message_half), batch, MICRO, z),
+                   run(params, batch, MICRO, z))
+    assert differs(run(moved(params, "f_edge"), batch, config, z), base)   # the graph still acts
+    it, valid = params["iters"][0], batch["part_valids"]
+    v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
+    v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)[0]   # our reading
+    want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
+    onp.testing.assert_allclose(base[0], want, atol=1e-12)
+
+
+def test_without_attention_ignores_f_feat_and_f_rel_and_weighs_every_pair_one():
+    config, rng = dataclasses.replace(MICRO, attention=False), onp.random.default_rng(1)
+    batch, params = random_batch(rng, config, [4, 3]), R.init_params(config, 0)
+    z = rng.normal(size=(2, config.noise_dim))
+    moved = copy.deepcopy(params)
+    for it in moved["iters"][1:]:
+        for layer in it["f_rel"] + it["f_feat"]:
+            layer["W"] += 1.0
+    off = [config.network(p, batch, z)[-1] for p in (params, moved)]
+    onp.testing.assert_array_equal(off[0], off[1])                      # w_ij = 1 whatever f_rel says
+    on = [MICRO.network(p, batch, z)[-1] for p in (params, moved)]
+    assert differs(on[0], on[1], by=1e-12)                              # with attention, f_rel matters
+
+
+def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
+    # No loss gradient, weights 2: L2 adds wd x = 2e-5 to the gradient, and Adam's scaling turns it into a step
+    # of lr = 0.1 towards 0; AdamW's decoupled decay takes lr wd x = 0.1 x 1e-5 x 2 = 2e-6 off.
+    x, g = onp.full(3, 2.0), onp.zeros(3)
+    config = R.Config.tiny(lr=0.1, weight_decay=1e-5)
+    l2, _ = config.optimiser_step(x, g, R.adam_init(x))
+    adamw, _ = dataclasses.replace(config, decoupled_decay=True).optimiser_step(x, g, R.adam_init(x))
+    onp.testing.assert_allclose(l2, 2.0 - 0.1 * 2e-5 / (2e-5 + 1e-8), rtol=1e-9)   # (Adam's epsilon 1e-8)
+    onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
+    with pytest.raises(ValueError, match="weight_decay -1"):
+        R.Config.tiny(weight_decay=-1.0)
+
+
+def test_table2_iterations_without_a_switch_is_forward():
+    config, params, batch, z = variant()
+    poses, h_last = R.table2_iterations(params, batch, config, z)
+    for a, b in zip(poses, config.network(params, batch, z)):
+        onp.testing.assert_array_equal(a, b)
+    assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
+
+
+def permuted(batch, z, model, seed=42):
+    """The batch with each shape's valid parts in a random order, and that order [B, P]."""
+    rng, valid = onp.random.default_rng(seed), batch["part_valids"]
+    P = valid.shape[1]
+    order = onp.stack([onp.concatenate([rng.permutation(int(n)), onp.arange(int(n), P)]) for n in valid.sum(1)])
+    take = lambda x: onp.take_along_axis(x, order.reshape(order.shape + (1,) * (x.ndim - 2)), axis=1)
+    return {k: take(batch[k]) for k in NET_KEYS}, (take(z) if model == "dgl" else z), order
+
+
+@pytest.mark.parametrize("model", ["dgl", "rgl"])
+def test_only_rgl_depends_on_the_order_of_the_parts(model):
+    config, params, batch, z = variant(model=model)
+    poses = config.network(params, batch, z)[-1]
+    shuffled, z2, order = permuted(batch, z, model)
+    got = config.network(params, shuffled, z2)[-1]
+    want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
+    if model == "rgl":
+        assert differs(got, want)                                        # the GRU reads a sequence
+    else:
+        onp.testing.assert_allclose(got, want, atol=1e-10)
+
+
+def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_aliased_pool(monkeypatch):
+    config, batch = dataclasses.replace(RELEASE, model="dgl"), release_batch()
+    batch["part_pcs"][:, 1] += 0.1                      # parts 0 and 1: one geo class, not the same points
+    params, F = R.init_params(config, 0), config.feat_dim
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    assert all(set(it) == {"f_edge", "node", "f_pose"} for it in params["iters"])   # f_feat, f_rel, f_rel2: shared
+    base = run(params, batch, config, z)
+    for key, first in (("f_feat", 1), ("f_rel2", 1), ("f_rel", 2)):      # the first iteration that reads each
+        got = run({**params, key: [{k: a + 0.5 for k, a in la.items()} for la in params[key]]}, batch, config, z)
+        onp.testing.assert_array_equal(got[:first], base[:first])
+        assert differs(got[first], base[first], by=1e-13)                 # (the tiny net's w_ij matter little)
+    node = recorded(monkeypatch, "mlp")
+    config.network(params, batch, z)
+    inputs = [[a[1] for a in node if a[0] is params["iters"][t]["node"]][0] for t in (0, 1)]   # [m; v] at t = 0, 1
+    v1 = R.mlp(params["iters"][0]["node"], inputs[0])                                       # v after iteration 1
+    assert differs(v1[:, 0], v1[:, 1])
+    onp.testing.assert_allclose(inputs[1][:, :2, F:], onp.maximum(v1[:, 0], v1[:, 1])[:, None].repeat(2, 1))
+    onp.testing.assert_allclose(inputs[1][:, 2, F:], v1[:, 2])            # a part alone in its class: itself
+    assert pose_to_pose_gradient(config, params, batch, z, 1.0) == 0.0     # f_feat reads T(t) without its gradient
+
+
+def test_match_points_0_trains_and_scores_without_matching_as_b_lstm_scripts_do():
+    batch = release_batch()
+    gt = batch["part_poses"]
+    swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free only after matching
+    for match_points, free in ((16, True), (0, False)):
+        config = dataclasses.replace(RELEASE, model="lstm", match_points=match_points)
+        lt = R.assembly_losses([swapped], batch, config)[0]
+        assert (lt.max() < 1e-12) == free
+        for protocol in R.PROTOCOLS:
+            right = R.sample_metrics(swapped[None], batch, protocol, config)["right"]
+            assert (right == 3).all() == free and (right >= 1).all()
+
+
+def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
+    config, params, batch, z = variant(model="lstm")
+    poses = config.network(params, batch, z)[0]
+    later = {k: batch[k].copy() for k in NET_KEYS}
+    later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
+    assert differs(config.network(params, later, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
+    mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
+    for d in ("gru_fwd", "gru_bwd"):
+        mute[d] = {k: 0 * v for k, v in mute[d].items()}
+    second = {k: batch[k].copy() for k in NET_KEYS}
+    second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
+    a, b = (config.network(mute, x, z)[0][0] for x in (batch, second))
+    onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
+    assert differs(a[2], b[2]) and differs(a[3], b[3])
+
+
+# ---------------------------------------------------------------- the release reading
 def test_noise_in_decoder_is_part_wise():
     config = dataclasses.replace(MICRO, noise_in_decoder=True)
     batch = random_batch(onp.random.default_rng(30), config, [3, 2])
@@ -2643,7 +2427,77 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     rev_check(lambda p: config.network(p, batch, z)[0], params)   # (pooling stops gradients at t = 1)
 
 
-# ---------------------------------------------------------------- experiments that can decide
+# ---------------------------------------------------------------- experiments
+def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
+    monkeypatch.setattr(R, "CURVE_STEPS", (1,))
+    monkeypatch.setattr(R, "EARLY", 1)                       # the claims again after 1 of the 2 steps
+    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                         rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
+    counts = {"Chair": 10, "Table": 3, "Lamp": 3}
+    report = R.run_experiments(R.EXPERIMENTS, (0,), 2, tmp_path, workers=1, base=base, counts=counts).read_text()
+    assert report.startswith("# rgl_min") and report.index("## The paper's claims, tested") < report.index("## table1")
+    for section in R.EXPERIMENTS:
+        assert f"## {section}\n" in report
+    assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
+    assert "| release, training as the paper | Chair |" in report and "| comparison | category |" in report
+    assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
+    assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
+    assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
+    assert "| B-LSTM (as released) | Chair |" in report and "0.0131 / 21.77 / 6.8 |" in report   # the paper's B-LSTM
+    assert "vs B-LSTM (as released)" not in report                    # the claims read the common-protocol rows
+    noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
+    assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
+    assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
+    assert "| table2: complete vs without attention | Chair | PA | not in the paper |" in report
+    assert "| attention, no weight decay: own-class share vs uniform weights at t = 2 | Chair | attention |" in report
+    assert "| at 1 steps |" in report and "verdicts changed with training length" in report
+    rgl = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "RGL-NET", "Chair", 0) / "result.json").read_text())
+    assert sorted(rgl["curve"]) == ["1", "2"] and rgl["curve"]["2"]["paper"] == rgl["paper"]
+    assert rgl["curve"]["1"]["paper"] != rgl["paper"] and len(rgl["attention"]["1"]["share"]) == 2
+    for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
+                "curves_table1.png", "curves_table4.png", "curves_weight_decay.png"):
+        assert (tmp_path / fig).stat().st_size > 0
+
+
+def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims():
+    ex = R.Study(pathlib.Path("/nowhere"), 10, (0,), "", R.Config.tiny())
+    lstm, glob = (R.cell_config(ex, f"B-{n} (as released)") for n in ("LSTM", "Global"))
+    assert (lstm.mon, glob.mon, lstm.feat_dim, glob.feat_dim) == (5, 5, 32, 32)     # MoN 5, half-width F
+    assert lstm.match_points == 0 and glob.match_points > 0 and lstm.hidden_dim == R.Config.tiny().hidden_dim
+    assert all(R.cell_config(ex, n).mon == 3 and R.cell_config(ex, n).match_points > 0 for n in ("B-LSTM", "B-Global"))
+    assert R.TEST_BATCHES == {"B-LSTM (as released)": 2}
+    names, pairs = R.TABLES["table1"][0], [b for _, b in R.CLAIMS["table1"][0]]
+    assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
+
+
+def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch):
+    base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                         rel_widths=(4,), pose_width=8, batch_size=2)
+    calls, real = [], R.run_training
+
+    def run_training(*args, **kw):                            # Ctrl-C after step 1 of the third cell
+        calls.append(kw.get("resume", args[6] if len(args) > 6 else False))
+        inner = kw.pop("on_step")
+
+        def stop(step, state):
+            inner(step, state)
+            if step == 1 and len(calls) == 3:
+                R.signal.raise_signal(R.signal.SIGINT)
+        return real(*args, **kw, on_step=stop)
+    monkeypatch.setattr(R, "run_training", run_training)
+    run = lambda: R.run_experiments(["table4"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10})
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    cells = sorted((tmp_path / "cells").iterdir())
+    assert [(c / "result.json").is_file() for c in cells].count(True) == 2 and len(cells) == 3
+    stopped = next(c for c in cells if not (c / "result.json").is_file())
+    assert R.load_checkpoint(stopped / "checkpoint.npz")[1]["step"] == 1
+    done = {c: (c / "result.json").read_bytes() for c in cells if c != stopped}
+    assert "2 runs reused from an earlier call" in run().read_text()
+    assert calls[3] is True and all(resume is False for resume in calls[4:])      # the stopped cell resumed
+    assert all((c / "result.json").read_bytes() == b for c, b in done.items())
+
+
 def test_paired_interval_removes_the_shape_spread():
     rng = onp.random.default_rng(11)
     b = [{"x": rng.normal(size=30)} for _ in range(3)]                  # 3 seeds x 30 shapes, widely spread
@@ -2711,7 +2565,57 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
     assert code == 2 and "--seeds: expected an integer >= 1, found '0'" in err and not list(tmp_path.iterdir())
 
 
-# ---------------------------------------------------------------- speed-ups
+# ---------------------------------------------------------------- speed-ups and the bench
+def test_float32_end_to_end():
+    config = R.Config.tiny()
+    batch = R.bench_batch(config, 2, 5, config.n_points)
+    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
+    assert all(p.dtype == onp.float32 for p in config.network(params, batch, z[0]))
+    loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
+    assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
+
+
+def test_flatten_equals_autograds_and_passes_gradients():
+    from autograd.misc import flatten
+    tree = R.init_params(MICRO, 5)
+    (flat, unflatten), (want, want_unflatten) = R.flatten(tree), flatten(tree)
+    onp.testing.assert_array_equal(flat, want)
+    vector = onp.arange(flat.size, dtype=float)
+    onp.testing.assert_array_equal(flatten(unflatten(vector))[0], flatten(want_unflatten(vector))[0])
+    assert list(unflatten(vector)) == list(tree) and R.flatten({})[0].size == 0
+    small = {"b": [onp.ones(2), onp.ones((2, 3))], "a": onp.ones(1)}
+    rev_check(lambda v: R.flatten(small)[1](v)["b"][1] ** 2 * R.flatten(small)[1](v)["a"], onp.arange(9.0))
+
+
+def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
+    from autograd.misc import flatten
+    batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
+    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
+    loss, g = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)            # autograd's lookups, level by level
+    flat, unflatten = R.flatten(params)
+    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO)
+    want, _ = R.adam_step(flat, flatten(g)[0], R.adam_init(flat), MICRO)
+    assert got == loss
+    onp.testing.assert_array_equal(new, want)
+
+
+def test_time_to_accuracy_stops_at_the_target_and_scores_the_test_split(tmp_path):
+    config = dataclasses.replace(MICRO_TRAIN, dtype="float32")
+    hit = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=-1.0, every=2, runs=2, max_steps=6)
+    assert hit["reached"] and hit["steps"] == 4 and len(hit["val_PA"]) == 2 and hit["seconds"] > 0
+    assert 0 <= hit["test_PA"] <= 100 and 0 <= hit["test_CA"] <= 100
+    miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2, max_steps=6)
+    assert not miss["reached"] and miss["steps"] == 6 and len(miss["val_PA"]) == 3
+    assert miss["val_PA"][:2] == hit["val_PA"]             # the same run up to step 4, then on to 6
+
+
+def test_bench_references_agree_with_the_tree_chamfer():
+    rng = onp.random.default_rng(18)
+    x, y = rng.normal(size=(3, 20, 3)), rng.normal(size=(3, 15, 3))
+    onp.testing.assert_allclose(R.chamfer_reference(x, y), R.chamfer(x, y), atol=1e-12)
+    R.bench_step(MICRO_TRAIN, 2, 4, MICRO.n_points, 1, 1)          # runs (its timings cannot be checked)
+
+
 def test_fast_primitives_equal_the_plain_layers():
     rng = onp.random.default_rng(13)
     W, b, x = rng.normal(size=(5, 6)), rng.normal(size=6), rng.normal(size=(2, 3, 7, 5))
@@ -2750,28 +2654,122 @@ def test_recipe_settings_turn_back_the_named_switches():
                                                                                          "mon_batch", "no_clip"}
 
 
-# ---------------------------------------------------------------- plot and explain share chosen_shape's checks
-def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):
-    sid = micro_data[0]["shape_id"]
-    for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, graph=False)),
-                         ("points", dataclasses.replace(MICRO_TRAIN, n_points=5000))):   # parts have 1,000 points
-        flat = R.flatten(R.init_params(config))[0]
-        ckpt = tmp_path / f"{name}.npz"
-        R.save_checkpoint(ckpt, flat, R.adam_init(flat), {"seed": 0}, config, {"train": [], "val": []})
-        common = ["plot", "--ckpt", ckpt, "--data-dir", data_dir, "--shape", sid, "--out", tmp_path / "p.png"]
-        code, err = cli(common + (["--weights"] if name == "variant" else []), capsys)     # points: any plot
-        want = "RGL-NET as in the paper" if name == "variant" else "at least n_points = 5000 points per part"
-        assert code == 2 and want in err and "found" in err, err
-    ckpt = tmp_path / "variant.npz"
-    assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
-                   "--out", str(tmp_path / "v.png")]) == 0                   # a variant's progress is drawn
-    assert (tmp_path / "v.png").read_bytes()[:4] == b"\x89PNG"
+# ---------------------------------------------------------------- explain and the relation weights
+def check_explained(out, data_dir, config):
+    """explain names §3.1 and Eqs. 1-18 in order, and every shape it prints is the real one."""
+    lines = out.splitlines()
+    numbers = []
+    for a, b in re.findall(r"^Eqs?\. (\d+)(?:-(\d+))?", out, re.M):
+        numbers += range(int(a), int(b or a) + 1)
+    assert numbers == list(range(1, 19)) and len(lines) <= 80
+    blocks = re.findall(r"^(§3\.1|Eqs?\. [\d-]+)\s.*?(\w+(?:, \w+)*)$", out, re.M)
+    assert len(blocks) == 16
+    for eq, functions in blocks:
+        for name in functions.split(", "):      # each block names the function whose docstring has its number
+            assert eq in getattr(R, name).__doc__.split("\n")[0], (eq, name)
+    shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
+    want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
+            "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
+    assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
+    shown = re.findall(r"\[([A-Z0-9*, ]+)\] = \[([\d, ]+)\]", out)
+    assert len(shown) == 19
+    for dims, real in shown:
+        assert [eval(re.sub(r"(\d)([A-Z])", r"\1*\2", d), dict(want)) for d in dims.split(", ")] \
+            == [int(n) for n in real.split(", ")], (dims, real)
 
 
-def test_part_sym_flags_mirror_planes_of_the_canonical_frame():
-    rng = onp.random.default_rng(9)
-    box = rng.uniform(-1, 1, size=(4000, 3)) * [0.5, 0.2, 0.1]                  # symmetric across x, y and z = 0
-    onp.testing.assert_array_equal(R.part_sym(box), [1, 1, 1])
-    u = rng.uniform(0, 1, size=(4000, 3))
-    wedge = onp.stack([u[:, 0], u[:, 0] * u[:, 1], (u[:, 2] - 0.5) * 0.1], 1)   # 0 <= y <= x: no x or y mirror
-    onp.testing.assert_array_equal(R.part_sym(wedge - (wedge.max(0) + wedge.min(0)) / 2), [0, 0, 1])
+def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data, tmp_path, capsys):
+    assert R.main(["explain", "--data-dir", str(data_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "UNTRAINED" in out
+    check_explained(out, data_dir, R.Config.tiny())
+    config = dataclasses.replace(MICRO_TRAIN, steps=3)
+    R.run_training(config, micro_data, [], tmp_path, log_every=100)
+    capsys.readouterr()
+    assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
+                   "--shape", str(micro_data[0]["shape_id"])]) == 0
+    out = capsys.readouterr().out
+    assert "trained weights from" in out and "(train split)" in out
+    check_explained(out, data_dir, config)
+    for flags in ([], ["--weights"]):
+        assert R.main(["plot", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir), "--shape",
+                       str(micro_data[0]["shape_id"]), "--out", str(tmp_path / "p.png")] + flags) == 0
+        assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
+    rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
+    assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
+        f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
+    assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
+    capsys.readouterr()
+    assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
+    assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
+    assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
+
+
+def test_forward_trace_is_forward(small_batch):
+    config = R.Config.tiny()
+    params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
+    batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
+    _, its = R.traced(params, batch, config, z)
+    for s, want in zip(its, config.network(params, batch, z)):
+        onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
+
+
+def test_relation_attention_matches_a_loop_over_parts(data_dir):
+    config = R.Config.tiny()
+    shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
+    got = R.relation_attention(params, shapes, config, "Chair", seed=5, batch_size=2)
+    share, uniform, ratio, rng = {}, {}, {}, onp.random.default_rng(5)
+    for k in range(0, len(shapes), 2):
+        batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
+        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
+        for b, s in enumerate(shapes[k:k + 2]):
+            names = R.class_names("Chair", s["part_ids"])
+            for t, it in enumerate(its[1:], 1):
+                for i in range(len(names)):
+                    js = [j for j in range(len(names)) if j != i]
+                    w = {j: float(it["w"][b, i, j]) for j in js}
+                    total, same = sum(w.values()), [j for j in js if names[j] == names[i]]
+                    if same and len(same) < len(js):                     # both kinds of neighbour
+                        share.setdefault(t, []).append(sum(w[j] for j in same) / total)
+                        uniform.setdefault(t, []).append(len(same) / len(js))
+                    legs, backs = ([w[j] for j in js if names[j] == k] for k in ("leg", "back"))
+                    if names[i] == "leg" and legs and backs:
+                        ratio.setdefault(t, []).append(onp.mean(legs) / onp.mean(backs))
+    assert set(got) == {1, 2}
+    for t in (1, 2):
+        assert got[t]["share"] == pytest.approx(onp.mean(share[t]), rel=1e-6)
+        assert got[t]["uniform"] == pytest.approx(onp.mean(uniform[t]), rel=1e-9)
+        assert got[t]["leg ratio"] == pytest.approx(onp.mean(ratio[t]), rel=1e-6)
+        assert got[t]["range"][0] < got[t]["range"][1]                  # untrained: not flat
+    assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
+    flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
+    assert "f_rel has collapsed" in R.attention_line("trained", flat)
+
+def test_attention_shares_by_hand():
+    # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 4 is padding.
+    # Leg 0's weights to parts 1, 2, 3 are 0.6, 0.2, 0.2 (self and padding left out): its own-class share
+    # is 0.6 / (0.6 + 0.2 + 0.2) = 0.6, uniform weights would give 1 / 3. Leg 1's are 0.2, 0.2, 0.6 to
+    # parts 0, 2, 3: share 0.2 / 1.0 = 0.2. Back and seat have no other part of their class: not counted.
+    ids, valid = onp.array([[2, 2, 1, 0, 9]]), onp.array([[1, 1, 1, 1, 0.]])
+    w = onp.full((1, 5, 5), 0.5)
+    w[0, 0, 1:4], w[0, 1, [0, 2, 3]] = [0.6, 0.2, 0.2], [0.2, 0.2, 0.6]
+    got = R.attention_shares(w, ids, valid, legs=2, backs=1)
+    assert got["parts"][0] == 2
+    assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
+    # leg 0: to the other leg 0.6, to the back 0.2: ratio 3; leg 1: 0.2 / 0.2 = 1; summed over the 2 legs: 4
+    assert got["leg_ratio"][0] == pytest.approx(4.0) and got["legs"][0] == 2
+    flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
+    assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
+    assert flat["leg_ratio"][0] == pytest.approx(flat["legs"][0])                      # a ratio of 1 per leg
+
+def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
+    b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}
+    moved = b["part_poses"] + onp.random.default_rng(0).normal(0, 0.05, b["part_poses"].shape) * [1, 1, 1, 0, 0, 0, 0]
+    for pred in (b["part_poses"], moved):
+        pairs, kept = R.contact_pairs(pred, b)
+        assert [2 * kept.sum(), 2 * len(pairs)] == [int(x[0]) for x in R.contact_counts(pred, b["contact_points"],
+                                                                                         b["part_valids"])]
+    assert 0 < kept.sum() < len(kept)                      # the moved parts keep some contacts, not all

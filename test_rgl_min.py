@@ -9,9 +9,9 @@ points, reference_forward below, scipy), a property (symmetry, padding changes n
 check. A last group checks that the README and the docstrings number the equations as the paper does.
 
 Then what is not in the paper, each section titled by its subject: data (files, validation, part
-orders, batches), training and checkpoints, the command line, nothing crashes or is lost, the baselines
-and Table 2 variants,
-the release reading, the experiments, speed-ups and the bench, explain and the relation weights."""
+orders, batches), training and checkpoints, the command line, nothing crashes or is lost, the
+baselines and Table 2 variants, the release reading, the experiments, speed-ups and the bench, explain
+and the relation weights."""
 import copy
 import dataclasses
 import inspect

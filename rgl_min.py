@@ -3376,7 +3376,8 @@ def parser():
     r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)} "
                                   f"(default {','.join(DEFAULT_EXPERIMENTS)})")
     r.add_argument("--seeds", type=at_least(1), default=5, help="seeds per setting (the unit of the intervals)")
-    r.add_argument("--steps", type=at_least(1), default=150, help="training steps per run, equal for every setting")
+    r.add_argument("--steps", type=at_least(1), default=600, help="training steps per run, equal for every setting "
+                   "(default: where Config.tiny()'s val PA reaches about 85 %%, near the plateau of longer runs)")
     r.add_argument("--workers", type=at_least(1), default=2, help="training processes at once")
     r.add_argument("--data-dir", help="prepared data to use (default: generate %s shapes under --out, once)"
                    % ",".join(f"{c}={n}" for c, n in EXPERIMENT_COUNTS.items()))

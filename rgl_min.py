@@ -2988,8 +2988,8 @@ def plot_weights(path, params, shape, config, category, seed=0):
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
-        flat = " (flat: f_rel gives every pair the same weight)" * bool(w.max() - w.min() < 1e-3)
-        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1), {w.min():.3f} to {w.max():.3f}{flat}")
+        flat = "\nflat: f_rel gives every pair the same weight" * bool(w.max() - w.min() < 1e-3)
+        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1)\n{w.min():.3f} to {w.max():.3f}{flat}")
     fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="w_ij, Eq. 3")
     save_figure(fig, path)
 

@@ -1440,7 +1440,7 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
             it["f_rel"][-1]["W"] = scale * it["f_rel"][-1]["W"]
         R.plot_weights(tmp_path / "w.png", params, micro_data[0], MICRO_TRAIN, "Chair")
         titles = [ax.get_title() for ax in figs["w.png"].axes[:2]]
-        assert all(t.endswith("(flat: f_rel gives every pair the same weight)") == flat for t in titles), titles
+        assert all(t.endswith("\nflat: f_rel gives every pair the same weight") == flat for t in titles), titles
         assert figs["w.png"].axes[-1].get_ylabel() == "w_ij, Eq. 3"                   # the colour bar
 
 

@@ -69,8 +69,10 @@ import time
 import timeit
 import zipfile
 
-# Before numpy loads: one BLAS thread unless OPENBLAS_NUM_THREADS or OMP_NUM_THREADS is set (faster here, README).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
+# Before numpy loads: one BLAS thread unless OPENBLAS_NUM_THREADS or OMP_NUM_THREADS is set (faster here, README);
+# numpy loaded before this file keeps its own count, which blas_threads() then reports.
+if "numpy" not in sys.modules:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
 
 import autograd.numpy as np
 import numpy as onp
@@ -1224,11 +1226,12 @@ def start_run(out_dir, config, run, resume):
 
 def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
                  on_step=None, log_every=10, val_every=100, save_every=None, category=None):
-    """train (Part 2) with its plumbing (category: recorded with the run's seed and order): writes out_dir/checkpoint.npz (and history) every save_every steps
-    (default a tenth of the run) and at the end; resume continues out_dir's checkpoint. Every draw of step s
-    comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not;
-    an interrupted validation is redone. A non-finite step leaves the checkpoint of the step before the update
-    that led to it. on_step(step, state) after each step. -> (params, history)"""
+    """train (Part 2) with its plumbing: writes out_dir/checkpoint.npz (and history) every save_every steps
+    (default a tenth of the run) and at the end, recording the run's seed, order and category; resume continues
+    out_dir's checkpoint. Every draw of step s comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and
+    resumed run ends as one that was not; an interrupted validation is redone. A non-finite step leaves the
+    checkpoint of the step before the update that led to it. on_step(step, state) after each step.
+    -> (params, history)"""
     run, save_every = {"seed": seed, "order": order, "category": category}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
@@ -1640,6 +1643,8 @@ class Config(PaperConfig):
             raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
         if not self.weight_decay >= 0:
             raise ValueError(f"Config: weight_decay {self.weight_decay} must be a number >= 0")
+        if not self.attention and "pooling" in self.release:
+            raise ValueError("Config: without attention (w = 1) and the release's pooling are not built together")
         if self.model != "rgl" and is_variant(self):
             raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
 
@@ -1845,8 +1850,12 @@ def table2_iterations(params, batch, config, z):
         p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
         seen = getval(pose) if "detach_pose" in rel else pose           # release switches "detach_pose", "pooled_v"
         tw = t if config.attention else 0                                 # without attention: w = 1, as at t = 0
-        m = (pooled_graph_message(p, v, seen, batch, tw) if "pooling" in rel else graph_message(p, v, seen, valid, tw)[0]
-             ) if graph_first else 0 * v
+        if not graph_first:
+            m = 0 * v
+        elif "pooling" in rel:
+            m = pooled_graph_message(p, v, seen, batch, t)
+        else:
+            m = graph_message(p, v, seen, valid, tw)[0]
         vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
         r = np.concatenate([vr, m], axis=-1)                                        # [B, P, 2F]
         r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
@@ -2104,8 +2113,8 @@ def run_cell(job):
     best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
     curve = json.loads(kept.read_text()) if (out / "checkpoint.npz").is_file() and kept.is_file() else {}
 
-    def score(step, state):
-        if step in CURVE_STEPS:
+    def score(step, state):                                    # (the last step is scored below, once)
+        if step in CURVE_STEPS and step < config.steps:
             curve[str(step)] = best(sample_results(state["unflatten"](state["flat"]), test, config, seed, order))
             write_json(kept, curve)
     params, _ = run_training(config, list(cached_split(ex.data_dir, category, "train", config.n_points, seed)), [], out,
@@ -2114,9 +2123,12 @@ def run_cell(job):
     noise, missing = ({cell_dir(ex, n, c, seed) for n in SECTIONS[s][1] for c in SECTIONS[s][2]} >= {out}
                       for s in ("noise", "missing"))
     res = sample_results(params, test, config, seed, order, loss=noise)
-    result = {**best(res), "loss": res["paper"]["loss"].tolist() if noise else None,
-              "curve": {**curve, str(config.steps): best(res)}, "attention": {str(t): {k: onp.asarray(v).tolist() for k, v in a.items()}
-              for t, a in shape_attention(params, test, config, category, seed).items()} if is_paper_model(config) else None,
+    final = best(res)
+    attention = shape_attention(params, test, config, category, seed) if is_paper_model(config) else {}
+    result = {**final, "loss": res["paper"]["loss"].tolist() if noise else None,
+              "curve": {**curve, str(config.steps): final},
+              "attention": {str(t): {k: onp.asarray(v).tolist() for k, v in a.items()} for t, a in attention.items()}
+              or None,
               "missing": {str(f): best(sample_results(params, test, config, seed, order, f)) for f in FRACTIONS[1:]}
               if missing else None, "train_seconds": t1 - t0, "seconds": time.time() - t0}
     write_json(out / "result.json", result)
@@ -2200,7 +2212,8 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
         then = [early.get(tuple(c[1][:3]), "-") for c in claims]
         claims = [(v, row + [e]) for (v, row), e in zip(claims, then)]
         count += (f"; at {EARLY} steps of the same runs: " + ", ".join(f"{then.count(v)} {v}" for v in words) +
-                  f"; {sum(e not in (v, '-') for (v, _), e in zip(claims, then))} verdicts changed with training length")
+                  f"; {sum(e not in (v, '-') for (v, _), e in zip(claims, then))} verdicts changed with training "
+                  "length")
     return (f"## {title}\n\n{count} (of {len(claims)}). Lead: how far {lead}; for SCD, lower is better), with its "
             f"95 % paired interval (a t interval over the seeds, widened to a bootstrap over seeds and test shapes "
             f"where that is wider). {words[0]}: the interval is above 0; "
@@ -2304,8 +2317,9 @@ def exp_tables(key, ex, res, words=VERDICTS):
     head = ["setting", "category", "SCD", "PA (%)", "CA (%)", "CA, Eq. 17 (%)"]
     steps = sorted(int(k) for k in res[names[0], cats[0], ex.seeds[0]].get("curve", {}))
     curve = lambda n, s: [float(figure(res[n, cats[0], s]["curve"][str(k)]["release"], "PA")) for k in steps]
-    figure_lines(ex.root / f"curves_{key.replace(' ', '_')}.png", steps, {n: [curve(n, s) for s in ex.seeds] for n in names},
-                 "training steps", f"PA (%), {cats[0]}, release protocol")
+    figure_lines(ex.root / f"curves_{key.replace(' ', '_')}.png", steps,
+                 {n: [curve(n, s) for s in ex.seeds] for n in names}, "training steps",
+                 f"PA (%), {cats[0]}, release protocol")
     return (markdown(head + ([] if ours else ["paper SCD / PA / CA"]), rows) +
             f"\n\n![learning curves](curves_{key.replace(' ', '_')}.png) (test PA along each run, mean ± std over "
             "seeds)"), claims
@@ -2547,9 +2561,10 @@ def run_bench(repeats=3):
 
 
 def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_steps=2000, seed=0):
-    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val PA, the
-    mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps); then test
-    PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
+    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val
+    PA, the mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps);
+    then test PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last,
+    bit for bit."""
     data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
     train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
     t0, reached = time.time(), False
@@ -2609,7 +2624,8 @@ def add_piece(total, start, g):
     return total
 
 
-defvjp(piece, lambda ans, vector, start, shape: lambda g: SparseObject(vspace(vector), lambda t: add_piece(t, start, g)))
+defvjp(piece, lambda ans, vector, start, shape:
+       lambda g: SparseObject(vspace(vector), lambda t: add_piece(t, start, g)))
 
 
 @primitive
@@ -3357,7 +3373,7 @@ def parser():
     e.add_argument("--samples", type=at_least(1), default=10, help="noise samples per shape (best of them is kept)")
     e.add_argument("--protocol", default="paper", choices=("paper", "release"),
                    help="paper: the equations; release: the B-DGL/RGL-NET test code's quirks")
-    e.add_argument("--eval-batch", type=int, help="shapes per batch (default 16; release: 4 with drop_last)")
+    e.add_argument("--eval-batch", type=at_least(1), help="shapes per batch (default 16; release: 4 with drop_last)")
     e.add_argument("--json", help="where to write the results (default beside the checkpoint)")
     g = sub.add_parser("plot", parents=[data], help="one shape's assembly from T(0) to T(3) (or its w_ij), as a PNG")
     g.add_argument("--ckpt", required=True)

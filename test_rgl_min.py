@@ -2060,6 +2060,8 @@ def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
     onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
     with pytest.raises(ValueError, match="weight_decay -1"):
         R.Config.tiny(weight_decay=-1.0)
+    with pytest.raises(ValueError, match="without attention .* pooling"):       # not built together
+        R.Config.tiny(attention=False, release=("pooling",))
 
 
 def test_table2_iterations_without_a_switch_is_forward():
@@ -2708,13 +2710,27 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
 
 
-def test_forward_trace_is_forward(small_batch):
+def test_forward_trace_records_what_each_equation_made(small_batch):
+    # explain, plot --weights and the attention statistic read forward's trace: each entry must be what the
+    # paper's functions make from the entry's own inputs, and chain into the next iteration.
     config = R.Config.tiny()
     params, z = R.init_params(config, 1), onp.random.default_rng(0).normal(size=(3, config.noise_dim))
     batch = {**small_batch, "part_pcs": small_batch["part_pcs"][:, :, :config.n_points]}
-    _, its = R.traced(params, batch, config, z)
+    valid, (h1, its) = batch["part_valids"], R.traced(params, batch, config, z)
+    for t, (s, p) in enumerate(zip(its, params["iters"])):
+        onp.testing.assert_allclose(s["e"], R.edge_messages(p["f_edge"], s["v"]), atol=1e-12)            # Eq. 1
+        w = onp.ones(s["e"].shape[:3]) if t == 0 else R.relation_weights(p["f_rel"], R.pose_features(p["f_feat"], s["T"]))
+        onp.testing.assert_allclose(s["w"], w, atol=1e-12)                                              # Eq. 3
+        onp.testing.assert_allclose(s["m"], R.aggregate_messages(s["e"], s["w"], valid), atol=1e-12)    # Eq. 2
+        onp.testing.assert_allclose(s["r"], onp.concatenate([s["v"], s["m"]], -1), atol=1e-12)
+        a, b = R.progressive_encoder(p, s["r"], valid, h1)                                             # Eqs. 5-8
+        onp.testing.assert_allclose(s["a"], a, atol=1e-12)
+        onp.testing.assert_allclose(s["b"], b, atol=1e-12)
+        onp.testing.assert_allclose(s["v_new"], R.f_concat(p["f_concat"], a, b), atol=1e-12)           # Eq. 9
+        if t:
+            onp.testing.assert_array_equal(s["T"], its[t - 1]["T_new"])                            # chained
     for s, want in zip(its, config.network(params, batch, z)):
-        onp.testing.assert_allclose(s["T_new"], want, atol=1e-12)
+        onp.testing.assert_array_equal(s["T_new"], want)
 
 
 def test_relation_attention_matches_a_loop_over_parts(data_dir):

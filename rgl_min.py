@@ -2449,21 +2449,22 @@ def exp_attention(ex, res):
     L2 in Adam as released, AdamW's decoupled decay, none."""
     names = TABLES["weight decay"][0]
     table, rows = exp_tables("weight decay", ex, res, RECIPE_VERDICTS)
-    at = lambda n, t, k, n_k: [{"share": onp.asarray(res[n, "Chair", s]["attention"][str(t)][k]),
-                                "parts": onp.asarray(res[n, "Chair", s]["attention"][str(t)][n_k])} for s in ex.seeds]
-    stat = lambda m: m["share"].sum(-1) / onp.maximum(m["parts"].sum(-1), 1)
-    claims = [claim_row(f"attention, {n}: {what} at t = {t}", "Chair", "attention", phrase, at(n, t, k, n_k),
-                        [{"share": u["parts"] if k == "leg_ratio" else v["share"], "parts": u["parts"]}
-                         for u, v in zip(at(n, t, k, n_k), at(n, t, "uniform", n_k))], stat)
-              for n in names for t in (1, 2) for what, k, n_k, phrase in (
-                  ("own-class share vs uniform weights", "share", "parts", "same class weighs more"),
-                  ("leg->leg / leg->back vs 1", "leg_ratio", "legs", "legs weigh legs more"))]
+    at = lambda n, t: [{k: onp.asarray(v) for k, v in res[n, "Chair", s]["attention"][str(t)].items() if k != "range"}
+                       for s in ex.seeds]
+    uniform = lambda ms: [{**m, "share": m["uniform"], **{f"to_{k}": m[f"to_{k}_uniform"] for k in ("legs", "backs")}}
+                          for m in ms]
+    share = lambda m: m["share"].sum(-1) / onp.maximum(m["parts"].sum(-1), 1)
+    claims = [claim_row(f"attention, {n}: {what} at t = {t}", "Chair", "attention", phrase, at(n, t),
+                        uniform(at(n, t)), stat)
+              for n in names for t in (1, 2) for what, stat, phrase in (
+                  ("own-class share vs uniform weights", share, "same class weighs more"),
+                  ("leg->leg / leg->back vs uniform weights", leg_ratio, "legs weigh legs more"))]
     return (table + "\n\n#" + claims_table(rows, "Paired: each weight decay against L2 in Adam", "comparison",
                                            RECIPE_VERDICTS, "the first setting is ahead here (positive: ahead") +
             "\n\nThe attention statistic (attention_shares): per test chair, each part's share of its weight w_ij "
             "(j != i) that goes to parts of its own class, against the share uniform weights give (only their ratios "
-            "matter in Eq. 2); and each leg's mean weight to the other legs over its mean weight to the backs (1 for "
-            "uniform weights). Its claims are in the first table."), claims
+            "matter in Eq. 2); and a leg's mean normalised weight to the other legs over its mean weight to the backs, "
+            "against what uniform weights give (leg_ratio). Its claims are in the first table."), claims
 
 
 SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
@@ -3014,9 +3015,9 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     """The paper's intuition for Eq. 3 as Eq. 2 uses the weights (only their ratios matter there): per shape,
     summed over its parts i that have other parts j of their own class and of another, the share of i's
     weight that goes to its own class, sum_j w_ij [same] / sum_j w_ij (j != i), and the share uniform weights
-    would give; with class ids legs / backs, summed over the legs i with another leg and a back, the ratio of
-    i's mean weight to the other legs over its mean weight to the backs (1 for uniform weights).
-    w [B, P, P], ids, valid [B, P] -> dict of [B]."""
+    would give; with class ids legs / backs, summed over the legs i with another leg and a back, their normalised
+    weights w_ij / sum_k w_ik to the other legs and to the backs, the same for uniform weights, and the pair
+    counts (leg_ratio turns them into a ratio). w [B, P, P], ids, valid [B, P] -> dict of [B]."""
     other = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))          # [B, P, P]: valid j != i
     same = (ids[:, :, None] == ids[:, None, :]) * other
     mixed = ((same.sum(-1) > 0) & ((other - same).sum(-1) > 0)) * valid                  # [B, P]: both kinds
@@ -3024,12 +3025,22 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     out = {"share": (share * mixed).sum(-1), "parts": mixed.sum(-1),
            "uniform": (same.sum(-1) / onp.maximum(other.sum(-1), 1) * mixed).sum(-1)}
     if legs is not None:
-        to = lambda k: (ids[:, None, :] == k) * other                                    # [B, P, P]: j of class k
-        mean_to = lambda k: (w * to(k)).sum(-1) / onp.maximum(to(k).sum(-1), 1)           # [B, P]
-        counted = (ids == legs) * (to(legs).sum(-1) > 0) * (to(backs).sum(-1) > 0)        # [B, P]
-        ratio = mean_to(legs) / onp.maximum(mean_to(backs), 1e-30)
-        out.update({"leg_ratio": (ratio * counted).sum(-1), "legs": counted.sum(-1)})
+        wn = w * other / onp.maximum((w * other).sum(-1, keepdims=True), 1e-30)          # [B, P, P]: sum_j = 1
+        un = other / onp.maximum(other.sum(-1, keepdims=True), 1)                          # uniform, normalised
+        cls = lambda k: (ids[:, None, :] == k) * other                                    # [B, P, P]: j of class k
+        leg = ((ids == legs) * (cls(legs).sum(-1) > 0) * (cls(backs).sum(-1) > 0))[:, :, None]   # i: a leg with both
+        for name, k in (("legs", legs), ("backs", backs)):
+            out.update({f"to_{name}": (wn * cls(k) * leg).sum((1, 2)), f"{name}_pairs": (cls(k) * leg).sum((1, 2)),
+                        f"to_{name}_uniform": (un * cls(k) * leg).sum((1, 2))})
     return out
+
+
+def leg_ratio(m, uniform=False):
+    """A leg's mean normalised weight to the other legs over its mean weight to the backs, pooled over shapes:
+    attention_shares' dict of [..., B] arrays -> [...]; uniform: what uniform weights give (about 1)."""
+    u = "_uniform" * uniform
+    to = lambda k: m[f"to_{k}{u}"].sum(-1) / onp.maximum(m[f"{k}_pairs"].sum(-1), 1)
+    return to("legs") / onp.maximum(to("backs"), 1e-30)
 
 
 def shape_attention(params, shapes, config, category, seed=0, batch_size=16):
@@ -3054,11 +3065,12 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
     and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights, pooled over
     `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
-    weights would give; for chairs the legs' mean ratio of weight to legs over weight to backs (1 for uniform
-    weights); and the range of w_ij. -> {t: {"share", "uniform", "leg ratio", "range"}}."""
+    weights would give; for chairs leg_ratio and what uniform weights give; and the range of w_ij.
+    -> {t: {"share", "uniform", "leg ratio", "leg ratio uniform", "range"}}."""
     mean = lambda s, key, n: float(s[key].sum() / s[n].sum()) if n in s and s[n].sum() else onp.nan
-    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"),
-               "leg ratio": mean(s, "leg_ratio", "legs"), "range": [float(x) for x in s["range"]]}
+    legs = lambda s, u: float(leg_ratio(s, u)) if "to_legs" in s and s["legs_pairs"].sum() else onp.nan
+    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"), "leg ratio": legs(s, False),
+               "leg ratio uniform": legs(s, True), "range": [float(x) for x in s["range"]]}
            for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
     return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
 
@@ -3066,7 +3078,8 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
 def attention_line(name, att):
     """train's line on relation_attention's figures, saying what uniform weights would give and when w_ij is flat."""
     per_t = [f"t = {t}: own-class share {a['share']:.3f} (uniform weights {a['uniform']:.3f})"
-             + (f", leg->leg / leg->back {a['leg ratio']:.3f} (uniform 1)" if "leg ratio" in a else "")
+             + (f", leg->leg / leg->back {a['leg ratio']:.3f} (uniform {a['leg ratio uniform']:.3f})"
+                if "leg ratio" in a else "")
              for t, a in att.items()]
     flat = all(a["range"][1] - a["range"][0] < 1e-4 for a in att.values())
     return (f"Attention (Eqs. 2-3), {name}: " + "; ".join(per_t)

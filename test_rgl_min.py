@@ -2737,7 +2737,7 @@ def test_relation_attention_matches_a_loop_over_parts(data_dir):
     config = R.Config.tiny()
     shapes, params = R.load_split(data_dir, "Chair", "test", n_points=config.n_points), R.init_params(config, 2)
     got = R.relation_attention(params, shapes, config, "Chair", seed=5, batch_size=2)
-    share, uniform, ratio, rng = {}, {}, {}, onp.random.default_rng(5)
+    share, uniform, to, rng = {}, {}, {}, onp.random.default_rng(5)
     for k in range(0, len(shapes), 2):
         batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
         its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
@@ -2751,14 +2751,15 @@ def test_relation_attention_matches_a_loop_over_parts(data_dir):
                     if same and len(same) < len(js):                     # both kinds of neighbour
                         share.setdefault(t, []).append(sum(w[j] for j in same) / total)
                         uniform.setdefault(t, []).append(len(same) / len(js))
-                    legs, backs = ([w[j] for j in js if names[j] == k] for k in ("leg", "back"))
-                    if names[i] == "leg" and legs and backs:
-                        ratio.setdefault(t, []).append(onp.mean(legs) / onp.mean(backs))
+                    legs, backs = ([w[j] / total for j in js if names[j] == k] for k in ("leg", "back"))
+                    if names[i] == "leg" and legs and backs:                     # normalised weights, pooled
+                        to.setdefault(t, {"legs": [], "backs": []})["legs"].extend(legs)
+                        to[t]["backs"].extend(backs)
     assert set(got) == {1, 2}
     for t in (1, 2):
         assert got[t]["share"] == pytest.approx(onp.mean(share[t]), rel=1e-6)
         assert got[t]["uniform"] == pytest.approx(onp.mean(uniform[t]), rel=1e-9)
-        assert got[t]["leg ratio"] == pytest.approx(onp.mean(ratio[t]), rel=1e-6)
+        assert got[t]["leg ratio"] == pytest.approx(onp.mean(to[t]["legs"]) / onp.mean(to[t]["backs"]), rel=1e-6)
         assert got[t]["range"][0] < got[t]["range"][1]                  # untrained: not flat
     assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
     flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
@@ -2775,11 +2776,14 @@ def test_attention_shares_by_hand():
     got = R.attention_shares(w, ids, valid, legs=2, backs=1)
     assert got["parts"][0] == 2
     assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
-    # leg 0: to the other leg 0.6, to the back 0.2: ratio 3; leg 1: 0.2 / 0.2 = 1; summed over the 2 legs: 4
-    assert got["leg_ratio"][0] == pytest.approx(4.0) and got["legs"][0] == 2
+    # normalised weights (each leg's sum to 1.0): to the other leg 0.6 + 0.2 over 2 pairs, to the back
+    # 0.2 + 0.2 over 2 pairs: leg_ratio (0.8 / 2) / (0.4 / 2) = 2; uniform weights give 1/3 each: ratio 1
+    assert got["to_legs"][0] == pytest.approx(0.8) and got["legs_pairs"][0] == 2
+    assert got["to_backs"][0] == pytest.approx(0.4) and got["backs_pairs"][0] == 2
+    assert R.leg_ratio(got) == pytest.approx(2.0) and R.leg_ratio(got, uniform=True) == pytest.approx(1.0)
     flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
     assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
-    assert flat["leg_ratio"][0] == pytest.approx(flat["legs"][0])                      # a ratio of 1 per leg
+    assert R.leg_ratio(flat) == pytest.approx(R.leg_ratio(flat, uniform=True))
 
 def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}

@@ -2458,13 +2458,13 @@ def exp_attention(ex, res):
                         uniform(at(n, t)), stat)
               for n in names for t in (1, 2) for what, stat, phrase in (
                   ("own-class share vs uniform weights", share, "same class weighs more"),
-                  ("leg->leg / leg->back vs uniform weights", leg_ratio, "legs weigh legs more"))]
+                  ("legs' share to legs (of legs and backs) vs uniform weights", leg_share, "legs weigh legs more"))]
     return (table + "\n\n#" + claims_table(rows, "Paired: each weight decay against L2 in Adam", "comparison",
                                            RECIPE_VERDICTS, "the first setting is ahead here (positive: ahead") +
             "\n\nThe attention statistic (attention_shares): per test chair, each part's share of its weight w_ij "
             "(j != i) that goes to parts of its own class, against the share uniform weights give (only their ratios "
-            "matter in Eq. 2); and a leg's mean normalised weight to the other legs over its mean weight to the backs, "
-            "against what uniform weights give (leg_ratio). Its claims are in the first table."), claims
+            "matter in Eq. 2); and of the legs' normalised weight to legs and backs, the share that goes to legs, "
+            "against what uniform weights give (leg_share). Its claims are in the first table."), claims
 
 
 SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the settings it needs, their categories)
@@ -3017,7 +3017,7 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     weight that goes to its own class, sum_j w_ij [same] / sum_j w_ij (j != i), and the share uniform weights
     would give; with class ids legs / backs, summed over the legs i with another leg and a back, their normalised
     weights w_ij / sum_k w_ik to the other legs and to the backs, the same for uniform weights, and the pair
-    counts (leg_ratio turns them into a ratio). w [B, P, P], ids, valid [B, P] -> dict of [B]."""
+    counts (leg_share turns them into one figure). w [B, P, P], ids, valid [B, P] -> dict of [B]."""
     other = valid[:, :, None] * valid[:, None, :] * (1 - onp.eye(ids.shape[1]))          # [B, P, P]: valid j != i
     same = (ids[:, :, None] == ids[:, None, :]) * other
     mixed = ((same.sum(-1) > 0) & ((other - same).sum(-1) > 0)) * valid                  # [B, P]: both kinds
@@ -3035,12 +3035,13 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     return out
 
 
-def leg_ratio(m, uniform=False):
-    """A leg's mean normalised weight to the other legs over its mean weight to the backs, pooled over shapes:
-    attention_shares' dict of [..., B] arrays -> [...]; uniform: what uniform weights give (about 1)."""
+def leg_share(m, uniform=False):
+    """leg->leg against leg->back: of the legs' normalised weight to legs and backs, pooled over shapes, the share
+    that goes to the other legs (bounded, where the ratio of the two explodes as weights to backs near 0).
+    attention_shares' dict of [..., B] arrays -> [...]; uniform: what uniform weights give."""
     u = "_uniform" * uniform
-    to = lambda k: m[f"to_{k}{u}"].sum(-1) / onp.maximum(m[f"{k}_pairs"].sum(-1), 1)
-    return to("legs") / onp.maximum(to("backs"), 1e-30)
+    legs, backs = m[f"to_legs{u}"].sum(-1), m[f"to_backs{u}"].sum(-1)
+    return legs / onp.maximum(legs + backs, 1e-30)
 
 
 def shape_attention(params, shapes, config, category, seed=0, batch_size=16):
@@ -3065,12 +3066,12 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     """The paper's intuition for Eq. 3 ("the four legs of a chair could be strongly dependent on each other
     and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights, pooled over
     `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
-    weights would give; for chairs leg_ratio and what uniform weights give; and the range of w_ij.
-    -> {t: {"share", "uniform", "leg ratio", "leg ratio uniform", "range"}}."""
+    weights would give; for chairs leg_share and what uniform weights give; and the range of w_ij.
+    -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}."""
     mean = lambda s, key, n: float(s[key].sum() / s[n].sum()) if n in s and s[n].sum() else onp.nan
-    legs = lambda s, u: float(leg_ratio(s, u)) if "to_legs" in s and s["legs_pairs"].sum() else onp.nan
-    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"), "leg ratio": legs(s, False),
-               "leg ratio uniform": legs(s, True), "range": [float(x) for x in s["range"]]}
+    legs = lambda s, u: float(leg_share(s, u)) if "to_legs" in s and s["legs_pairs"].sum() else onp.nan
+    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"), "leg share": legs(s, False),
+               "leg share uniform": legs(s, True), "range": [float(x) for x in s["range"]]}
            for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
     return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
 
@@ -3078,8 +3079,8 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
 def attention_line(name, att):
     """train's line on relation_attention's figures, saying what uniform weights would give and when w_ij is flat."""
     per_t = [f"t = {t}: own-class share {a['share']:.3f} (uniform weights {a['uniform']:.3f})"
-             + (f", leg->leg / leg->back {a['leg ratio']:.3f} (uniform {a['leg ratio uniform']:.3f})"
-                if "leg ratio" in a else "")
+             + (f", legs' share to legs, of legs and backs, {a['leg share']:.3f} (uniform {a['leg share uniform']:.3f})"
+                if "leg share" in a else "")
              for t, a in att.items()]
     flat = all(a["range"][1] - a["range"][0] < 1e-4 for a in att.values())
     return (f"Attention (Eqs. 2-3), {name}: " + "; ".join(per_t)

@@ -2759,7 +2759,8 @@ def test_relation_attention_matches_a_loop_over_parts(data_dir):
     for t in (1, 2):
         assert got[t]["share"] == pytest.approx(onp.mean(share[t]), rel=1e-6)
         assert got[t]["uniform"] == pytest.approx(onp.mean(uniform[t]), rel=1e-9)
-        assert got[t]["leg ratio"] == pytest.approx(onp.mean(to[t]["legs"]) / onp.mean(to[t]["backs"]), rel=1e-6)
+        legs, backs = sum(to[t]["legs"]), sum(to[t]["backs"])
+        assert got[t]["leg share"] == pytest.approx(legs / (legs + backs), rel=1e-6)
         assert got[t]["range"][0] < got[t]["range"][1]                  # untrained: not flat
     assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
     flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
@@ -2776,14 +2777,14 @@ def test_attention_shares_by_hand():
     got = R.attention_shares(w, ids, valid, legs=2, backs=1)
     assert got["parts"][0] == 2
     assert got["share"][0] == pytest.approx(0.6 + 0.2) and got["uniform"][0] == pytest.approx(2 / 3)
-    # normalised weights (each leg's sum to 1.0): to the other leg 0.6 + 0.2 over 2 pairs, to the back
-    # 0.2 + 0.2 over 2 pairs: leg_ratio (0.8 / 2) / (0.4 / 2) = 2; uniform weights give 1/3 each: ratio 1
+    # normalised weights (each leg's sum to 1.0): to the other leg 0.6 + 0.2, to the back 0.2 + 0.2:
+    # leg_share 0.8 / (0.8 + 0.4) = 2/3; uniform weights give 1/3 to each: (2/3) / (4/3) = 1/2
     assert got["to_legs"][0] == pytest.approx(0.8) and got["legs_pairs"][0] == 2
     assert got["to_backs"][0] == pytest.approx(0.4) and got["backs_pairs"][0] == 2
-    assert R.leg_ratio(got) == pytest.approx(2.0) and R.leg_ratio(got, uniform=True) == pytest.approx(1.0)
+    assert R.leg_share(got) == pytest.approx(2 / 3) and R.leg_share(got, uniform=True) == pytest.approx(0.5)
     flat = R.attention_shares(onp.full((1, 5, 5), 0.3), ids, valid, legs=2, backs=1)     # any constant w
     assert flat["share"][0] == pytest.approx(flat["uniform"][0])                       # is uniform
-    assert R.leg_ratio(flat) == pytest.approx(R.leg_ratio(flat, uniform=True))
+    assert R.leg_share(flat) == pytest.approx(R.leg_share(flat, uniform=True))
 
 def test_contact_pairs_are_eq17_pair_by_pair(small_batch):
     b = {k: v[:1] if isinstance(v, onp.ndarray) else v for k, v in small_batch.items()}

@@ -1666,24 +1666,31 @@ class Config(PaperConfig):
         its = {"iters": [init_iteration(rng, self, t, extra) for t in range(self.n_iters)]}
         return share_release_modules(its) if "shared" in self.release else its
 
+    # Each hook runs Part 1's (the paper's) unless a baseline, variant or release switch asks for its own.
     def network(self, params, batch, z):
-        return (forward if is_paper_model(self) else VARIANT_FORWARD[self.model])(params, batch, self, z)
+        if is_paper_model(self):
+            return super().network(params, batch, z)
+        return VARIANT_FORWARD[self.model](params, batch, self, z)
 
     def noise_shape(self, B, P):
         """z [B, Z]; [B, P, Z], one z per part, for B-DGL and noise_in_decoder; the baselines' width part_noise_dim."""
-        per_part = self.model == "dgl" or self.noise_in_decoder
-        return (B,) + (P,) * per_part + (self.noise_dim if self.model == "rgl" else self.part_noise_dim,)
+        if self.model == "rgl" and not self.noise_in_decoder:
+            return super().noise_shape(B, P)
+        width = self.noise_dim if self.model == "rgl" else self.part_noise_dim
+        return (B,) + (P,) * (self.model == "dgl" or self.noise_in_decoder) + (width,)
 
     def training_batch(self, rng, batch):
-        return {**batch, "gru_dropout": list(release_dropout(rng, self, batch))} if "dropout" in self.release else batch
+        if "dropout" not in self.release:
+            return super().training_batch(rng, batch)
+        return {**batch, "gru_dropout": list(release_dropout(rng, self, batch))}
 
     def losses(self, poses, batch, S):
-        return release_losses(poses, batch, self, S) if self.release else assembly_losses(poses, batch, self)
+        return release_losses(poses, batch, self, S) if self.release else super().losses(poses, batch, S)
 
     def optimiser_step(self, x, g, state):
         c = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
         if not self.decoupled_decay:
-            return adam_step(x, g, state, c)
+            return PaperConfig.optimiser_step(c, x, g, state)
         new, state = adam_step(x, g, state, dataclasses.replace(c, weight_decay=0.0))     # AdamW: x -= lr wd x
         return new - c.lr * c.lr_decay ** ((state["step"] - 1) // c.decay_every) * c.weight_decay * x, state
 

@@ -2460,11 +2460,10 @@ def exp_attention(ex, res):
                        for s in ex.seeds]
     uniform = lambda ms: [{**m, "share": m["uniform"], **{f"to_{k}": m[f"to_{k}_uniform"] for k in ("legs", "backs")}}
                           for m in ms]
-    share = lambda m: m["share"].sum(-1) / onp.maximum(m["parts"].sum(-1), 1)
     claims = [claim_row(f"attention, {n}: {what} at t = {t}", "Chair", "attention", phrase, at(n, t),
                         uniform(at(n, t)), stat)
               for n in names for t in (1, 2) for what, stat, phrase in (
-                  ("own-class share vs uniform weights", share, "same class weighs more"),
+                  ("own-class share vs uniform weights", own_class_share, "same class weighs more"),
                   ("legs' share to legs (of legs and backs) vs uniform weights", leg_share, "legs weigh legs more"))]
     return (table + "\n\n#" + claims_table(rows, "Paired: each weight decay against L2 in Adam", "comparison",
                                            RECIPE_VERDICTS, "the first setting is ahead here (positive: ahead") +
@@ -3042,6 +3041,12 @@ def attention_shares(w, ids, valid, legs=None, backs=None):
     return out
 
 
+def own_class_share(m, uniform=False):
+    """The parts' own-class share of their weight, pooled over shapes: attention_shares' dict of [..., B] arrays
+    -> [...]; uniform: what uniform weights give."""
+    return m["uniform" if uniform else "share"].sum(-1) / onp.maximum(m["parts"].sum(-1), 1)
+
+
 def leg_share(m, uniform=False):
     """leg->leg against leg->back: of the legs' normalised weight to legs and backs, pooled over shapes, the share
     that goes to the other legs (bounded, where the ratio of the two explodes as weights to backs near 0).
@@ -3053,7 +3058,7 @@ def leg_share(m, uniform=False):
 
 def shape_attention(params, shapes, config, category, seed=0, batch_size=16):
     """attention_shares of every shape (one noise sample each) at t = 1, 2, and the range of w_ij (i != j):
-    -> {t: {name: [len(shapes)] array, "range": [min, max]}}; for chairs also the legs' ratios."""
+    -> {t: {name: [len(shapes)] array, "range": [min, max]}}; for chairs also the legs' normalised weights."""
     out, rng = {}, onp.random.default_rng(seed)
     legs = (CHAIR_IDS["leg"], CHAIR_IDS["back"]) if category == "Chair" else (None, None)
     for k in range(0, len(shapes), batch_size):
@@ -3075,10 +3080,11 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
     weights would give; for chairs leg_share and what uniform weights give; and the range of w_ij.
     -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}."""
-    mean = lambda s, key, n: float(s[key].sum() / s[n].sum()) if n in s and s[n].sum() else onp.nan
-    legs = lambda s, u: float(leg_share(s, u)) if "to_legs" in s and s["legs_pairs"].sum() else onp.nan
-    out = {t: {"share": mean(s, "share", "parts"), "uniform": mean(s, "uniform", "parts"), "leg share": legs(s, False),
-               "leg share uniform": legs(s, True), "range": [float(x) for x in s["range"]]}
+    pooled = lambda f, s, u, n: float(f(s, u)) if n in s and s[n].sum() else onp.nan       # nan: none counted
+    out = {t: {"share": pooled(own_class_share, s, False, "parts"),
+               "uniform": pooled(own_class_share, s, True, "parts"),
+               "leg share": pooled(leg_share, s, False, "legs_pairs"),
+               "leg share uniform": pooled(leg_share, s, True, "legs_pairs"), "range": [float(x) for x in s["range"]]}
            for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
     return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
 

@@ -2200,14 +2200,15 @@ def paired(a, b, stat, n=2000, seed=0):
 
 
 def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
-    """(verdict, table row) of one claim, a ahead of b on metric (paper: its two numbers, or a phrase);
-    the verdict in words: a's paired 95 % interval above 0, below 0, or holding 0."""
+    """(verdict, table row, (lead, lo, hi)) of one claim, a ahead of b on metric (paper: its two numbers, or a
+    phrase); the verdict in words: a's paired 95 % interval above 0, below 0, or holding 0."""
     ma, mb, lo, hi = paired(a, b, stat)
     lead, lo, hi = (mb - ma, -hi, -lo) if metric == "SCD" else (ma - mb, lo, hi)   # SCD: lower is better
     verdict = words[0] if lo > 0 else words[1] if hi < 0 else words[2]
     f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.1f}").format
     paper = paper if isinstance(paper, str) else f"{paper[0]} vs {paper[1]}"
-    return verdict, [what, category, metric, paper, f"{f(ma)} vs {f(mb)}", f"{f(lead)} [{f(lo)}, {f(hi)}]", verdict]
+    return (verdict, [what, category, metric, paper, f"{f(ma)} vs {f(mb)}", f"{f(lead)} [{f(lo)}, {f(hi)}]", verdict],
+            (lead, lo, hi))
 
 
 def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS,
@@ -2217,7 +2218,7 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
     if early:
         then = [early.get(tuple(c[1][:3]), "-") for c in claims]
-        claims = [(v, row + [e]) for (v, row), e in zip(claims, then)]
+        claims = [(v, row + [e]) for (v, row, _), e in zip(claims, then)]
         count += (f"; at {EARLY} steps of the same runs: " + ", ".join(f"{then.count(v)} {v}" for v in words) +
                   f"; {sum(e not in (v, '-') for (v, _), e in zip(claims, then))} verdicts changed with training "
                   "length")
@@ -2227,6 +2228,19 @@ def claims_table(claims, title="The paper's claims, tested", first="claim (paper
             f"{words[1]}: below 0; {words[2]}: it holds 0.\n\n" +
             markdown([first, "category", "metric", "paper", "here", "lead [95 % interval]", "verdict"]
                      + ([f"at {EARLY} steps"] if early else []), [c[1] for c in claims]))
+
+
+def replication(first, second, seeds, again):
+    """How far two independent seed sets' claims (the same rows in the same order) agree: their verdicts, and
+    each set's intervals holding the other's lead."""
+    n, differ = len(first), [(a[1][:3], a[0], b[0]) for a, b in zip(first, second) if a[0] != b[0]]
+    holds = lambda x, y: sum(lo <= lead <= hi for (_, _, (_, lo, hi)), (_, _, (lead, _, _)) in zip(x, y))
+    return (f"## Replication\n\nThe claims again, from seeds {list(again)}, a second independent run of every cell: "
+            f"{n - len(differ)} of {n} verdicts agree with those of seeds {list(seeds)} "
+            f"({100 * (n - len(differ)) / max(n, 1):.0f} %). The first run's 95 % intervals hold the second's lead for "
+            f"{holds(first, second)} of {n} claims, the second's hold the first's for {holds(second, first)}. "
+            + ("Verdicts that differ: " + "; ".join(f"{' / '.join(w)}: {a} then {b}" for w, a, b in differ) + "."
+               if differ else "No verdict differs."))
 
 
 def per_seed(ex, res, name, category, protocol="release"):
@@ -2485,31 +2499,34 @@ EXPERIMENTS = tuple(SECTIONS)
 DEFAULT_EXPERIMENTS = ("table1", "table2", "table3", "attention")   # within the hour; the rest with --only
 
 
-def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None):
+def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None, again=()):
     """Train every cell the chosen experiments need (cached), then write REPORT.md and figures.
-    Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts)."""
+    Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts).
+    again: a second, independent set of seeds, whose claims are compared with seeds' (replication)."""
     root, t0, counts = pathlib.Path(root), time.time(), counts or EXPERIMENT_COUNTS
     root.mkdir(parents=True, exist_ok=True)
     data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts)
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
-    jobs = sorted({(ex, n, c, s) for e in only for n in SECTIONS[e][1] for c in SECTIONS[e][2] for s in seeds},
+    jobs = sorted({(ex, n, c, s) for e in only for n in SECTIONS[e][1] for c in SECTIONS[e][2] for s in seeds + again},
                   key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
     cells = {cell_dir(*j): j for j in jobs}                    # rows with the same settings share a run
     done = dict(zip(cells, run_cells(list(cells.values()), workers)))
     res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], [], {}
     at_early = {k: {**r, **r["curve"][str(EARLY)]} for k, r in res.items()} if EARLY < steps else None
+    second = [c for e in only for c in SECTIONS[e][0](ex._replace(seeds=again), res)[1]] if again else []  # (redrawn)
     for e in only:
         t = time.time()
         body, rows = SECTIONS[e][0](ex, res)
         claims += rows
         if at_early and e in TABLES and e not in ("recipes", "weight decay"):      # the claims of the paper's tables
-            early.update({tuple(row[:3]): v for v, row in SECTIONS[e][0](ex, at_early)[1]})
+            early.update({tuple(row[:3]): v for v, row, _ in SECTIONS[e][0](ex, at_early)[1]})
         sections.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
     tests = {c: len(r["release"]["scd"]) for (_, c, _), r in sorted(res.items())}
     data = (f"generated by make-data's write_dataset (seed 0, {dict(counts)} shapes) in {made['seconds']:.0f} s, "
             f"{made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
-            f"{','.join(only)} --seeds {len(seeds)} --steps {steps}`; written {time.strftime('%Y-%m-%d')}. Data: "
+            f"{','.join(only)} --seeds {len(seeds)} --steps {steps}{' --replicate' * bool(again)}`; written "
+            f"{time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
             "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the "
             "baselines \"as released\" (their scripts' MoN 5, widths and matching; the claims read the common-protocol "
@@ -2523,7 +2540,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
             f"in {workers} processes, {train_time / len(done):.0f} s per run).")
-    text = "\n\n".join([head, claims_table(claims, early=early)] + sections + [tail])
+    again = [replication(claims, second, seeds, again)] if again else []
+    text = "\n\n".join([head, claims_table(claims, early=early)] + again + sections + [tail])
     atomic_write(root / "REPORT.md", lambda f: f.write(text.encode()))
     return root / "REPORT.md"
 
@@ -3335,7 +3353,8 @@ def cmd_experiments(args):
     only = args.only.split(",") if args.only else list(DEFAULT_EXPERIMENTS)
     if unknown := [e for e in only if e not in EXPERIMENTS]:
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
-    path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers)
+    path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers,
+                           again=tuple(range(args.seeds, 2 * args.seeds)) if args.replicate else ())
     print(f"wrote {path}")
 
 
@@ -3419,8 +3438,10 @@ def parser():
     r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)} "
                                   f"(default {','.join(DEFAULT_EXPERIMENTS)})")
     r.add_argument("--seeds", type=at_least(1), default=5, help="seeds per setting (the unit of the intervals)")
-    r.add_argument("--steps", type=at_least(1), default=600, help="training steps per run, equal for every setting "
-                   "(default: where Config.tiny()'s val PA reaches about 85 %%, near the plateau of longer runs)")
+    r.add_argument("--steps", type=at_least(1), default=800, help="training steps per run, equal for every setting "
+                   "(default: where RGL-NET's smoothed val PA comes within 2 points of its plateau, README)")
+    r.add_argument("--replicate", action="store_true", help="also train seeds N..2N-1 (N = --seeds) and report how "
+                   "far their verdicts agree with those of seeds 0..N-1")
     r.add_argument("--workers", type=at_least(1), default=2, help="training processes at once")
     r.add_argument("--data-dir", help="prepared data to use (default: generate %s shapes under --out, once)"
                    % ",".join(f"{c}={n}" for c, n in EXPERIMENT_COUNTS.items()))

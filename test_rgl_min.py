@@ -2522,6 +2522,24 @@ def test_claim_verdicts_and_the_scd_direction():
                        [{"scd": onp.array([1.0, 0.0])}] * 3, stat)[0] == "cannot tell"
 
 
+def test_replication_counts_agreeing_verdicts_and_intervals_holding_the_other_lead():
+    row = lambda what: [what, "Chair", "PA"]
+    first = [("agrees", row("a"), (1.0, 0.5, 1.5)), ("cannot tell", row("b"), (0.2, -0.3, 0.7))]
+    second = [("agrees", row("a"), (1.2, 0.4, 2.0)), ("agrees", row("b"), (0.9, 0.1, 1.7))]
+    text = R.replication(first, second, (0, 1), (2, 3))
+    assert "1 of 2 verdicts agree with those of seeds [0, 1] (50 %)" in text
+    assert "hold the second's lead for 1 of 2 claims, the second's hold the first's for 2." in text
+    assert "b / Chair / PA: cannot tell then agrees" in text and "a / Chair" not in text
+
+
+def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path):
+    base = R.Config.tiny(batch_size=2, n_points=16, match_points=8)
+    report = R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10},
+                               again=(1,)).read_text()
+    assert sorted(c.name[-5:] for c in (tmp_path / "cells").iterdir()) == ["_s0_2"] * 4 + ["_s1_2"] * 4
+    assert "## Replication" in report and "from seeds [1]" in report and "of 6 verdicts agree" in report
+
+
 def test_paired_interval_is_at_least_the_t_interval_over_seeds():
     # 5 seeds whose leads are 1, 3, -1, 2, 0 on identical shapes: the shapes add no spread, the seeds do.
     # t interval: mean 1, sd = sqrt(10 / 4) = 1.581, t(0.975, 4) = 2.776: 1 -+ 2.776 x 1.581 / sqrt(5) = [-0.963, 2.963]

@@ -2142,11 +2142,26 @@ def run_cell(job):
     return result
 
 
+def progress(jobs):
+    """A line as each cell ends (a default run takes hours): -> done(job, result) -> result."""
+    t0, ended = time.time(), []
+
+    def done(job, result):
+        ended.append(bool(result.get("reused")))
+        minutes = (len(jobs) - len(ended)) * (time.time() - t0) / max(ended.count(False), 1) / 60
+        what, pa = f"cell {len(ended)} of {len(jobs)} ({', '.join(map(str, job[1:]))})", figure(result["release"], "PA")
+        print(f"{what}: reused" if ended[-1] else f"{what}: {result['seconds']:.0f} s, test PA {pa:.1f} % (release "
+              f"protocol); about {minutes:.0f} min to go", flush=True)
+        return result
+    return done
+
+
 def run_cells(jobs, workers):
     """Run the cells, `workers` processes at a time, each with one BLAS thread (two processes of two
     threads on this 2-core machine ran a training step at half the speed); -> results in order."""
+    done = progress(jobs)
     if workers <= 1:
-        return [run_cell(j) for j in jobs]
+        return [done(j, run_cell(j)) for j in jobs]
     saved = dict(os.environ)
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     try:
@@ -2156,6 +2171,7 @@ def run_cells(jobs, workers):
                 if len(busy := [f for f in futures if not f.done()]) >= workers:
                     concurrent.futures.wait(busy, return_when=concurrent.futures.FIRST_COMPLETED)
                 futures.append(pool.submit(run_cell, job))
+                futures[-1].add_done_callback(lambda f, j=job: f.cancelled() or f.exception() or done(j, f.result()))
             return [f.result() for f in futures]
     finally:
         os.environ.clear()

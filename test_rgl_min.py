@@ -2532,12 +2532,14 @@ def test_replication_counts_agreeing_verdicts_and_intervals_holding_the_other_le
     assert "b / Chair / PA: cannot tell then agrees" in text and "a / Chair" not in text
 
 
-def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path):
+def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path, capsys):
     base = R.Config.tiny(batch_size=2, n_points=16, match_points=8)
     report = R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, base=base, counts={"Chair": 10},
                                again=(1,)).read_text()
     assert sorted(c.name[-5:] for c in (tmp_path / "cells").iterdir()) == ["_s0_2"] * 4 + ["_s1_2"] * 4
     assert "## Replication" in report and "from seeds [1]" in report and "of 6 verdicts agree" in report
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("cell ")]
+    assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "min to go" in lines[-1]
 
 
 def test_paired_interval_is_at_least_the_t_interval_over_seeds():

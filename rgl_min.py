@@ -1198,6 +1198,12 @@ def json_field(z, name, path):
         raise DataError(f"{path}: field '{name}': expected JSON, found {err.msg} (character {err.pos})") from None
 
 
+def config_diff(saved, config):
+    """Every Config field whose value differs, named: [f"{field}: {saved's} (this run: {config's})"]."""
+    return [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(config, f.name)!r})"
+            for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(config, f.name)]
+
+
 def start_run(out_dir, config, run, resume):
     """out_dir's state to train from: (checkpoint path, flat, unflatten, Adam state, history),
     its checkpoint's if resume (an error naming every Config field or run setting that differs
@@ -1206,9 +1212,7 @@ def start_run(out_dir, config, run, resume):
     ckpt = out / "checkpoint.npz"
     if resume:
         params, opt, saved_run, saved, history = load_checkpoint(ckpt)
-        saved = dataclasses.replace(saved, steps=config.steps)
-        diff = [f"{f.name}: {getattr(saved, f.name)!r} (this run: {getattr(config, f.name)!r})"
-                for f in dataclasses.fields(Config) if getattr(saved, f.name) != getattr(config, f.name)]
+        diff = config_diff(dataclasses.replace(saved, steps=config.steps), config)
         expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
         saved_run["category"] = saved_run.get("category") or run.get("category")   # written before it was stored
@@ -2113,7 +2117,10 @@ def run_cell(job):
     under both protocols, and where the noise / missing sections read it, each sample's loss / parts removed."""
     ex, name, category, seed = job
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
-    if (out / "result.json").is_file():
+    if (out / "result.json").is_file():                       # cells are named by their changes from Config.tiny()
+        diff = config_diff(load_checkpoint(out / "checkpoint.npz")[3], config)
+        expect(not diff, out / "checkpoint.npz", "config", "this cell's config (has Config.tiny() changed? use another "
+               "--out)", "; ".join(diff))
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     size, kept = TEST_BATCHES.get(name, RELEASE_BATCH), out / "curve.json"       # the curve survives an interrupt

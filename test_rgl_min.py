@@ -2542,6 +2542,16 @@ def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path,
     assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "min to go" in lines[-1]
 
 
+def test_experiments_refuse_a_finished_cell_whose_config_has_changed(tmp_path, monkeypatch):
+    base = R.Config.tiny(batch_size=2, n_points=16, match_points=8)
+    monkeypatch.setattr(R.Config, "tiny", classmethod(lambda cls, **kw: dataclasses.replace(base, **kw)))
+    R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, counts={"Chair": 10})
+    changed = dataclasses.replace(base, lr=1e-3)                        # the preset changed, the cells' names did not
+    monkeypatch.setattr(R.Config, "tiny", classmethod(lambda cls, **kw: dataclasses.replace(changed, **kw)))
+    with pytest.raises(R.DataError, match=r"checkpoint.npz: field 'config': .*lr: 0.006 \(this run: 0.001\)"):
+        R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, counts={"Chair": 10})
+
+
 def test_paired_interval_is_at_least_the_t_interval_over_seeds():
     # 5 seeds whose leads are 1, 3, -1, 2, 0 on identical shapes: the shapes add no spread, the seeds do.
     # t interval: mean 1, sd = sqrt(10 / 4) = 1.581, t(0.975, 4) = 2.776: 1 -+ 2.776 x 1.581 / sqrt(5) = [-0.963, 2.963]

@@ -757,7 +757,7 @@ SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, 
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
 
-# ---- Parameters (PyTorch's default init), Adam's state, the quaternion product -------
+# ---- Parameters (PyTorch's default init) and Adam's state ----------------------------
 def init_linear(rng, n_in, n_out, dtype):
     """One dense layer {"W": [n_in, n_out], "b": [n_out]}, PyTorch's default uniform init."""
     bound = 1.0 / onp.sqrt(n_in)
@@ -811,16 +811,6 @@ def init_params(config, seed=0):
 def adam_init(flat):
     """Adam's state for the flat parameter vector: zero moments, step 0."""
     return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
-
-
-def quat_mul(q, r):
-    """Hamilton product q * r of quaternions [..., 4] (w, x, y, z)."""
-    w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
 
 
 # ---- Data files ----------------------------------------------------------------------

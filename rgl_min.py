@@ -557,11 +557,9 @@ def adam_step(x, g, state, config):
 
 
 def train_step(flat, unflatten, opt, batch, z, config):
-    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one Adam step
-    on flat [D]. The gradient is taken on flat, through unflatten (flatten's, appendix F: each array a piece whose
-    gradient is added into one [D] vector).
-    -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
-    FloatingPointError naming which, with flat and opt left as they were."""
+    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient on flat [D] (through
+    flatten's unflatten, appendix F), one Adam step -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite
+    loss or gradient raises FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
         loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log))(flat)

@@ -1153,11 +1153,12 @@ def config_to_json(config):
 
 
 def save_checkpoint(path, flat, opt, run, config, history):
-    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (with the step they fix
-    every random draw), BLAS thread count, config, history; atomic, SIGINT / SIGTERM wait for it."""
+    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (with the step they fix every random
+    draw), BLAS thread count, config, history up to the step; atomic, SIGINT / SIGTERM wait for it."""
+    upto = {k: [row for row in rows if row[0] <= opt["step"]] for k, rows in history.items()}
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
               "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
-              "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
+              "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(upto))}
     with stop_signals_held():
         atomic_write(path, lambda f: onp.savez(f, **arrays))
 
@@ -1224,7 +1225,7 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
     kept = [(flat, opt)] * 2                                   # the states before and after the last update
-    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
+    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history)
 
     def after_step(state):
         kept[:] = [kept[1], (state["flat"], state["opt"])]
@@ -1246,11 +1247,6 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
             raise
     save(*kept[1])
     return unflatten(kept[1][0]), history
-
-
-def history_until(history, step):
-    """The history rows (training and validation) up to `step`: a checkpoint's history ends at its step."""
-    return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
 
 
 def blas_threads():

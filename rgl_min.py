@@ -129,8 +129,7 @@ class Config:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
 
-    # What a run calls, the paper's. The Config users see (appendix C, with Config.tiny) adds the Table 1 baselines',
-    # the Table 2 variants' and the release's fields and chooses their functions and weights (init_params: appendix A).
+    # What a run calls: the paper's. Appendix C's Config, the one users see, overrides them and adds init_network.
     def network(self, params, batch, z):
         return forward(params, batch, self, z)
 

@@ -2547,13 +2547,6 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
 # ======================================================================================
 # APPENDIX E  BENCH: where the time goes, measured on this machine (not in the paper)
 # ======================================================================================
-def timed(fn, repeats):
-    """(median, min, max) seconds of fn() over `repeats` runs, after one warm-up run."""
-    fn()
-    times = timeit.repeat(fn, "gc.enable()", number=1, repeat=repeats)   # perf_counter, garbage collection on
-    return float(onp.median(times)), min(times), max(times)
-
-
 def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
@@ -2567,10 +2560,14 @@ def bench_batch(config, B, P, N, seed=0):
 
 
 def bench_step(config, B, P, N, mon, repeats):
-    """Timings of one training step's min-of-N loss and its gradient (forward + backward)."""
+    """(median, min, max) seconds of one training step's min-of-N loss and its gradient (forward + backward)
+    over `repeats` runs, after one warm-up run."""
     batch, params = bench_batch(config, B, P, N), init_params(config, 0)
     z = sample_noise(onp.random.default_rng(0), config, mon, batch)
-    return timed(lambda: value_and_grad(mon_loss)(params, batch, config, z), repeats)
+    step = lambda: value_and_grad(mon_loss)(params, batch, config, z)
+    step()
+    times = timeit.repeat(step, "gc.enable()", number=1, repeat=repeats)   # perf_counter, garbage collection on
+    return float(onp.median(times)), min(times), max(times)
 
 
 def run_bench(repeats=3):

@@ -2277,9 +2277,8 @@ def markdown(head, rows):
 
 
 def tree_decoder(params, code):
-    """A TreeGCN-style decoder: shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level:
-    children = branch(parent) plus a term from the root (TreeGCN's ancestor term, kept to the
-    root), leaky ReLU."""
+    """A TreeGCN-style decoder: shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level: children = branch(parent)
+    plus a term from the root (TreeGCN's ancestor term, kept to the root), leaky ReLU."""
     nodes = code[:, None, :]                                   # [B, 1, C]
     for branch, root in zip(params["branch"], params["root"]):
         B, n, _ = nodes.shape
@@ -2581,10 +2580,9 @@ def run_bench(repeats=3):
 
 
 def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_steps=2000, seed=0):
-    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val
-    PA, the mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps);
-    then test PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last,
-    bit for bit."""
+    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val PA,
+    the mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps); then test
+    PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
     data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
     train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
     t0, reached = time.time(), False

@@ -89,7 +89,6 @@ from scipy.spatial.transform import Rotation
 
 # ======================================================================================
 # PART 1  THE MODEL (§3)
-# Read Parts 1-3 beside the paper: they are its whole method.
 # ======================================================================================
 
 # ---- Config --------------------------------------------------------------------------
@@ -130,8 +129,7 @@ class Config:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
 
-    # What a run calls, the paper's. The Config users see (appendix C, with Config.tiny) adds the Table 1 baselines',
-    # the Table 2 variants' and the release's fields and chooses their functions and weights (init_params: appendix A).
+    # What a run calls: the paper's. Appendix C's Config, the one users see, overrides them and adds init_network.
     def network(self, params, batch, z):
         return forward(params, batch, self, z)
 
@@ -557,11 +555,9 @@ def adam_step(x, g, state, config):
 
 
 def train_step(flat, unflatten, opt, batch, z, config):
-    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient, one Adam step
-    on flat [D]. The gradient is taken on flat, through unflatten (flatten's, appendix F: each array a piece whose
-    gradient is added into one [D] vector).
-    -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
-    FloatingPointError naming which, with flat and opt left as they were."""
+    """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient on flat [D] (through
+    flatten's unflatten, appendix F), one Adam step -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite
+    loss or gradient raises FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
         loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log))(flat)
@@ -757,7 +753,7 @@ SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, 
 #   contact_points/pairs_with_contact_points_<id>_level<L>.npy (P, P, 4)
 # ======================================================================================
 
-# ---- Parameters (PyTorch's default init), Adam's state, the quaternion product -------
+# ---- Parameters (PyTorch's default init) and Adam's state ----------------------------
 def init_linear(rng, n_in, n_out, dtype):
     """One dense layer {"W": [n_in, n_out], "b": [n_out]}, PyTorch's default uniform init."""
     bound = 1.0 / onp.sqrt(n_in)
@@ -811,16 +807,6 @@ def init_params(config, seed=0):
 def adam_init(flat):
     """Adam's state for the flat parameter vector: zero moments, step 0."""
     return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
-
-
-def quat_mul(q, r):
-    """Hamilton product q * r of quaternions [..., 4] (w, x, y, z)."""
-    w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
 
 
 # ---- Data files ----------------------------------------------------------------------
@@ -1165,11 +1151,12 @@ def config_to_json(config):
 
 
 def save_checkpoint(path, flat, opt, run, config, history):
-    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (with the step they fix
-    every random draw), BLAS thread count, config, history; atomic, SIGINT / SIGTERM wait for it."""
+    """checkpoint.npz: parameters, Adam state, step, the run's seed and order (with the step they fix every random
+    draw), BLAS thread count, config, history up to the step; atomic, SIGINT / SIGTERM wait for it."""
+    upto = {k: [row for row in rows if row[0] <= opt["step"]] for k, rows in history.items()}
     arrays = {"params": flat, "adam_m": opt["m"], "adam_v": opt["v"], "step": onp.array(opt["step"]),
               "run": onp.array(json.dumps({**run, "blas_threads": blas_threads()})),
-              "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(history))}
+              "config": onp.array(config_to_json(config)), "history": onp.array(json.dumps(upto))}
     with stop_signals_held():
         atomic_write(path, lambda f: onp.savez(f, **arrays))
 
@@ -1240,7 +1227,7 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
     state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
     kept = [(flat, opt)] * 2                                   # the states before and after the last update
-    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history_until(history, opt["step"]))
+    save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history)
 
     def after_step(state):
         kept[:] = [kept[1], (state["flat"], state["opt"])]
@@ -1262,11 +1249,6 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
             raise
     save(*kept[1])
     return unflatten(kept[1][0]), history
-
-
-def history_until(history, step):
-    """The history rows (training and validation) up to `step`: a checkpoint's history ends at its step."""
-    return {k: [row for row in rows if row[0] <= step] for k, rows in history.items()}
 
 
 def blas_threads():
@@ -2302,9 +2284,8 @@ def markdown(head, rows):
 
 
 def tree_decoder(params, code):
-    """A TreeGCN-style decoder: shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level:
-    children = branch(parent) plus a term from the root (TreeGCN's ancestor term, kept to the
-    root), leaky ReLU."""
+    """A TreeGCN-style decoder: shape code [B, C] -> points [B, 4 x 8 x 16, 3]. Each level: children = branch(parent)
+    plus a term from the root (TreeGCN's ancestor term, kept to the root), leaky ReLU."""
     nodes = code[:, None, :]                                   # [B, 1, C]
     for branch, root in zip(params["branch"], params["root"]):
         B, n, _ = nodes.shape
@@ -2572,13 +2553,6 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
 # ======================================================================================
 # APPENDIX E  BENCH: where the time goes, measured on this machine (not in the paper)
 # ======================================================================================
-def timed(fn, repeats):
-    """(median, min, max) seconds of fn() over `repeats` runs, after one warm-up run."""
-    fn()
-    times = timeit.repeat(fn, "gc.enable()", number=1, repeat=repeats)   # perf_counter, garbage collection on
-    return float(onp.median(times)), min(times), max(times)
-
-
 def bench_batch(config, B, P, N, seed=0):
     """A random batch of B shapes of P parts with N points (two parts equivalent)."""
     rng = onp.random.default_rng(seed)
@@ -2592,10 +2566,14 @@ def bench_batch(config, B, P, N, seed=0):
 
 
 def bench_step(config, B, P, N, mon, repeats):
-    """Timings of one training step's min-of-N loss and its gradient (forward + backward)."""
+    """(median, min, max) seconds of one training step's min-of-N loss and its gradient (forward + backward)
+    over `repeats` runs, after one warm-up run."""
     batch, params = bench_batch(config, B, P, N), init_params(config, 0)
     z = sample_noise(onp.random.default_rng(0), config, mon, batch)
-    return timed(lambda: value_and_grad(mon_loss)(params, batch, config, z), repeats)
+    step = lambda: value_and_grad(mon_loss)(params, batch, config, z)
+    step()
+    times = timeit.repeat(step, "gc.enable()", number=1, repeat=repeats)   # perf_counter, garbage collection on
+    return float(onp.median(times)), min(times), max(times)
 
 
 def run_bench(repeats=3):
@@ -2609,10 +2587,9 @@ def run_bench(repeats=3):
 
 
 def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_steps=2000, seed=0):
-    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val
-    PA, the mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps);
-    then test PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last,
-    bit for bit."""
+    """bench --time-to-accuracy: wall seconds of run_training on make-data's shapes (seed 0, one category) until val PA,
+    the mean of its last `runs` evaluations (one every `every` steps), first reaches target % (or max_steps); then test
+    PA and CA (paper protocol, best of 10). Trains `every` steps at a time, each run resuming the last, bit for bit."""
     data, category = experiment_data(pathlib.Path(root), counts)[0], next(iter(counts))
     train_s, val_s, test_s = (load_split(data, category, s, n_points=config.n_points) for s in ("train", "val", "test"))
     t0, reached = time.time(), False

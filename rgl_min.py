@@ -1980,7 +1980,8 @@ PAPER = {  # the paper's numbers, Tables 1-4: (SCD, PA, CA)
                ("B-LSTM", "Table"): (0.0125, 28.64, 22.56), ("B-LSTM", "Lamp"): (0.0077, 20.78, 14.05),
                ("B-DGL", "Chair"): (0.0091, 39.00, 23.87), ("B-DGL", "Table"): (0.0050, 49.51, 39.96),
                ("B-DGL", "Lamp"): (0.0093, 33.33, 41.70), ("RGL-NET w/o MoN", "Chair"): (0.0101, 42.84, 28.74),
-               ("RGL-NET w/o MoN", "Table"): (0.0053, 49.15, 39.71), ("RGL-NET w/o MoN", "Lamp"): (0.0088, 31.66, 46.28),
+               ("RGL-NET w/o MoN", "Table"): (0.0053, 49.15, 39.71),
+               ("RGL-NET w/o MoN", "Lamp"): (0.0088, 31.66, 46.28),
                ("RGL-NET", "Chair"): (0.0087, 49.06, 32.26), ("RGL-NET", "Table"): (0.0048, 54.16, 42.15),
                ("RGL-NET", "Lamp"): (0.0072, 37.56, 57.34)},
     "table2": {"complete": (0.0087, 49.06, 32.26), "bottom-to-top": (0.0086, 46.42, 29.66),
@@ -1996,7 +1997,8 @@ PAPER = {  # the paper's numbers, Tables 1-4: (SCD, PA, CA)
 MON = dict(noise_dim=32, mon=3)                                # "RGL-NET" with min-of-N in our tables
 ABLATIONS = {  # Tables 2-4 vary the full RGL-NET (with min-of-N), as the paper's do: name -> (changes, order)
     "complete": ({}, "stored"), "bottom-to-top": (dict(directions="backward"), "stored"),
-    "top-to-bottom": (dict(directions="forward"), "stored"), "hidden from previous": (dict(hidden_from_previous=True), "stored"),
+    "top-to-bottom": (dict(directions="forward"), "stored"),
+    "hidden from previous": (dict(hidden_from_previous=True), "stored"),
     "noise in decoder": (dict(noise_in_decoder=True), "stored"), "without graph": (dict(graph=False), "stored"),
     "sequential first": (dict(sequential_first=True), "stored"), "without attention": (dict(attention=False), "stored"),
     "all losses": ({}, "stored"), "L2 in Adam (as released)": ({}, "stored"),
@@ -2352,7 +2354,8 @@ def exp_tables(key, ex, res, words=VERDICTS):
 
 def exp_noise(ex, res):
     """Eq. 18: V_E of each test chair's loss over its 10 samples, against the noise width."""
-    ve = {d: [{"ve": variability(onp.array(res[f"noise {d}", "Chair", s]["loss"]))} for s in ex.seeds] for d in NOISE_DIMS}
+    ve = {d: [{"ve": variability(onp.array(res[f"noise {d}", "Chair", s]["loss"]))} for s in ex.seeds]
+          for d in NOISE_DIMS}
     fig = lambda d, m, p: mean_std(figure(stack(per_seed(ex, res, f"noise {d}", "Chair", p)), m))
     figure_lines(ex.root / "noise.png", NOISE_DIMS, {"V_E of the loss": [[onp.mean(v[k]["ve"]) for v in ve.values()]
                                                                         for k in range(len(ex.seeds))]},
@@ -2381,7 +2384,8 @@ def exp_missing(ex, res):
     rows = [[n, m + (", Eq. 17" if p == "paper" else "")] + [mean_std(fig(n, f, m, p)) for f in FRACTIONS]
             for n in ("RGL-NET", "B-DGL") for m, p in (("PA", "release"), ("CA", "release"), ("CA", "paper"))]
     claims = [claim_row(f"missing {100 * f:.0f} %: RGL-NET vs B-DGL", "Chair", "PA", "RGL-NET stays ahead",
-                        best["RGL-NET", f, "release"], best["B-DGL", f, "release"], functools.partial(figure, metric="PA"))
+                        best["RGL-NET", f, "release"], best["B-DGL", f, "release"],
+                        functools.partial(figure, metric="PA"))
               for f in FRACTIONS[1:]]
     return (markdown(["model", "metric (%)"] + [f"{100 * f:.0f} % removed" for f in FRACTIONS], rows) +
             "\n\n![missing](missing.png) ![example](missing_example.png)\n\nThe smallest groups of equivalent parts "
@@ -2438,9 +2442,9 @@ def exp_recovery(ex, res):
             plot_grid(ex.root / "recovery.png", [[("recovered", rec[b][None]), ("ground truth", target[b][None])]
                                               for b in range(min(3, len(test_s)))])
     return (f"Shape Chamfer of recovered against ground-truth test chairs (512 points each): {mean_std(scds, 4)} "
-            f"over {len(ex.seeds)} seeds.\n\n![recovery](recovery.png)\n\nSimplified decoder: a TreeGCN-style tree with "
-            "branching 4 x 8 x 16 whose ancestor term is kept to the root, no discriminator, trained with the "
-            "Chamfer loss on the frozen network's last GRU states ([a_n; b_1])."), []
+            f"over {len(ex.seeds)} seeds.\n\n![recovery](recovery.png)\n\nSimplified decoder: a TreeGCN-style "
+            "tree with branching 4 x 8 x 16 whose ancestor term is kept to the root, no discriminator, trained with "
+            "the Chamfer loss on the frozen network's last GRU states ([a_n; b_1])."), []
 
 
 def exp_qualitative(ex, res):
@@ -2691,7 +2695,7 @@ defvjp(max_pool, max_pool_vjp)
 def dense_max(p, x):
     """max_pool(relu(linear(p, x))): x [..., N, D] -> [..., C], with the maximal point of each channel found
     untraced (argmax_points) and only those points' x W + b traced (dense_at): no [..., N, C] activations traced.
-    It is what keeps the paper-size step under 5 GB: bench_paper_step (B=16, P=20, N=1000) peaked at 1361 MB
+    It is what keeps the paper-size step under 5 GB: bench_step at paper size (B=16, P=20, N=1000) peaked at 1361 MB
     with it, 5059 MB with the plain max_pool(relu(linear(p, x))) (tested equal to it)."""
     N, D = x.shape[-2:]
     flat = np.reshape(x, (-1, D))                              # [K N, D]
@@ -3109,7 +3113,9 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
 
 def attention_line(name, att):
     """train's line on relation_attention's figures, saying what uniform weights would give and when w_ij is flat."""
-    per_t = [f"t = {t}: own-class share {a['share']:.3f} (uniform weights {a['uniform']:.3f})"
+    share = lambda a: (f"own-class share {a['share']:.3f} (uniform weights {a['uniform']:.3f})" if "share" in a
+                       else "own-class share: no part has partners of its own class and of another")
+    per_t = [f"t = {t}: {share(a)}"
              + (f", legs' share to legs, of legs and backs, {a['leg share']:.3f} (uniform {a['leg share uniform']:.3f})"
                 if "leg share" in a else "")
              for t, a in att.items()]

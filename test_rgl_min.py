@@ -570,7 +570,8 @@ def test_z_is_drawn_once_and_reused_by_every_iteration():
     def loop(zs):
         v, pose, out = v0, R.identity_pose((2, 3)), []
         for t in range(MICRO.n_iters):
-            v, pose, _ = R.iteration(params["iters"][t], v, v0, pose, R.initial_hidden(zs[t], MICRO.hidden_dim), batch, t)
+            h1 = R.initial_hidden(zs[t], MICRO.hidden_dim)
+            v, pose, _ = R.iteration(params["iters"][t], v, v0, pose, h1, batch, t)
             out.append(pose)
         return out
     got = R.forward(params, batch, MICRO, z)
@@ -1412,7 +1413,8 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     ckpt = str(out / "checkpoint.npz")
     assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release"] + common) == 2
     assert "fewer than one batch of 4 (drop_last)" in capsys.readouterr().err     # 2 test shapes
-    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2", "--protocol", "release", "--eval-batch", "2"] + common) == 0
+    release = ["--protocol", "release", "--eval-batch", "2"]
+    assert R.main(["eval", "--ckpt", ckpt, "--samples", "2"] + release + common) == 0
     printed = capsys.readouterr().out
     assert "| best of 2 |" in printed and "2 of 2 shapes scored in batches of 2 (drop_last" in printed
     assert json.loads((out / "eval_Chair_test_release.json").read_text())["protocol"] == "release"
@@ -1895,7 +1897,8 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
 
 @pytest.mark.filterwarnings("error")                    # no overflow, no gradient of a constant
 def test_a_diverging_run_is_flagged(micro_data, tmp_path):
-    _, history = R.run_training(dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10), micro_data, [], tmp_path, log_every=100)
+    config = dataclasses.replace(MICRO_TRAIN, lr=1.0, steps=10)
+    _, history = R.run_training(config, micro_data, [], tmp_path, log_every=100)
     assert re.fullmatch(r"warning: the loss rose \(mean 1\.\d+ over the first 1 steps, 2\d\.\d+ over the last 1\); "
                         r"PA 0\.0%: the run diverged", R.divergence(history, 0.0))
     assert R.divergence({"train": [[1, 2.0], [2, 3.0], [3, 1.5]]}, 50.0) == ""
@@ -2191,7 +2194,8 @@ def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample()
         rng = onp.random.default_rng(seed)
         shape = {"part_pcs": rng.normal(size=(4, 16, 3)) * 0.2, "geo_part_ids": onp.array([1, 1, 1, 2]),
                  "part_ids": onp.array([1, 1, 1, 2]), "contact_points": onp.zeros((4, 4, 4)),
-                 "part_poses": onp.concatenate([0.02 * rng.normal(size=(4, 3)), random_quat(rng, (4,))], 1), "shape_id": 0}
+                 "part_poses": onp.concatenate([0.02 * rng.normal(size=(4, 3)), random_quat(rng, (4,))], 1),
+                 "shape_id": 0}
         batch = R.make_batch([shape])
         gt = batch["part_poses"]
         poses = onp.stack([gt[:, [1, 2, 0, 3]], gt + onp.r_[0.01 * rng.normal(size=3), [0] * 4]])   # [S, B, P, 7]
@@ -2266,7 +2270,8 @@ def release_batch(seed=34):
     rng = onp.random.default_rng(seed)
     batch = random_batch(rng, RELEASE, [3, 3])
     batch["part_pcs"][:, 1] = batch["part_pcs"][:, 0]
-    batch.update(geo_part_ids=onp.array([[1, 1, 0], [1, 1, 2]]), groups=[(0, onp.array([0, 1])), (1, onp.array([0, 1]))],
+    batch.update(geo_part_ids=onp.array([[1, 1, 0], [1, 1, 2]]),
+                 groups=[(0, onp.array([0, 1])), (1, onp.array([0, 1]))],
                  part_poses=onp.concatenate([0.3 * rng.normal(size=(2, 3, 3)), random_quat(rng, (2, 3))], -1))
     return batch
 
@@ -2298,7 +2303,8 @@ def test_release_shares_f_feat_and_f_concat():
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
     for a, b in zip(config.network(params, batch, z), RELEASE.network(paper, batch, z)):
         onp.testing.assert_allclose(a, b, atol=1e-14)
-    assert onp.abs(RELEASE.network(R.init_params(RELEASE, 0), batch, z)[-1] - RELEASE.network(paper, batch, z)[-1]).max() > 1e-6
+    own = RELEASE.network(R.init_params(RELEASE, 0), batch, z)[-1]
+    assert onp.abs(own - RELEASE.network(paper, batch, z)[-1]).max() > 1e-6
 
 
 def test_release_start_pose_and_instance_label(monkeypatch):
@@ -2410,7 +2416,8 @@ def test_release_losses_matching_shape_loss_and_min_of_batch_means():
     rev_check(lambda p: R.release_shape_chamfer(p, gt, pcs, valid, 20, 3), gt + 0.05 * rng.normal(size=gt.shape))
     config = dataclasses.replace(RELEASE, release=("mon_batch",))
     params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
-    per_sample = [sum(w * l for w, l in zip((1, 10, 1), R.assembly_losses(config.network(params, batch, z[s]), batch, config)))
+    per_sample = [sum(w * l for w, l in
+                      zip((1, 10, 1), R.assembly_losses(config.network(params, batch, z[s]), batch, config)))
                   for s in range(3)]
     onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
     per = onp.array(per_sample)                                   # [S, B]
@@ -2422,7 +2429,8 @@ def test_release_adam_does_not_clip():
     x, g, config = onp.ones(3), onp.array([30.0, -40.0, 0.0]), dataclasses.replace(RELEASE, weight_decay=1.0)
     state = R.adam_init(x)
     unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
-    onp.testing.assert_allclose(dataclasses.replace(config, release=("no_clip",)).optimiser_step(x, g, state)[0], unclipped)
+    no_clip = dataclasses.replace(config, release=("no_clip",))
+    onp.testing.assert_allclose(no_clip.optimiser_step(x, g, state)[0], unclipped)
     assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
 
 
@@ -2456,13 +2464,14 @@ def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
     assert "| table1: RGL-NET vs B-DGL | Lamp | CA |" in report and "| noise: V_E at 64 vs 32 | Chair | V_E |" in report
     assert "| B-LSTM (as released) | Chair |" in report and "0.0131 / 21.77 / 6.8 |" in report   # the paper's B-LSTM
     assert "vs B-LSTM (as released)" not in report                    # the claims read the common-protocol rows
-    noise = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "noise 16", "Chair", 0) / "result.json").read_text())
+    study = R.Study(tmp_path, 2, (0,), "", base)
+    noise = json.loads((R.cell_dir(study, "noise 16", "Chair", 0) / "result.json").read_text())
     assert len(noise["paper"]["kept"]) == len(noise["release"]["kept"]) == 2 and onp.shape(noise["loss"]) == (10, 2)
     assert R.experiment_data(tmp_path, counts)[1] == json.loads(next(tmp_path.glob("data_*/made.json")).read_text())
     assert "| table2: complete vs without attention | Chair | PA | not in the paper |" in report
     assert "| attention, no weight decay: own-class share vs uniform weights at t = 2 | Chair | attention |" in report
     assert "| at 1 steps |" in report and "verdicts changed with training length" in report
-    rgl = json.loads((R.cell_dir(R.Study(tmp_path, 2, (0,), "", base), "RGL-NET", "Chair", 0) / "result.json").read_text())
+    rgl = json.loads((R.cell_dir(study, "RGL-NET", "Chair", 0) / "result.json").read_text())
     assert sorted(rgl["curve"]) == ["1", "2"] and rgl["curve"]["2"]["paper"] == rgl["paper"]
     assert rgl["curve"]["1"]["paper"] != rgl["paper"] and len(rgl["attention"]["1"]["share"]) == 2
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
@@ -2744,7 +2753,8 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     capsys.readouterr()
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: --shape") and "expected one of the" in err and "found 999" in err
+    assert err.count("\n") == 1 and err.startswith("error: --shape")
+    assert "expected one of the" in err and "found 999" in err
     assert R.main(["explain", "--ckpt", str(tmp_path / "none.npz"), "--data-dir", str(data_dir)]) == 2
     assert capsys.readouterr().err == f"error: {tmp_path / 'none.npz'}: file not found\n"
 
@@ -2758,7 +2768,10 @@ def test_forward_trace_records_what_each_equation_made(small_batch):
     valid, (h1, its) = batch["part_valids"], R.traced(params, batch, config, z)
     for t, (s, p) in enumerate(zip(its, params["iters"])):
         onp.testing.assert_allclose(s["e"], R.edge_messages(p["f_edge"], s["v"]), atol=1e-12)            # Eq. 1
-        w = onp.ones(s["e"].shape[:3]) if t == 0 else R.relation_weights(p["f_rel"], R.pose_features(p["f_feat"], s["T"]))
+        if t == 0:
+            w = onp.ones(s["e"].shape[:3])
+        else:
+            w = R.relation_weights(p["f_rel"], R.pose_features(p["f_feat"], s["T"]))
         onp.testing.assert_allclose(s["w"], w, atol=1e-12)                                              # Eq. 3
         onp.testing.assert_allclose(s["m"], R.aggregate_messages(s["e"], s["w"], valid), atol=1e-12)    # Eq. 2
         onp.testing.assert_allclose(s["r"], onp.concatenate([s["v"], s["m"]], -1), atol=1e-12)
@@ -2804,6 +2817,8 @@ def test_relation_attention_matches_a_loop_over_parts(data_dir):
     assert "f_rel has collapsed" not in R.attention_line("untrained", got)             # range about 1e-3
     flat = {t: {**a, "range": [0.5, 0.5]} for t, a in got.items()}
     assert "f_rel has collapsed" in R.attention_line("trained", flat)
+    none = {t: {"range": a["range"]} for t, a in got.items()}    # no part with partners of both kinds: no share
+    assert "t = 1: own-class share: no part has partners of its own class and of another" in R.attention_line("x", none)
 
 def test_attention_shares_by_hand():
     # One chair of 4 parts: legs 0, 1 (class 2), a back (class 1), a seat (class 0); part 4 is padding.

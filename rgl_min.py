@@ -2133,9 +2133,11 @@ def run_cell(job):
     return result
 
 
-def progress(jobs):
-    """A line as each cell ends (a default run takes hours): -> done(job, result) -> result."""
+def progress(jobs, workers):
+    """A line now, and one as each cell ends (a default run takes hours): -> done(job, result) -> result."""
     t0, ended = time.time(), []
+    print(f"experiments: {len(jobs)} training runs, {max(workers, 1)} at a time (a run finished before is reused); "
+          "a line as each ends", flush=True)
 
     def done(job, result):
         ended.append(bool(result.get("reused")))
@@ -2150,7 +2152,7 @@ def progress(jobs):
 def run_cells(jobs, workers):
     """Run the cells, `workers` processes at a time, each with one BLAS thread (two processes of two
     threads on this 2-core machine ran a training step at half the speed); -> results in order."""
-    done = progress(jobs)
+    done = progress(jobs, workers)
     if workers <= 1:
         return [done(j, run_cell(j)) for j in jobs]
     saved = dict(os.environ)

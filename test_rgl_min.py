@@ -2556,7 +2556,9 @@ def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path,
                                again=(1,)).read_text()
     assert sorted(c.name[-5:] for c in (tmp_path / "cells").iterdir()) == ["_s0_2"] * 4 + ["_s1_2"] * 4
     assert "## Replication" in report and "from seeds [1]" in report and "of 6 verdicts agree" in report
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("cell ")]
+    out = capsys.readouterr().out
+    assert "experiments: 8 training runs, 1 at a time (a run finished before is reused); a line as each" in out
+    lines = [line for line in out.splitlines() if line.startswith("cell ")]
     assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "min to go" in lines[-1]
 
 

@@ -2523,7 +2523,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     done = dict(zip(cells, run_cells(list(cells.values()), workers)))
     res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], [], {}
     at_early = {k: {**r, **r["curve"][str(EARLY)]} for k, r in res.items()} if EARLY < steps else None
-    second = [c for e in only for c in SECTIONS[e][0](ex._replace(seeds=again), res)[1]] if again else []  # (redrawn)
+    # the second seed set's claims; the figures these calls draw, the loop below redraws from `seeds`
+    second = [c for e in only for c in SECTIONS[e][0](ex._replace(seeds=again), res)[1]] if again else []
     for e in only:
         t = time.time()
         body, rows = SECTIONS[e][0](ex, res)
@@ -2550,8 +2551,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
             f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
             f"in {workers} processes, {train_time / len(done):.0f} s per run).")
-    again = [replication(claims, second, seeds, again)] if again else []
-    text = "\n\n".join([head, claims_table(claims, early=early)] + again + sections + [tail])
+    replicated = [replication(claims, second, seeds, again)] if again else []
+    text = "\n\n".join([head, claims_table(claims, early=early)] + replicated + sections + [tail])
     atomic_write(root / "REPORT.md", lambda f: f.write(text.encode()))
     return root / "REPORT.md"
 

@@ -2506,7 +2506,7 @@ SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the setting
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
     "recipes": (exp_recipes, *TABLES["recipes"]), "attention": (exp_attention, *TABLES["weight decay"])}
 EXPERIMENTS = tuple(SECTIONS)
-DEFAULT_EXPERIMENTS = ("table1", "table2", "table3", "attention")   # within the hour; the rest with --only
+DEFAULT_EXPERIMENTS = ("table1", "table2", "table3", "attention")   # the claims the paper rests on; the rest: --only
 
 
 def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None, again=()):
@@ -3025,20 +3025,22 @@ def explain_lines(params, batch, config, zs, names):
 
 
 def plot_weights(path, params, shape, config, category, seed=0):
-    """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class."""
+    """Eq. 3's w_ij at t = 1, 2 for one shape as heat maps (row i, column j), parts labelled by class, as Eq. 2
+    uses them: each row's share, n w_ij / sum_j w_ij for n parts (1: uniform), on a log scale."""
     batch = make_batch([shape], max_parts=config.max_parts, dtype=config.dtype)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    ws = [s["w"] for s in traced(params, batch, config, z)[1][1:]]              # t = 1, 2
     labels, plt = [f"{c} {i + 1}" for i, c in enumerate(class_names(category, shape["part_ids"]))], pyplot()
+    ws = [s["w"][0, :len(labels), :len(labels)] for s in traced(params, batch, config, z)[1][1:]]     # t = 1, 2
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
-        im = ax.imshow(w[0], vmin=0, vmax=1, cmap="viridis")
+        im = ax.imshow(len(w) * w / w.sum(-1, keepdims=True), norm=plt.matplotlib.colors.LogNorm(0.1, 10),
+                       cmap="RdBu_r")
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
         flat = "\nflat: f_rel gives every pair the same weight" * bool(w.max() - w.min() < 1e-3)
         ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1)\n{w.min():.3f} to {w.max():.3f}{flat}")
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="w_ij, Eq. 3")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="n w_ij / sum_j w_ij (Eqs. 2-3; 1: uniform)")
     save_figure(fig, path)
 
 

@@ -1452,7 +1452,11 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
         R.plot_weights(tmp_path / "w.png", params, micro_data[0], MICRO_TRAIN, "Chair")
         titles = [ax.get_title() for ax in figs["w.png"].axes[:2]]
         assert all(t.endswith("\nflat: f_rel gives every pair the same weight") == flat for t in titles), titles
-        assert figs["w.png"].axes[-1].get_ylabel() == "w_ij, Eq. 3"                   # the colour bar
+        assert figs["w.png"].axes[-1].get_ylabel() == "n w_ij / sum_j w_ij (Eqs. 2-3; 1: uniform)"   # colour bar
+        shown = [onp.asarray(ax.get_images()[0].get_array()) for ax in figs["w.png"].axes[:2]]
+        n = len(micro_data[0]["part_ids"])
+        assert all(a.shape == (n, n) and onp.allclose(a.mean(-1), 1) for a in shown)      # each row as Eq. 2 weighs it
+        assert all(onp.allclose(a, 1) == flat for a in shown)
 
 
 def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):

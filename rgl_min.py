@@ -2214,7 +2214,7 @@ def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
     ma, mb, lo, hi = paired(a, b, stat)
     lead, lo, hi = (mb - ma, -hi, -lo) if metric == "SCD" else (ma - mb, lo, hi)   # SCD: lower is better
     verdict = words[0] if lo > 0 else words[1] if hi < 0 else words[2]
-    f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.1f}").format
+    f = ("{:.4f}" if metric in ("SCD", "V_E") else "{:.3f}" if metric == "attention" else "{:.1f}").format   # shares
     paper = paper if isinstance(paper, str) else f"{paper[0]} vs {paper[1]}"
     return (verdict, [what, category, metric, paper, f"{f(ma)} vs {f(mb)}", f"{f(lead)} [{f(lo)}, {f(hi)}]", verdict],
             (lead, lo, hi))

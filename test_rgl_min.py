@@ -2542,6 +2542,9 @@ def test_claim_verdicts_and_the_scd_direction():
     assert R.claim_row("x", "Chair", "SCD", (0.1, 0.2), low[:1], high[:1], stat)[0] == "cannot tell"   # one seed
     assert R.claim_row("x", "Chair", "PA", (2, 1), [{"scd": onp.array([0.0, 1.0])}] * 3,
                        [{"scd": onp.array([1.0, 0.0])}] * 3, stat)[0] == "cannot tell"
+    shares = R.claim_row("x", "Chair", "attention", "p", [{"scd": onp.full(5, 0.3125)}] * 2,
+                         [{"scd": onp.full(5, 0.25)}] * 2, stat)[1]
+    assert shares[4] == "0.312 vs 0.250"                                # attention shares keep three decimals
 
 
 def test_replication_counts_agreeing_verdicts_and_intervals_holding_the_other_lead():

@@ -3126,8 +3126,8 @@ def attention_line(name, att):
              for t, a in att.items()]
     flat = all(a["range"][1] - a["range"][0] < 1e-4 for a in att.values())
     return (f"Attention (Eqs. 2-3), {name}: " + "; ".join(per_t)
-            + ("; every w_ij within 1e-4 of the others, so Eq. 2 is a plain mean: f_rel has collapsed" if flat
-               else ""))
+            + ("; every w_ij within 1e-4 of the others, so Eq. 2 is a plain mean: f_rel has collapsed (under the "
+               "release's L2 weight decay; --decoupled-decay keeps it, README)" if flat else ""))
 
 
 def cmd_explain(args):

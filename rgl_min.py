@@ -3033,8 +3033,8 @@ def plot_weights(path, params, shape, config, category, seed=0):
     ws = [s["w"][0, :len(labels), :len(labels)] for s in traced(params, batch, config, z)[1][1:]]     # t = 1, 2
     fig, axes = plt.subplots(1, len(ws), figsize=(5 * len(ws) + 1, 5), squeeze=False, layout="constrained")
     for t, (ax, w) in enumerate(zip(axes[0], ws), 1):
-        im = ax.imshow(len(w) * w / w.sum(-1, keepdims=True), norm=plt.matplotlib.colors.LogNorm(0.1, 10),
-                       cmap="RdBu_r")
+        im = ax.imshow(len(w) * w / w.sum(-1, keepdims=True), cmap="RdBu_r",        # clip: a w_ij of 0 is dark, too
+                       norm=plt.matplotlib.colors.LogNorm(0.1, 10, clip=True))
         ax.set_xticks(range(len(labels)), labels, rotation=90, fontsize=8)
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")

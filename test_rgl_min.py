@@ -408,10 +408,10 @@ def sign_gru():
     return {"gru_fwd": gru, "gru_bwd": gru}, r, valid, h1
 
 
-def assert_walk(out, gru, r, start, order):
-    """out[s, i] is the state after one GRU step per part of shape s, taken in order(n) from start; shape s
-    has n = 4 and 2 valid parts, and out is zero at padding."""
-    for s, n in enumerate([4, 2]):
+def assert_walk(out, gru, r, valid, start, order):
+    """out[s, i] is the state after one GRU step per part of shape s, taken in order(n) from start over its
+    n valid parts; out is zero at padding."""
+    for s, n in enumerate(valid.sum(1).astype(int)):
         h = start[s:s + 1]
         for i in order(n):
             h = R.gru_cell(gru, r[s:s + 1, i], h)
@@ -433,7 +433,7 @@ def test_forward_recursion_gives_every_a_i():
     it, r, valid, h1, _ = encoder_inputs(11)
     a, b = R.progressive_encoder(it, r, valid, h1)
     assert a.shape == b.shape == (2, 4, MICRO.hidden_dim)
-    assert_walk(a, it["gru_fwd"], r, h1, range)             # a_i = h_{i+1} = GRU_fwd(r_i, h_i)
+    assert_walk(a, it["gru_fwd"], r, valid, h1, range)     # a_i = h_{i+1} = GRU_fwd(r_i, h_i)
 
 
 # ---------------------------------------------------------------- Eqs. 6, 8: the backward recursion
@@ -452,7 +452,8 @@ def test_backward_recursion_gives_every_b_i():
     for start in (h1, (h1, gN)):                            # one h_1 = g_N, or one per direction
         a, b = R.progressive_encoder(it, r, valid, start)
         g0 = start if isinstance(start, onp.ndarray) else start[1]
-        assert_walk(b, it["gru_bwd"], r, g0, lambda n: reversed(range(n)))  # b_i = g_{i-1} = GRU_bwd(r_i, g_i)
+        # b_i = g_{i-1} = GRU_bwd(r_i, g_i), from the last valid part down
+        assert_walk(b, it["gru_bwd"], r, valid, g0, lambda n: reversed(range(n)))
     a1, _ = R.progressive_encoder(it, r, valid, h1)
     onp.testing.assert_allclose(a, a1, atol=1e-12)          # the pair's g_N leaves a_i alone
     assert differs(b, R.progressive_encoder(it, r, valid, h1)[1])

@@ -2246,7 +2246,9 @@ def replication(first, second, seeds, again):
     holds = lambda x, y: sum(lo <= lead <= hi for (_, _, (_, lo, hi)), (_, _, (lead, _, _)) in zip(x, y))
     return (f"## Replication\n\nThe claims again, from seeds {list(again)}, a second independent run of every cell: "
             f"{n - len(differ)} of {n} verdicts agree with those of seeds {list(seeds)} "
-            f"({100 * (n - len(differ)) / max(n, 1):.0f} %). The first run's 95 % intervals hold the second's lead for "
+            f"({100 * (n - len(differ)) / max(n, 1):.0f} %: " + ", ".join(
+                f"{sum(a[0] == b[0] == v for a, b in zip(first, second))} {v} both times" for v in
+                VERDICTS) + "). The first run's 95 % intervals hold the second's lead for "
             f"{holds(first, second)} of {n} claims, the second's hold the first's for {holds(second, first)}. "
             + ("Verdicts that differ: " + "; ".join(f"{' / '.join(w)}: {a} then {b}" for w, a, b in differ) + "."
                if differ else "No verdict differs."))

@@ -2554,7 +2554,8 @@ def test_replication_counts_agreeing_verdicts_and_intervals_holding_the_other_le
     first = [("agrees", row("a"), (1.0, 0.5, 1.5)), ("cannot tell", row("b"), (0.2, -0.3, 0.7))]
     second = [("agrees", row("a"), (1.2, 0.4, 2.0)), ("agrees", row("b"), (0.9, 0.1, 1.7))]
     text = R.replication(first, second, (0, 1), (2, 3))
-    assert "1 of 2 verdicts agree with those of seeds [0, 1] (50 %)" in text
+    assert "1 of 2 verdicts agree with those of seeds [0, 1] (50 %: 1 agrees both times, 0 disagrees both times, " \
+           "0 cannot tell both times)" in text
     assert "hold the second's lead for 1 of 2 claims, the second's hold the first's for 2." in text
     assert "b / Chair / PA: cannot tell then agrees" in text and "a / Chair" not in text
 

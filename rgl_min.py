@@ -2243,13 +2243,13 @@ def replication(first, second, seeds, again):
     """How far two independent seed sets' claims (the same rows in the same order) agree: their verdicts, and
     each set's intervals holding the other's lead."""
     n, differ = len(first), [(a[1][:3], a[0], b[0]) for a, b in zip(first, second) if a[0] != b[0]]
+    same = [a[0] for a, b in zip(first, second) if a[0] == b[0]]                  # the verdicts both give
     holds = lambda x, y: sum(lo <= lead <= hi for (_, _, (_, lo, hi)), (_, _, (lead, _, _)) in zip(x, y))
     return (f"## Replication\n\nThe claims again, from seeds {list(again)}, a second independent run of every cell: "
-            f"{n - len(differ)} of {n} verdicts agree with those of seeds {list(seeds)} "
-            f"({100 * (n - len(differ)) / max(n, 1):.0f} %: " + ", ".join(
-                f"{sum(a[0] == b[0] == v for a, b in zip(first, second))} {v} both times" for v in
-                VERDICTS) + "). The first run's 95 % intervals hold the second's lead for "
-            f"{holds(first, second)} of {n} claims, the second's hold the first's for {holds(second, first)}. "
+            f"{len(same)} of {n} verdicts agree with those of seeds {list(seeds)} "
+            f"({100 * len(same) / max(n, 1):.0f} %: " + ", ".join(f"{same.count(v)} {v} both times" for v in VERDICTS)
+            + f"). The first run's 95 % intervals hold the second's lead for {holds(first, second)} of {n} claims, "
+            f"the second's hold the first's for {holds(second, first)}. "
             + ("Verdicts that differ: " + "; ".join(f"{' / '.join(w)}: {a} then {b}" for w, a, b in differ) + "."
                if differ else "No verdict differs."))
 

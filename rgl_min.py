@@ -92,14 +92,13 @@ from scipy.spatial.transform import Rotation
 # ======================================================================================
 
 # ---- Config --------------------------------------------------------------------------
-class DataError(ValueError):
-    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
-
-
 @dataclasses.dataclass(frozen=True)
 class Config:
-    """Every setting of the network; the defaults are the paper's sizes."""
-    n_points: int = 1000                      # points per part, as in the prepared PartNet data
+    """Every setting of a run; the defaults are the paper's sizes, Config.tiny() the CPU preset. The last group is
+    appendix C's (Table 1 baselines, Table 2 variants, the release's reading): with all of it at its default, as
+    here, a run trains the paper's model, the functions of PAPER_MODEL (Part 2)."""
+    n_points: int = 1000                      # N points per part, as in the prepared PartNet data
+    # NOTE: paper: points counted per shape (§4.1); here: N per part, as the prepared data and both releases.
     pointnet_widths: tuple = (64, 64, 64, 128, 1024)  # per-point MLP of the PointNet encoder
     feat_dim: int = 256                       # F: part feature v_i
     hidden_dim: int = 256                     # H: GRU hidden state (each direction)
@@ -114,45 +113,53 @@ class Config:
     w_trans: float = 1.0                      # weight of L_t (Eq. 12), as released
     w_rot: float = 10.0                       # weight of L_r (Eq. 13), as released
     w_shape: float = 1.0                      # weight of L_s (Eq. 15), as released
-    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11); release train.py: 1
+    mon: int = 5                              # N noise samples of the min-of-N loss (Eq. 11)
+    # NOTE: paper: N not given; here: 5, as B-DGL's training (the RGL-NET release's train.py: 1).
     batch_size: int = 16                      # shapes per step, as released
     steps: int = 100000                       # training steps (the release: 1000 epochs)
     lr: float = 1e-3                          # Adam learning rate, as released
     lr_decay: float = 0.9                     # learning rate x lr_decay ...
     decay_every: int = 5000                   # ... every decay_every steps, as released
-    weight_decay: float = 1e-5                # L2 term added to the gradient, as torch's Adam
+    weight_decay: float = 1e-5                # added to the gradient (L2), as torch's Adam in the release ...
+    decoupled_decay: bool = False             # ... or, True, decoupled from Adam's scaling, as AdamW's
     clip_norm: float = 1.0                    # gradient-norm clipping (not in the release)
     match_points: int = 100                   # points per part for matching equivalent parts, as released; 0: none
+    # Appendix C's, which model_of(config) reads to choose a baseline's, a variant's or the release's functions:
+    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
+    variant: tuple = ()                       # Table 2's switches and "no_attention" (VARIANTS' names); () = paper
+    release: tuple = ()                       # the release's reading (RELEASE_SWITCHES' names); () = paper
+    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
 
     def __post_init__(self):
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"Config: weight_decay {self.weight_decay} must be a number >= 0")
 
-    # What a run calls: the paper's. Appendix C's Config, the one users see, overrides them and adds init_network.
-    def network(self, params, batch, z):
-        return forward(params, batch, self, z)
-
-    def noise_shape(self, B, P):
-        """One noise sample: z [B, Z], one per shape (Eq. 4)."""
-        return (B, self.noise_dim)
-
-    def training_batch(self, rng, batch):
-        """A training step's batch (the release adds its dropout masks)."""
-        return batch
-
-    def losses(self, poses, batch, S):
-        """L_t, L_r, L_s of the S x B shapes of batch (S noise samples of B shapes) -> 3 x [S B]."""
-        return assembly_losses(poses, batch, self)
-
-    def optimiser_step(self, x, g, state):
-        return adam_step(x, g, state, self)
+    @classmethod
+    def tiny(cls, **changes):
+        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
+        lr 6e-3 halved every 200 steps: of the recipes tried, the fewest seconds to val PA >= 85 % (README).
+        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
+        small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
+                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
+                     match_points=32, batch_size=8, mon=1, steps=120, lr=6e-3, lr_decay=0.5, decay_every=200)
+        return cls(**{**small, **changes})
 
 
 # ---- Quaternions and poses (scalar first, like the PartNet poses) --------------------
 def quat_normalize(q, eps=1e-12):
-    """q / max(|q|, eps), as torch's F.normalize in the release. [..., 4] -> [..., 4]."""
+    """q / max(|q|, eps), as torch's F.normalize (the release's own: RELEASE_SWITCHES' "quat_eps"). [..., 4]."""
     return q / np.maximum(np.sqrt(np.sum(q * q, axis=-1, keepdims=True)), eps)
+
+
+def quat_mul(q, r):
+    """The Hamilton product q r of quaternions [..., 4] = (w, u): (w1 w2 - u1 . u2, w1 u2 + w2 u1 + u1 x u2), so
+    that R(q r) = R(q) R(r): turning by r, then by q."""
+    w1, u1, w2, u2 = q[..., :1], q[..., 1:], r[..., :1], r[..., 1:]
+    return np.concatenate([w1 * w2 - np.sum(u1 * u2, axis=-1, keepdims=True), w1 * u2 + w2 * u1 + np.cross(u1, u2)],
+                          axis=-1)
 
 
 def rotation_tensor():
@@ -190,6 +197,13 @@ def transform(pose, points):
     return quat_rotate(pose[..., 3:], points) + pose[..., None, :3]
 
 
+def compose_poses(a, b):
+    """The pose T_a T_b, b then a: p -> R(q_a) (R(q_b) p + c_b) + c_a = [R(q_a) c_b + c_a; q_a q_b].
+    a, b [..., 7] -> [..., 7], so that transform(compose_poses(a, b), p) = transform(a, transform(b, p))."""
+    centre = transform(a, b[..., None, :3])[..., 0, :]         # [..., 3]
+    return np.concatenate([centre, quat_mul(a[..., 3:], b[..., 3:])], axis=-1)
+
+
 # ---- Chamfer distance (Eq. 14): the plain one, and neighbours from a k-d tree --------
 def valid_mean(values, mask, axis=-1):
     """Mean of values over `axis` where mask is 1 (0 if none); every loss's mean over valid parts: [B, P] x 2 -> [B]."""
@@ -199,7 +213,7 @@ def valid_mean(values, mask, axis=-1):
 def chamfer_reference(x, y, x_valid=None, y_valid=None):
     """Eq. 14: d_c(S, S*) = sum_x min_y |x - y|^2 + sum_y min_x |x - y|^2, from all pairwise distances.
     x [..., N, 3], y [..., M, 3], masks x_valid [..., N], y_valid [..., M] (1 = real point) -> [...].
-    NOTE: paper: sums over points; here: means, as the release (the 0.01 thresholds of PA and CA assume them).
+    NOTE: paper: sums over points; here: means, as the release (PA's threshold tau_p = 0.01 assumes them).
     Its fast twin `chamfer` below finds the same neighbours with a k-d tree (tested equal)."""
     xv = onp.ones(x.shape[:-1]) if x_valid is None else x_valid
     yv = onp.ones(y.shape[:-1]) if y_valid is None else y_valid
@@ -240,6 +254,11 @@ def relu(x):
     return x * (getval(x) > 0)
 
 
+def tanh(x):
+    """tanh written 2 sigmoid(2 x) - 1: autograd's np.tanh gradient overflows in cosh."""
+    return 2 * expit(2 * x) - 1
+
+
 def linear(p, x):
     """x [..., n_in] @ W [n_in, n_out] + b -> [..., n_out]."""
     return np.matmul(x, p["W"]) + p["b"]
@@ -256,8 +275,8 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-    NOTE: paper: not said; here: no BatchNorm here or in f_edge (the release has it after every layer), so that a
-    shape's prediction never depends on its batch-mates or on padding.
+    NOTE: paper: not stated; release: BatchNorm after every layer here and in f_edge; here: none, so that a shape's
+    prediction never depends on its batch-mates or on padding.
     Fast path: dense_max (appendix F) = max_pool(relu(linear(params[-2], .))) without the [B, P, N, 1024]
     activations (tested equal)."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
@@ -284,13 +303,8 @@ def edge_messages(params, v):
 
 
 # ---- Eqs. 2-3: relation weights w_ij and the attention-weighted message m_i ----------
-def pose_features(params, poses):
-    """Eq. 3 (first half): f_i = f_feat(T_i), pose [B, P, 7] -> [B, P, 128]."""
-    return mlp(params, poses)
-
-
 def relation_weights(params, feats):
-    """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i). feats [B, P, C] -> [B, P, P].
+    """Eq. 3: w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i) [B, P, C] (graph_message) -> [B, P, P].
     NOTE: paper: f_rel([f_i; f_j]), no squashing named; here: a sigmoid, as the release (which feeds [f_j; f_i]).
     At the first iteration there are no poses yet: w(0) = 1 (graph_message)."""
     return expit(pair_mlp(params, feats, last_relu=False)[..., 0])                  # expit = sigmoid
@@ -311,7 +325,7 @@ def graph_message(params, v, pose, valid, t):
     if t == 0:
         w = onp.ones(e.shape[:3], getval(v).dtype)             # w(0) = 1
     else:                                                      # Eq. 3
-        w = relation_weights(params["f_rel"], pose_features(params["f_feat"], pose))
+        w = relation_weights(params["f_rel"], mlp(params["f_feat"], pose))   # f_i = f_feat(T_i)
     return aggregate_messages(e, w, valid), e, w               # Eq. 2
 
 
@@ -334,16 +348,16 @@ def gru_cell(p, x, h):
     return gru_step(p["W_ih"], p["b_ih"], p["W_hh"], p["b_hh"], x, h)
 
 
-def progressive_encoder(params, r, valid, h1):
+def progressive_encoder(params, r, valid, h_1, g_n):
     """Eqs. 5-8: a bidirectional GRU over the parts in order, r_i = [v_i; m_i].
     NOTE: paper: one f_hidden (= f_out) in both directions; here: two GRUs, gru_fwd and gru_bwd, as the release.
         forward,  i = 1 .. n:  a_i = h_{i+1} = GRU_fwd(r_i, h_i)     (Eq. 5, Eq. 7)
         backward, i = n .. 1:  b_i = g_{i-1} = GRU_bwd(r_i, g_i)     (Eq. 6, Eq. 8)
-    both started from h_1 = g_n = h1 (Eq. 4); GRU = gru_cell (f_hidden and f_out are one cell). A padded
+    started from h_1 and g_n (Eq. 4 makes both [z; 0]); GRU = gru_cell (f_hidden and f_out are one cell). A padded
     part leaves the state alone, as PyTorch's packed sequences do: each backward walk starts at its last part n.
-    params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h1 [B, H]
-    (or a pair (h_1, g_n), one per direction) -> a [B, P, H], b [B, P, H] (0 at padding)."""
-    h, g = h1 if isinstance(h1, (tuple, list)) else (h1, h1)
+    params: one iteration's {"gru_fwd", "gru_bwd"}; r [B, P, D], valid [B, P], h_1, g_n [B, H]
+    -> a [B, P, H], b [B, P, H] (0 at padding)."""
+    h, g = h_1, g_n
     fwd, bwd = ({k: v for k, v in params[d].items()} for d in ("gru_fwd", "gru_bwd"))  # (untraced lookups)
     keep = valid[..., None] > 0                                # [B, P, 1]
     B, P, D = r.shape
@@ -362,32 +376,23 @@ def progressive_encoder(params, r, valid, h1):
 # ---- Eqs. 9-10: the new part features and the pose decoder ---------------------------
 def f_concat(params, a, b):
     """Eq. 9: v_i(t+1) = f_concat([a_i; b_i]). [B, P, H] x 2 -> [B, P, F].
-    NOTE: paper: f_concat an MLP (its layers not given); here: one linear layer, as the release."""
+    NOTE: paper: f_concat an MLP; here: one linear layer, as the release."""
     return linear(params, np.concatenate([a, b], axis=-1))     # [B, P, 2H] -> [B, P, F]
 
 
-def pose_decoder(params, v_new, v0, prev_pose, instance_onehot, noise=None):
+def pose_decoder(params, v_new, v0, prev_pose, instance_onehot):
     """Eq. 10: T_i(t+1) = f_pose(v_i(t+1), v_i(0), T_i(t)). Returns poses [B, P, 7].
-    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts]; noise [B, P, Z] only for
-    the variants that feed noise to the decoder (appendix C).
+    v_new, v0 [B, P, F], prev_pose [B, P, 7], instance_onehot [B, P, max_parts].
     NOTE: paper: f_pose(v(t+1), v(0), T(t)); here: also the instance one-hot, as the release."""
-    parts = [v_new, v0, prev_pose, instance_onehot] + ([] if noise is None else [noise])
-    return pose_head(params, np.concatenate(parts, axis=-1))   # [B, P, 2F+7+20(+Z)]
+    return pose_head(params, np.concatenate([v_new, v0, prev_pose, instance_onehot], axis=-1))   # [B, P, 2F+7+20]
 
 
 def pose_head(params, x):
-    """f_pose's layers on its input x [B, P, D] -> poses [B, P, 7].
-    NOTE: paper: f_pose's layers not given; here: the release's (tanh, + (1, 0, 0, 0)), but its quaternion bias
-    initialised like every bias (the release: zero)."""
-    h = relu(linear(params["hidden"], x))
-    return pose_output(linear(params["trans"], h), linear(params["quat"], h))
-
-
-def pose_output(trans, quat):
-    """The pose [tanh(trans); normalise(quat + (1, 0, 0, 0))]: [..., 3], [..., 4] -> [..., 7]."""
-    unit = onp.array([1.0, 0.0, 0.0, 0.0], getval(quat).dtype)
-    tanh = 2 * expit(2 * trans) - 1                            # autograd's np.tanh gradient overflows in cosh
-    return np.concatenate([tanh, quat_normalize(quat + unit)], axis=-1)
+    """f_pose's layers, the release's: x [B, P, D] -> the pose [tanh(trans); normalise(quat + (1, 0, 0, 0))] [B, P, 7].
+    NOTE: paper: not stated; release: the quaternion bias starts at zero; here: initialised like every bias."""
+    h = relu(linear(params["hidden"], x))                     # [B, P, pose_width]
+    quat = linear(params["quat"], h) + onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
+    return np.concatenate([tanh(linear(params["trans"], h)), quat_normalize(quat)], axis=-1)
 
 
 # ---- The forward pass: three iterations of Eqs. 1-10 ---------------------------------
@@ -397,7 +402,7 @@ def iteration(params, v, v0, pose, h1, batch, t):
     relation-weight figures read it). params: this iteration's weights; v, v0 [B, P, F]; pose [B, P, 7]; h1 [B, H]."""
     m, e, w = graph_message(params, v, pose, batch["part_valids"], t)      # Eqs. 1-3
     r = np.concatenate([v, m], axis=-1)                                    # r_i = [v_i; m_i]  [B, P, 2F]
-    a, b = progressive_encoder(params, r, batch["part_valids"], h1)        # Eqs. 4-8
+    a, b = progressive_encoder(params, r, batch["part_valids"], h1, h1)    # Eqs. 5-8 from h_1 = g_n (Eq. 4)
     v_new = f_concat(params["f_concat"], a, b)                             # Eq. 9
     pose_new = pose_decoder(params["f_pose"], v_new, v0, pose, batch["instance_onehot"])   # Eq. 10
     return v_new, pose_new, {"e": e, "w": w, "m": m, "r": r, "a": a, "b": b}
@@ -406,10 +411,10 @@ def iteration(params, v, v0, pose, h1, batch, t):
 def forward(params, batch, config, z, trace=None):
     """RGL-NET: part points -> the poses T(1), T(2), T(3), a list of n_iters arrays [B, P, 7]. batch: "part_pcs"
     [B, P, N, 3], "part_valids" [B, P], "instance_onehot" [B, P, max_parts]; z [B, Z] noise. A list `trace` receives
-    each iteration's v, T, what iteration made, "v_new" and "T_new". A run calls config.network (appendix C)."""
+    each iteration's v, T, what iteration made, "v_new" and "T_new"."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])                  # v(0) [B, P, F]
     h1 = initial_hidden(z, config.hidden_dim)                              # Eq. 4
-    # NOTE: paper: not said whether z is drawn again; here: once per shape, reused by every iteration, as the release.
+    # z is drawn once per shape and reused by every iteration, as the release (the paper does not say).
     v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []    # T(0) = identity
     for t, p in enumerate(params["iters"]):                               # each iteration's own weights
         v_new, pose_new, made = iteration(p, v, v0, pose, h1, batch, t)
@@ -424,7 +429,7 @@ def forward(params, batch, config, z, trace=None):
 # PART 2  TRAINING (§4.2)
 # ======================================================================================
 
-# ---- Losses (Eqs. 11-13, 15): each returns [B]; matching of equivalent parts ---------
+# ---- Losses (Eqs. 12, 13, 15): each returns [B]; matching of equivalent parts --------
 def translation_loss(pred, gt, valid):
     """Eq. 12: L_t = |c_i - c*_i|^2 over valid parts. [B, P, 7] x 2, [B, P] -> [B].
     NOTE: paper: a sum over parts; here: the mean over valid parts, as the release."""
@@ -450,8 +455,7 @@ def shape_loss(pred, gt, part_pcs, valid):
 def match_equivalent_parts(pred, gt, batch, n_points):
     """Within each group of equivalent parts, pair predictions with ground truths by the Hungarian algorithm on the
     placed parts' Chamfer (n_points points each, no gradient) -> gt reordered [B, P, 7]; n_points = 0: none (B-LSTM).
-    NOTE: paper: not said how equivalent parts meet the losses; here: the release's matching, on the first
-    n_points points (the release: 100 random ones)."""
+    NOTE: paper: not stated; release: the same matching on 100 random points; here: on the first n_points."""
     groups = batch["groups"]
     if not groups or not n_points:
         return gt
@@ -467,9 +471,9 @@ def match_equivalent_parts(pred, gt, batch, n_points):
     return matched
 
 
-def assembly_losses(poses, batch, config):
-    """L_t, L_r, L_s of each iteration after matching, summed over the iterations -> 3 x [B].
-    NOTE: paper: not said; here: summed over the iterations, as the release."""
+def assembly_losses(poses, batch, config, S=1):
+    """L_t, L_r, L_s of each iteration after matching, summed over the iterations (as the release; the paper does
+    not say) -> 3 x [B]. poses: forward's list [B, P, 7]; S: the noise samples in B (unused: each shape's own)."""
     gt, pcs, valid = batch["part_poses"], batch["part_pcs"], batch["part_valids"]
     total = [0.0, 0.0, 0.0]
     for pred in poses:
@@ -518,20 +522,34 @@ def tile_batch(batch, n):
     return tiled
 
 
-def sample_noise(rng, config, n_samples, batch):
-    """z [S, B, Z] ~ N(0, 1) in the config's dtype (config.noise_shape: a baseline's or variant's own)."""
-    return rng.normal(size=(n_samples,) + config.noise_shape(*batch["part_pcs"].shape[:2])).astype(config.dtype)
+# ---- What a run calls: the paper's functions -----------------------------------------
+class Model(typing.NamedTuple):
+    """The functions a run calls, the paper's by default (PAPER_MODEL). Appendix C's model_of(config) chooses a
+    baseline's, a Table 2 variant's or the release's once for a run, and the run passes them in."""
+    network: typing.Callable = forward              # (params, batch, config, z) -> [T(1), ..., T(n_iters)]
+    noise_shape: typing.Callable = lambda config, B, P: (B, config.noise_dim)   # z [B, Z]: one per shape (Eq. 4)
+    losses: typing.Callable = assembly_losses       # (poses, batch, config, S) -> L_t, L_r, L_s, each [S B]
+    training_batch: typing.Callable = lambda rng, config, batch: batch   # a step's batch: as drawn (release: + dropout)
 
 
-def mon_loss(params, batch, config, z, log=None):
+PAPER_MODEL = Model()
+
+
+# ---- Eq. 11 and one training step ----------------------------------------------------
+def sample_noise(rng, config, n_samples, batch, model=PAPER_MODEL):
+    """z [S, B, Z] ~ N(0, 1) in the config's dtype (model.noise_shape: a baseline's or variant's own)."""
+    return rng.normal(size=(n_samples,) + model.noise_shape(config, *batch["part_pcs"].shape[:2])).astype(config.dtype)
+
+
+def mon_loss(params, batch, config, z, log=None, model=PAPER_MODEL):
     """Eq. 11: min-of-N loss. z [S, B, Z] holds S noise samples (run as one batch of S x B); per shape,
-    the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B.
-    NOTE: paper: no loss weights given; here: 1, 10, 1, as the release (whose minimum is of batch means).
+    the minimum over samples of w_t L_t + w_r L_r + w_s L_s (summed over iterations); mean over B. The loss weights
+    are the release's 1, 10, 1 (the paper gives none); its minimum is of batch means (here: switch "mon_batch").
     A dict `log` receives the three terms of the chosen samples (batch means, no gradient)."""
     S, B = z.shape[:2]
     tiled = tile_batch(batch, S)
-    poses = config.network(params, tiled, np.reshape(z, (S * B,) + z.shape[2:]))       # [S B, P, 7] each
-    lt, lr, ls = config.losses(poses, tiled, S)                                         # [S B] each
+    poses = model.network(params, tiled, config, np.reshape(z, (S * B,) + z.shape[2:]))   # [S B, P, 7] each
+    lt, lr, ls = model.losses(poses, tiled, config, S)                                     # [S B] each
     total = np.reshape(config.w_trans * lt + config.w_rot * lr + config.w_shape * ls, (S, B))
     if log is not None:
         best = onp.argmin(getval(total), axis=0) * B + onp.arange(B)
@@ -539,117 +557,85 @@ def mon_loss(params, batch, config, z, log=None):
     return np.mean(np.min(total, axis=0))
 
 
-# ---- One training step, and the training loop ----------------------------------------
-def adam_step(x, g, state, config):
-    """One Adam step (torch's Adam with L2 weight decay, as released), with gradient-norm
-    clipping and lr x lr_decay every decay_every steps. x, g flat [D]; state dict m, v, step.
-    NOTE: paper: no clipping; here: the gradient's norm clipped to clip_norm (the release has none)."""
-    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
-    g = g + config.weight_decay * x                            # then L2, as torch's Adam adds it
-    t = state["step"] + 1
-    m = 0.9 * state["m"] + 0.1 * g
-    v = 0.999 * state["v"] + 0.001 * g * g
-    lr = config.lr * config.lr_decay ** (state["step"] // config.decay_every)
-    x = x - lr * (m / (1 - 0.9 ** t)) / (onp.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
-    return x, {"m": m, "v": v, "step": t}
-
-
-def train_step(flat, unflatten, opt, batch, z, config):
+def train_step(flat, unflatten, opt, batch, z, config, optimiser_step, model=PAPER_MODEL):
     """One step of §4.2: the min-of-N loss (Eq. 11) for the noise z [S, B, Z], its gradient on flat [D] (through
-    flatten's unflatten, appendix F), one Adam step -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite
-    loss or gradient raises FloatingPointError naming which, with flat and opt left as they were."""
+    flatten's unflatten, appendix F), optimiser_step(flat, gradient, opt, config) -> (flat, opt) (appendix A's
+    adam_step) -> (flat, opt, loss, log of L_t / L_r / L_s). A non-finite loss or gradient raises
+    FloatingPointError naming which, with flat and opt left as they were."""
     log = {}
     try:
-        loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log))(flat)
+        loss, g = value_and_grad(lambda x: mon_loss(unflatten(x), batch, config, z, log, model))(flat)
     except FloatingPointError:                                 # NaN poses reach the k-d tree
         loss, g = onp.nan, flat
     if not (onp.isfinite(loss) and onp.isfinite(g).all()):
         what = "gradient" if onp.isfinite(loss) else "loss"
         raise FloatingPointError(f"the {what} went non-finite (loss {loss:.4g})")
-    flat, opt = config.optimiser_step(flat, g, opt)
+    flat, opt = optimiser_step(flat, g, opt, config)
     return flat, opt, float(loss), log
 
 
-def train(config, train_shapes, val_shapes, state, seed=0, order=None, after_step=None, log_every=10,
-          val_every=100):
+# ---- The training loop ---------------------------------------------------------------
+def train(config, train_shapes, state, optimiser_step, seed=0, order=None, after_step=None, model=PAPER_MODEL):
     """The training loop of §4.2 up to config.steps, from state {"flat", "unflatten", "opt", "history"} (updated in
-    place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one train_step; the validation after
-    step s runs before step s + 1. order(shapes, seed) puts each shape's parts in the order the GRU walks (None: as
-    stored). after_step(state) after every step (run_training, appendix A: checkpoints, resume, signals, rollback)."""
-    opt, history = state["opt"], state["history"]
-    start, t0 = opt["step"], time.time()
-    while True:
-        step, rng = opt["step"], onp.random.default_rng([seed, opt["step"]])
-        if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
-                row[0] != step for row in history["val"]):
-            history["val"].append(validate(state["unflatten"](state["flat"]), val_shapes, config, [seed, step]))
-        if step >= config.steps:
-            return state
+    place). Step s: a batch of train_shapes and noise from default_rng([seed, s]), one train_step, after_step(state)
+    (run_training, appendix A, which calls this: validation, progress lines, checkpoints, resume, signals, rollback).
+    NOTE: paper: the GRU walks the parts top-down; here: in the order given, order(shapes, seed) (None: as stored)."""
+    history = state["history"]
+    while state["opt"]["step"] < config.steps:
+        step = state["opt"]["step"]
+        rng = onp.random.default_rng([seed, step])
         pick = rng.choice(len(train_shapes), min(config.batch_size, len(train_shapes)), replace=False)
         shapes = [train_shapes[k] for k in pick]
         batch = make_batch(order(shapes, seed + step) if order else shapes, config.max_parts, config.dtype)
-        z = sample_noise(rng, config, config.mon, batch)
-        batch = config.training_batch(rng, batch)
-        state["flat"], opt, loss, log = train_step(state["flat"], state["unflatten"], opt, batch, z, config)
-        state["opt"] = opt
+        z = sample_noise(rng, config, config.mon, batch, model)
+        batch = model.training_batch(rng, config, batch)
+        state["flat"], state["opt"], loss, log = train_step(state["flat"], state["unflatten"], state["opt"], batch,
+                                                            z, config, optimiser_step, model)
         history["train"].append([step + 1, loss, log["L_t"], log["L_r"], log["L_s"]])
         if after_step:
             after_step(state)
-        if (step + 1) % log_every == 0 or step + 1 == config.steps:
-            rate = (step + 1 - start) / (time.time() - t0)
-            print(f"step {step + 1:5d}  loss {loss:.4f}  L_t {log['L_t']:.4f}  L_r {log['L_r']:.4f}"
-                  f"  L_s {log['L_s']:.4f}  {rate:.3g} steps/s  {(config.steps - step - 1) / rate:.0f} s left")
-
-
-def validate(params, shapes, config, seed):
-    """A short validation line: the loss and PA / CA / SCD of one sample per val shape."""
-    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
-    loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
-    m = evaluate(params, shapes, config, samples=1, seed=seed)["single"]
-    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD (shape Chamfer distance) {m['SCD']:.4f}")
-    return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
+    return state
 
 
 # ======================================================================================
-# PART 3  EVALUATION (§4.3)
-# Never differentiated. Per-shape values, and counts where the release pools them.
+# PART 3  EVALUATION (§4.3, and Eq. 18 of §4.7)
+# Never differentiated. Per-shape values; appendix C's RELEASE_PROTOCOL scores as B-DGL's test code.
 # ======================================================================================
 
-# ---- Eq. 16 part accuracy, Eq. 17 connectivity accuracy, SCD, Eq. 18 variability -----
-def placed_part_chamfer(pred, gt, part_pcs):
-    """Chamfer between each part placed by pred and by gt: [B, P, 7] x 2, [B, P, N, 3] -> [B, P]."""
-    return chamfer(transform(pred, part_pcs), transform(gt, part_pcs))
-
-
+# ---- Eq. 16 part accuracy, Eq. 17 connectivity accuracy, rotation error, Eq. 18 -------
 def part_correct(pred, gt, part_pcs, valid, tau=0.01):
-    """Which parts Eq. 16 counts: 1 where chamfer(T_i(P_i), T*_i(P_i)) < tau, at valid parts. -> [B, P]."""
-    return (placed_part_chamfer(pred, gt, part_pcs) < tau) * valid
+    """Which parts Eq. 16 counts: 1 where d_c(T_i(P_i), T*_i(P_i)) < tau, at valid parts. -> [B, P]."""
+    return (chamfer(transform(pred, part_pcs), transform(gt, part_pcs)) < tau) * valid
 
 
-def part_accuracy(pred, gt, part_pcs, valid, tau=0.01):
-    """Eq. 16: PA, the fraction of a shape's parts placed within tau (mean-form Chamfer). -> [B]."""
-    return valid_mean(part_correct(pred, gt, part_pcs, valid, tau), valid)
+def part_accuracy(right, parts):
+    """Eq. 16: PA = (1/N) sum_i 1[d_c(T_i(P_i), T*_i(P_i)) < tau_p] of each shape, from its right [...] parts
+    (part_correct, summed) of parts [...] -> [...]."""
+    return right / parts
 
 
-def contact_counts(pred, contact_points, valid, tau=0.01, mirrors=None):
-    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged pair (i, j) is kept when |T_i(c_ij) -
-    T_j(c_ji)|^2 < tau; contact_points [B, P, P, 4] = (flag, c_ij in part i's frame); both orders count.
-    mirrors [M, 3]: sign flips of each contact point, the minimum over the M x M pairs counts."""
-    mirrors = onp.ones((1, 3)) if mirrors is None else mirrors
-    pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]
-    B, P, _, M, _ = pts.shape
-    placed = transform(pred, pts.reshape(B, P, P * M, 3)).reshape(B, P, P, M, 3)  # T_i(c_ij)
-    other = onp.swapaxes(placed, 1, 2)                          # [b, i, j] = T_j(c_ji)
-    d = ((placed[:, :, :, :, None] - other[:, :, :, None, :]) ** 2).sum(-1)  # [B, P, P, M, M]
+def contact_counts(pred, contact_points, valid, tau=0.01):
+    """The contacts of Eq. 17: (kept [B], pairs [B]). A flagged pair (i, j) is kept when |T_i(c_ij) - T_j(c_ji)|^2
+    < tau; contact_points [B, P, P, 4] = (flag, c_ij in part i's frame); both orders count."""
+    placed = transform(pred, contact_points[..., 1:])          # [B, P(i), P(j), 3]: T_i(c_ij), j as the points
+    gap = ((placed - onp.swapaxes(placed, 1, 2)) ** 2).sum(-1)  # [b, i, j]: |T_i(c_ij) - T_j(c_ji)|^2
     pairs = (contact_points[..., 0] > 0) * valid[:, :, None] * valid[:, None, :]
-    kept = (d.min(axis=(3, 4)) < tau) * pairs
-    return kept.sum((1, 2)), pairs.sum((1, 2))
+    return ((gap < tau) * pairs).sum((1, 2)), pairs.sum((1, 2))
 
 
-def connectivity_accuracy(pred, contact_points, valid, tau=0.01):
-    """Eq. 17: CA, the fraction of a shape's contact pairs kept (0 without contacts). -> [B]."""
-    kept, pairs = contact_counts(pred, contact_points, valid, tau)
-    return kept / onp.maximum(pairs, 1)
+def connectivity_accuracy(kept, pairs):
+    """Eq. 17: CA = (1/|C|) sum_(i,j) 1[|T_i(c_ij) - T_j(c_ji)|^2 < tau_c] of each shape, from its kept [...] contact
+    pairs (contact_counts) of pairs [...] -> [...]; NaN for a shape without contact pairs.
+    NOTE: paper: 1/|C| undefined for |C| = 0; here: such a shape has no CA and is left out of CA's mean."""
+    return onp.where(pairs > 0, kept / onp.maximum(pairs, 1), onp.nan)
+
+
+def rotation_error(pred, gt):
+    """Each part's rotation error in degrees, the angle of the rotation (w, u) = q*_i^-1 q_i from the ground truth to
+    the prediction, 2 atan2(|u|, |w|) (= 2 arccos |w| for unit q, exact near 0; q and -q turn alike): [B, P, 7] x 2
+    -> [B, P]. (A symmetric part turned half a turn counts 180 degrees here, though its points sit right.)"""
+    turn = quat_mul(gt[..., 3:] * onp.array([1, -1, -1, -1]), pred[..., 3:])       # q*^-1 = the conjugate of q*
+    return onp.degrees(2 * onp.arctan2(onp.linalg.norm(turn[..., 1:], axis=-1), onp.abs(turn[..., 0])))
 
 
 def variability(values):
@@ -658,11 +644,11 @@ def variability(values):
     return values.max(0) - values.min(0)
 
 
-# ---- Best of E samples per shape -----------------------------------------------------
-def predict_samples(params, batch, config, z):
+# ---- The best of E samples per shape, and the evaluation of a split ------------------
+def predict_samples(params, batch, config, z, model=PAPER_MODEL):
     """Final poses for S noise samples at once: z [S, B, Z] -> [S, B, P, 7]."""
     S, B = z.shape[:2]
-    poses = config.network(params, tile_batch(batch, S), z.reshape((S * B,) + z.shape[2:]))[-1]
+    poses = model.network(params, tile_batch(batch, S), config, z.reshape((S * B,) + z.shape[2:]))[-1]
     return poses.reshape((S, B) + poses.shape[1:])
 
 
@@ -670,37 +656,8 @@ def matched_truth(poses, batch, config):
     """The ground truth with equivalent parts matched to each sample's prediction: [S, B, P, 7] -> [S B, P, 7].
     NOTE: paper: PA and SCD of the prediction as it is; here: equivalent parts matched first, as the release's test."""
     tiled = tile_batch(batch, len(poses))
-    flat = poses.reshape((-1,) + poses.shape[2:])                # [S B, P, 7]
-    return match_equivalent_parts(flat, tiled["part_poses"], tiled, config.match_points)
-
-
-def sample_metrics(poses, batch, protocol, config):
-    """Per-sample, per-shape metric parts: poses [S, B, P, 7] -> dict of [S, B] arrays, scored as
-    SCORING[protocol] says (CA uses the predictions alone)."""
-    S, score = len(poses), SCORING[protocol]
-    tiled = tile_batch(batch, S)
-    flat = poses.reshape((-1,) + poses.shape[2:])
-    pcs, valid = tiled["part_pcs"], tiled["part_valids"]
-    gt = score["truth"](poses, batch, config)
-    scd = score["scd"](flat, gt, pcs, valid, config)
-    right, parts = part_correct(flat, gt, pcs, valid).sum(1), valid.sum(1)
-    kept, pairs = score["contacts"](flat, tiled["contact_points"], valid)
-    return {k: v.reshape(S, -1) for k, v in dict(scd=scd, right=right, parts=parts, kept=kept, pairs=pairs).items()}
-
-
-def summarise(m, protocol):
-    """Table figures from per-shape arrays [B]: SCD (the mean; weighted where the protocol's batches weigh the
-    shapes), PA (Eq. 16) and CA (Eq. 17) per shape and pooled, SCORING[protocol]["pooled"] saying which it reports.
-    CA per shape is the mean over the shapes that have contact pairs (Eq. 17 is undefined without)."""
-    has = m["pairs"] > 0
-    pa = 100 * float(onp.mean(m["right"] / m["parts"]))
-    ca = 100 * float(onp.mean(m["kept"][has] / m["pairs"][has])) if has.any() else 0.0
-    pooled = {"PA": 100 * float(m["right"].sum() / m["parts"].sum()),
-              "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1))}
-    weight = m.get("scd_weight", onp.full(len(m["scd"]), 1 / len(m["scd"])))
-    return {"SCD": float(onp.sum(m["scd"] * weight)), **(pooled if SCORING[protocol]["pooled"] else dict(PA=pa, CA=ca)),
-            "PA_per_shape": pa, "CA_per_shape": ca, "PA_pooled": pooled["PA"], "CA_pooled": pooled["CA"],
-            "shapes": len(m["scd"])}
+    return match_equivalent_parts(poses.reshape((-1,) + poses.shape[2:]), tiled["part_poses"], tiled,
+                                  config.match_points)
 
 
 def closest_sample(m, batch_size=None):
@@ -710,40 +667,65 @@ def closest_sample(m, batch_size=None):
     return {key: onp.take_along_axis(v, k, axis=0)[0] for key, v in m.items()}
 
 
-def best_of(m, protocol, batch_size):
-    """Best of the S samples per shape, as SCORING[protocol]["best"] chooses it: [S, B] arrays -> [B] arrays."""
-    return SCORING[protocol]["best"](m, batch_size)
+def summarise(m):
+    """The figures of per-shape arrays [B]: SCD, PA (Eq. 16) and CA (Eq. 17) as means over the shapes (CA's over those
+    with contact pairs), and the rotation error, the mean over the parts of a shape, then over the shapes."""
+    return {"SCD": float(onp.mean(m["scd"])), "PA": 100 * float(onp.mean(part_accuracy(m["right"], m["parts"]))),
+            "CA": 100 * float(onp.nanmean(connectivity_accuracy(m["kept"], m["pairs"]))) if m["pairs"].any()
+            else onp.nan, "rotation_error": float(onp.mean(m["rot"] / m["parts"])), "shapes": len(m["scd"])}
 
 
-def evaluate(params, shapes, config, samples=10, protocol="paper", seed=0, batch_size=None, predict=None):
-    """SCD, PA, CA over `shapes`: "best" of `samples` noise samples per shape, and "single" (the first);
-    predict(batch) -> [B, P, 7] replaces the network (one sample). Batches of batch_size (default: the
-    protocol's), as SCORING[protocol]["batches"] groups the shapes."""
-    batch_size = batch_size or SCORING[protocol]["batch_size"]
-    groups, per_shape = SCORING[protocol]["batches"](shapes, batch_size)
-    if not sum(map(len, groups)):
-        raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
+def in_batches(shapes, batch_size):
+    """The shapes' positions in consecutive batches of batch_size, and no per-shape field."""
+    return [onp.arange(len(shapes))[k:k + batch_size] for k in range(0, len(shapes), batch_size)], {}
+
+
+class Protocol(typing.NamedTuple):
+    """How evaluate scores a split; §4.3's by default (PAPER_PROTOCOL), appendix C's RELEASE_PROTOCOL the release's."""
+    name: str = "paper"
+    batch_size: int = 16
+    batches: typing.Callable = in_batches         # (shapes, batch_size) -> (positions per batch, per-shape fields)
+    truth: typing.Callable = matched_truth        # (poses [S, B, P, 7], batch, config) -> ground truth [S B, P, 7]
+    scd: typing.Callable = shape_loss             # SCD = d_c(S, S*) as L_s (Eq. 15): (pred, gt, pcs, valid) -> [B]
+    contacts: typing.Callable = contact_counts    # (pred, contact_points, valid) -> (kept [B], pairs [B])
+    best: typing.Callable = closest_sample        # (sample_metrics' [S, B] arrays, batch_size) -> [B] arrays
+    summarise: typing.Callable = summarise        # ([B] arrays) -> the figures
+
+
+PAPER_PROTOCOL = Protocol()
+
+
+def sample_metrics(poses, batch, config, protocol=PAPER_PROTOCOL):
+    """Per-sample, per-shape metric parts of poses [S, B, P, 7] -> dict of [S, B] arrays: scd; right and parts
+    (Eq. 16); kept and pairs (Eq. 17); rot, the rotation errors summed over the parts."""
+    tiled = tile_batch(batch, len(poses))
+    flat, pcs, valid = poses.reshape((-1,) + poses.shape[2:]), tiled["part_pcs"], tiled["part_valids"]
+    gt = protocol.truth(poses, batch, config)
+    kept, pairs = protocol.contacts(flat, tiled["contact_points"], valid)
+    m = {"scd": protocol.scd(flat, gt, pcs, valid), "right": part_correct(flat, gt, pcs, valid).sum(1),
+         "parts": valid.sum(1), "kept": kept, "pairs": pairs, "rot": (rotation_error(flat, gt) * valid).sum(1)}
+    return {k: v.reshape(len(poses), -1) for k, v in m.items()}
+
+
+def evaluate(params, shapes, config, samples=10, protocol=PAPER_PROTOCOL, seed=0, batch_size=None, predict=None,
+             model=PAPER_MODEL):
+    """SCD, PA, CA and the rotation error of `shapes`: "best" of E = `samples` noise samples per shape, as
+    protocol.best chooses, and "single" (the first sample). predict(batch) -> [B, P, 7] replaces the network (one
+    sample). Batches of batch_size (default: the protocol's), as protocol.batches groups the shapes.
+    NOTE: paper: E not given; here: E = 10, as B-DGL's test code."""
+    batch_size = batch_size or protocol.batch_size
+    groups, per_shape = protocol.batches(shapes, batch_size)
     rng, parts = onp.random.default_rng(seed), []
     for g in filter(len, groups):
         batch = make_batch([shapes[k] for k in g], max_parts=config.max_parts, dtype=config.dtype)
-        poses = (predict_samples(params, batch, config, sample_noise(rng, config, samples, batch)) if predict is None
-                 else predict(batch)[None])
-        parts.append(sample_metrics(poses, batch, protocol, config))
+        poses = (predict_samples(params, batch, config, sample_noise(rng, config, samples, batch, model), model)
+                 if predict is None else predict(batch)[None])
+        parts.append(sample_metrics(poses, batch, config, protocol))
     m = {k: onp.concatenate([p[k] for p in parts], axis=1) for k in parts[0]}
     m.update({k: onp.tile(v, (len(m["scd"]), 1)) for k, v in per_shape.items()})   # [S, B], as every field
-    return {"best": summarise(best_of(m, protocol, batch_size), protocol),
-            "single": summarise({k: v[0] for k, v in m.items()}, protocol),
-            "samples": len(m["scd"]), "shapes": m["scd"].shape[1], "of_shapes": len(shapes),
-            "batch_size": batch_size, "protocol": protocol}
-
-
-# How evaluate scores, by protocol: the paper's here (Eqs. 16, 17, SCD = d_c, the best of E per shape);
-# appendix C adds the release's test code, SCORING["release"].
-SCORING = {"paper": {"batch_size": 16, "pooled": False, "truth": matched_truth, "contacts": contact_counts,
-                     "batches": lambda shapes, size: ([onp.arange(len(shapes))[k:k + size]
-                                                       for k in range(0, len(shapes), size)], {}),
-                     "scd": lambda pred, gt, pcs, valid, config: shape_loss(pred, gt, pcs, valid),
-                     "best": closest_sample}}
+    return {"best": protocol.summarise(protocol.best(m, batch_size)), "single": protocol.summarise(
+            {k: v[0] for k, v in m.items()}), "samples": len(m["scd"]), "shapes": m["scd"].shape[1],
+            "of_shapes": len(shapes), "batch_size": batch_size, "protocol": protocol.name}
 
 
 # ======================================================================================
@@ -798,10 +780,10 @@ def init_pose_head(rng, n_in, c):
 
 def init_params(config, seed=0):
     """All weights in one nested dict: {"pointnet": [...], "iters": [iteration 0, 1, 2]} for RGL-NET
-    (config.init_network, appendix C: the weights after the PointNet's, a baseline's or the release's own)."""
+    (init_network, appendix C: the weights after the PointNet's, a baseline's or the release's own)."""
     rng, c = onp.random.default_rng(seed), config
     params = {"pointnet": init_mlp(rng, (3,) + c.pointnet_widths + (c.feat_dim,), c.dtype)}
-    return {**params, **config.init_network(rng)}
+    return {**params, **init_network(config, rng)}
 
 
 def adam_init(flat):
@@ -809,7 +791,26 @@ def adam_init(flat):
     return {"m": onp.zeros_like(flat), "v": onp.zeros_like(flat), "step": 0}
 
 
+def adam_step(x, g, state, config):
+    """One Adam step, train's optimiser_step: weight decay (L2 added to the gradient as torch's Adam, as released, or
+    decoupled as AdamW's), gradient-norm clipping, lr x lr_decay every decay_every steps. x, g flat [D]; state: m, v,
+    step. NOTE: paper: not stated; release: no clipping; here: the gradient's norm clipped to clip_norm."""
+    g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
+    g = g + config.weight_decay * x * (not config.decoupled_decay)      # then L2, as torch's Adam adds it
+    t = state["step"] + 1
+    m = 0.9 * state["m"] + 0.1 * g
+    v = 0.999 * state["v"] + 0.001 * g * g
+    lr = config.lr * config.lr_decay ** (state["step"] // config.decay_every)
+    decay = lr * config.weight_decay * x * config.decoupled_decay              # AdamW: x -= lr wd x
+    x = x - lr * (m / (1 - 0.9 ** t)) / (onp.sqrt(v / (1 - 0.999 ** t)) + 1e-8) - decay
+    return x, {"m": m, "v": v, "step": t}
+
+
 # ---- Data files ----------------------------------------------------------------------
+class DataError(ValueError):
+    """Bad input (a file, a flag); the message names it, what was expected and what was found."""
+
+
 NUMERIC = "biuf"        # the dtype kinds a shape file's arrays may have
 
 
@@ -1217,28 +1218,41 @@ def start_run(out_dir, config, run, resume):
 
 def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="stored", resume=False,
                  on_step=None, log_every=10, val_every=100, save_every=None, category=None):
-    """train (Part 2) with its plumbing: writes out_dir/checkpoint.npz (and history) every save_every steps
-    (default a tenth of the run) and at the end, recording the run's seed, order and category; resume continues
-    out_dir's checkpoint. Every draw of step s comes from its seed and s, so an interrupted (Ctrl-C, SIGTERM) and
-    resumed run ends as one that was not; an interrupted validation is redone. A non-finite step leaves the
-    checkpoint of the step before the update that led to it. on_step(step, state) after each step.
-    -> (params, history)"""
+    """train (Part 2) with the functions model_of(config) and optimiser_of(config) choose, and its plumbing: a
+    validation line every val_every steps (before the next step); a progress line every log_every steps;
+    out_dir/checkpoint.npz (and history) every save_every steps (default a tenth of the run) and at the end, recording
+    the run's seed, order and category; resume continues out_dir's checkpoint. Every draw of step s comes from its
+    seed and s, so an interrupted (Ctrl-C, SIGTERM) and resumed run ends as one that was not; an interrupted
+    validation is redone. A non-finite step leaves the checkpoint of the step before the update that led to it.
+    on_step(step, state) after each step. -> (params, history)"""
     run, save_every = {"seed": seed, "order": order, "category": category}, save_every or max(1, config.steps // 10)
     ckpt, flat, unflatten, opt, history = start_run(out_dir, config, run, resume)
-    state = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}
-    kept = [(flat, opt)] * 2                                   # the states before and after the last update
+    state, model = {"flat": flat, "unflatten": unflatten, "opt": opt, "history": history}, model_of(config)
+    kept, start, t0 = [(flat, opt)] * 2, opt["step"], time.time()   # the states before and after the last update
     save = lambda flat, opt: save_checkpoint(ckpt, flat, opt, run, config, history)
 
+    def validation(step):
+        if val_shapes and step and (step % val_every == 0 or step == config.steps) and all(
+                row[0] != step for row in history["val"]):
+            history["val"].append(validate(unflatten(state["flat"]), val_shapes, config, [seed, step], model))
+
     def after_step(state):
+        step, (loss, lt, lr, ls) = state["opt"]["step"], history["train"][-1][1:]
         kept[:] = [kept[1], (state["flat"], state["opt"])]
-        if state["opt"]["step"] % save_every == 0:
+        if step % save_every == 0:
             save(*kept[1])
         if on_step:
-            on_step(state["opt"]["step"], state)
+            on_step(step, state)
+        if step % log_every == 0 or step == config.steps:
+            rate = (step - start) / (time.time() - t0)
+            print(f"step {step:5d}  loss {loss:.4f}  L_t {lt:.4f}  L_r {lr:.4f}  L_s {ls:.4f}  {rate:.3g} steps/s"
+                  f"  {(config.steps - step) / rate:.0f} s left")
+        validation(step)
     arrange = None if order == "stored" else lambda shapes, s: in_order(shapes, order, s)
     with on_stop_signals(stop_training):
         try:
-            train(config, train_shapes, val_shapes, state, seed, arrange, after_step, log_every, val_every)
+            validation(opt["step"])                            # a resumed run's interrupted validation
+            train(config, train_shapes, state, optimiser_of(config), seed, arrange, after_step, model)
         except FloatingPointError as err:                      # the update before this step led here: undo it
             save(*kept[0])
             raise FloatingPointError(f"step {kept[1][1]['step'] + 1}: {err}; {ckpt} holds the parameters after "
@@ -1249,6 +1263,16 @@ def run_training(config, train_shapes, val_shapes, out_dir, seed=0, order="store
             raise
     save(*kept[1])
     return unflatten(kept[1][0]), history
+
+
+def validate(params, shapes, config, seed, model=PAPER_MODEL):
+    """A short validation line: the loss and PA / CA / SCD of one sample per val shape."""
+    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
+    loss = mon_loss(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch, model),
+                    model=model)
+    m = evaluate(params, shapes, config, samples=1, seed=seed, model=model)["single"]
+    print(f"  val: loss {loss:.4f}  PA {m['PA']:.1f}%  CA {m['CA']:.1f}%  SCD (shape Chamfer distance) {m['SCD']:.4f}")
+    return [seed[-1], float(loss), m["PA"], m["CA"], m["SCD"]]
 
 
 def blas_threads():
@@ -1600,96 +1624,71 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     "matching": "geo class 0 unmatched, its one-hot zero; at most 9 groups (release_groups); gt permuted in place",
     "shape_loss": "L_s = d_c x n / 20 with the batch's padded points as neighbours (release_shape_chamfer)",
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
+    "quat_eps": "the quaternion normalised as q / sqrt(1e-12 + |q|^2) (MLP5 :278; release_pose_head)",
 }
-PaperConfig = Config
+VARIANTS = {  # Config.variant: Table 2's architecture variants, and the attention switched off; () = the paper's
+    "forward": "top-to-bottom: the forward GRU only (b_i = 0)", "backward": "bottom-to-top: the backward GRU only",
+    "hidden_from_previous": "h_1 of iteration t > 0 = the last GRU states of t - 1",
+    "noise_in_decoder": "z [B, P, Z] goes to f_pose, h_1 = 0", "no_graph": "without graph learning (m_i = 0)",
+    "sequential_first": "the GRU before the graph message", "no_attention": "w_ij = 1 at every iteration (Eqs. 2-3)",
+}
 
 
-@dataclasses.dataclass(frozen=True)
-class Config(PaperConfig):
-    """The Config users, config.json and checkpoints see: Part 1's paper fields, then the Table 1 baselines',
-    the Table 2 variants' and the release's, and the functions a run calls for them."""
-    model: str = "rgl"                        # rgl, or a baseline of Table 1: dgl, global, lstm
-    directions: str = "both"                  # Table 2: GRU "both", "forward" (top-to-bottom), "backward"
-    hidden_from_previous: bool = False        # Table 2: h_1 of iteration t > 0 = last GRU states of t - 1
-    noise_in_decoder: bool = False            # Table 2: z goes to f_pose, h_1 = 0
-    graph: bool = True                        # Table 2: False = without graph learning (m_i = 0)
-    sequential_first: bool = False            # Table 2: the GRU before the graph message
-    part_noise_dim: int = 16                  # the baselines' noise width (B-DGL per part), as released
-    release: tuple = ()                       # the release's reading: RELEASE_SWITCHES names; () = paper
-    attention: bool = True                    # False: w_ij = 1 at every iteration ("without attention")
-    decoupled_decay: bool = False             # True: weight decay as AdamW's, outside Adam's scaling (not L2)
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.model not in ("rgl", "dgl", "global", "lstm"):
-            raise ValueError(f"Config: model {self.model!r} is not one of rgl, dgl, global, lstm")
-        if self.directions not in ("both", "forward", "backward"):
-            raise ValueError(f"Config: directions {self.directions!r} is not both, forward or backward")
-        if unknown := sorted(set(self.release) - set(RELEASE_SWITCHES)):
-            raise ValueError(f"Config: release switches {unknown} are not among {', '.join(RELEASE_SWITCHES)}")
-        if not self.weight_decay >= 0:
-            raise ValueError(f"Config: weight_decay {self.weight_decay} must be a number >= 0")
-        if not self.attention and "pooling" in self.release:
-            raise ValueError("Config: without attention (w = 1) and the release's pooling are not built together")
-        if self.model != "rgl" and is_variant(self):
-            raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {self.model!r}")
-
-    @classmethod
-    def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
-        lr 6e-3 halved every 200 steps: of the recipes tried, the fewest seconds to val PA >= 85 % (README).
-        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
-        small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
-                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
-                     match_points=32, batch_size=8, mon=1, steps=120, lr=6e-3, lr_decay=0.5, decay_every=200)
-        return cls(**{**small, **changes})
-
-    def init_network(self, rng):
-        """The weights after the PointNet's: {"iters": [one dict per iteration]}, or a baseline's own."""
-        if self.model != "rgl":
-            return BASELINE_INITS[self.model](rng, self)
-        extra = self.noise_dim * self.noise_in_decoder            # f_pose's input widened by z
-        its = {"iters": [init_iteration(rng, self, t, extra) for t in range(self.n_iters)]}
-        return share_release_modules(its) if "shared" in self.release else its
-
-    # Each hook runs Part 1's (the paper's) unless a baseline, variant or release switch asks for its own.
-    def network(self, params, batch, z):
-        if is_paper_model(self):
-            return super().network(params, batch, z)
-        return VARIANT_FORWARD[self.model](params, batch, self, z)
-
-    def noise_shape(self, B, P):
-        """z [B, Z]; [B, P, Z], one z per part, for B-DGL and noise_in_decoder; the baselines' width part_noise_dim."""
-        if self.model == "rgl" and not self.noise_in_decoder:
-            return super().noise_shape(B, P)
-        width = self.noise_dim if self.model == "rgl" else self.part_noise_dim
-        return (B,) + (P,) * (self.model == "dgl" or self.noise_in_decoder) + (width,)
-
-    def training_batch(self, rng, batch):
-        if "dropout" not in self.release:
-            return super().training_batch(rng, batch)
-        return {**batch, "gru_dropout": list(release_dropout(rng, self, batch))}
-
-    def losses(self, poses, batch, S):
-        return release_losses(poses, batch, self, S) if self.release else super().losses(poses, batch, S)
-
-    def optimiser_step(self, x, g, state):
-        c = dataclasses.replace(self, clip_norm=onp.inf) if "no_clip" in self.release else self
-        if not self.decoupled_decay:
-            return PaperConfig.optimiser_step(c, x, g, state)
-        new, state = adam_step(x, g, state, dataclasses.replace(c, weight_decay=0.0))     # AdamW: x -= lr wd x
-        return new - c.lr * c.lr_decay ** ((state["step"] - 1) // c.decay_every) * c.weight_decay * x, state
+def check_config(config):
+    """A ValueError unless the config's appendix-C fields name a model, variants and release switches that exist
+    and go together."""
+    if config.model not in ("rgl", "dgl", "global", "lstm"):
+        raise ValueError(f"Config: model {config.model!r} is not one of rgl, dgl, global, lstm")
+    for field, known in (("variant", VARIANTS), ("release", RELEASE_SWITCHES)):
+        if unknown := sorted(set(getattr(config, field)) - set(known)):
+            raise ValueError(f"Config: {field} switches {unknown} are not among {', '.join(known)}")
+    if {"forward", "backward"} <= set(config.variant):
+        raise ValueError("Config: variants forward and backward together leave no GRU")
+    if "no_attention" in config.variant and "pooling" in config.release:
+        raise ValueError("Config: without attention (w = 1) and the release's pooling are not built together")
+    if config.model != "rgl" and config.variant:
+        raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {config.model!r}")
 
 
 def is_variant(config):
-    """Whether a Table 2 switch or a release switch is set (forward then runs table2_iterations)."""
-    return (config.directions != "both" or config.hidden_from_previous or config.noise_in_decoder
-            or not config.graph or config.sequential_first or not config.attention or bool(config.release))
+    """Whether a Table 2 switch or a release switch is set (the network is then table2_iterations)."""
+    return bool(config.variant or config.release)
 
 
 def is_paper_model(config):
-    """RGL-NET as in the paper: no baseline, no Table 2 or release switch (forward runs Eqs. 1-10 itself)."""
+    """RGL-NET as in the paper: no baseline, no Table 2 or release switch (PAPER_MODEL: forward runs Eqs. 1-10)."""
     return config.model == "rgl" and not is_variant(config)
+
+
+def model_of(config):
+    """The functions a run of `config` calls (Part 2's Model), chosen here once: PAPER_MODEL for the paper's model,
+    else a baseline's network and noise, a variant's (table2_iterations) or the release's losses and dropout."""
+    check_config(config)
+    if is_paper_model(config):
+        return PAPER_MODEL
+    per_part = config.model == "dgl" or "noise_in_decoder" in config.variant          # one z per part
+    width = config.noise_dim if config.model == "rgl" else config.part_noise_dim
+    network = (lambda *a: table2_iterations(*a)[0]) if config.model == "rgl" else BASELINES[config.model][1]
+    return Model(network, lambda config, B, P: (B,) + (P,) * per_part + (width,),
+                 release_losses if config.release else assembly_losses,
+                 release_dropout if "dropout" in config.release else PAPER_MODEL.training_batch)
+
+
+def optimiser_of(config):
+    """The optimiser step of a run of `config`: adam_step, or without clipping for the release's "no_clip"."""
+    if "no_clip" not in config.release:
+        return adam_step
+    return lambda x, g, state, c: adam_step(x, g, state, dataclasses.replace(c, clip_norm=onp.inf))
+
+
+def init_network(config, rng):
+    """The weights after the PointNet's (init_params): {"iters": [one dict per iteration]}, or a baseline's own."""
+    check_config(config)
+    if config.model != "rgl":
+        return BASELINES[config.model][0](rng, config)
+    extra = config.noise_dim * ("noise_in_decoder" in config.variant)            # f_pose's input widened by z
+    its = {"iters": [init_iteration(rng, config, t, extra) for t in range(config.n_iters)]}
+    return share_release_modules(its) if "shared" in config.release else its
 
 
 def release_losses(poses, batch, config, S):
@@ -1742,9 +1741,15 @@ def release_shape_chamfer(pred, gt, part_pcs, valid, max_parts=20, padded_to=Non
 def release_contact_counts(pred, contact_points, valid, tau=0.01):
     """The release's CA counts (not Eq. 17): the minimum over 5 x 5 pairs of the five mirror candidates
     B-DGL's test code really tries (it means to mirror across each axis, but its helper flips one point
-    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z)."""
+    in place call after call): (x,y,z), (-x,y,z), (-x,-y,z), (-x,-y,-z), (x,y,-z). -> (kept [B], pairs [B])."""
     mirrors = onp.array([[1, 1, 1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [1, 1, -1.]])
-    return contact_counts(pred, contact_points, valid, tau, mirrors)
+    pts = contact_points[..., None, 1:] * mirrors              # [B, P, P, M, 3]: each c_ij's candidates
+    B, P, _, M, _ = pts.shape
+    placed = transform(pred, pts.reshape(B, P, P * M, 3)).reshape(B, P, P, M, 3)  # T_i(c_ij)
+    other = onp.swapaxes(placed, 1, 2)                          # [b, i, j] = T_j(c_ji)
+    gap = ((placed[:, :, :, :, None] - other[:, :, :, None, :]) ** 2).sum(-1).min(axis=(3, 4))   # [B, P, P]
+    pairs = (contact_points[..., 0] > 0) * valid[:, :, None] * valid[:, None, :]
+    return ((gap < tau) * pairs).sum((1, 2)), pairs.sum((1, 2))
 
 
 def release_truth(poses, batch, config):
@@ -1773,11 +1778,11 @@ def share_release_modules(params):
 
 
 def release_dropout(rng, config, batch):
-    """The release's LockedDropout(0.2) masks on the GRU input, [S, T, P, 2F] (0 or 1 / 0.8), one per
-    sample and iteration. Made for [seq, batch, feature] and given [batch, seq, feature] by the release,
-    its mask is shared by the batch's shapes and differs from part to part; so here."""
+    """A training step's batch with the release's LockedDropout(0.2) masks on the GRU input, "gru_dropout": [S, T, P,
+    2F] (0 or 1 / 0.8), one per sample and iteration. Made for [seq, batch, feature] and given [batch, seq, feature]
+    by the release, its mask is shared by the batch's shapes and differs from part to part; so here."""
     shape = (config.mon, config.n_iters, batch["part_pcs"].shape[1], 2 * config.feat_dim)
-    return ((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype)
+    return {**batch, "gru_dropout": list(((rng.random(shape) >= 0.2) / 0.8).astype(config.dtype))}
 
 
 def release_batches(shapes, batch_size):
@@ -1791,15 +1796,28 @@ def release_batches(shapes, batch_size):
     groups = [onp.flatnonzero(pos // batch_size == b) for b in range(n // batch_size)]
     sizes = onp.array([len(g) for g in groups], int)
     ids = onp.repeat(onp.arange(len(groups)), sizes)
+    if not ids.size:
+        raise DataError(f"evaluate: {len(shapes)} shapes are fewer than one batch of {batch_size} (drop_last)")
     return groups, {"batch": ids, **({"scd_weight": 1 / (sizes[ids] * len(groups))} if len(set(sizes)) > 1 else {})}
+
+
+def release_summarise(m):
+    """The release test's figures of per-shape arrays [B] (release_best's): SCD as the sum of batch means over
+    every batch ("scd_weight"), PA and CA pooled over the split's parts and contact pairs; and summarise's per-shape
+    PA and CA beside them."""
+    per_shape = summarise(m)
+    weight = m.get("scd_weight", onp.full(len(m["scd"]), 1 / len(m["scd"])))
+    return {**per_shape, "SCD": float(onp.sum(m["scd"] * weight)), "PA_per_shape": per_shape["PA"],
+            "CA_per_shape": per_shape["CA"], "PA": 100 * float(m["right"].sum() / m["parts"].sum()),
+            "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "pooled": True}
 
 
 # NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
 # ships none): the raw index in batches of 4, drop_last (release_batches), pooled PA and CA, per-metric
 # best of E, mirrored contacts.
-SCORING["release"] = {"batch_size": 4, "pooled": True, "truth": release_truth, "batches": release_batches,
-                      "scd": lambda pred, gt, pcs, valid, c: release_shape_chamfer(pred, gt, pcs, valid, c.max_parts),
-                      "contacts": release_contact_counts, "best": release_best}
+RELEASE_PROTOCOL = Protocol("release", 4, release_batches, release_truth, release_shape_chamfer, release_contact_counts,
+                            release_best, release_summarise)
+PROTOCOLS = {"paper": PAPER_PROTOCOL, "release": RELEASE_PROTOCOL}
 
 
 def class_max(x, batch):
@@ -1815,7 +1833,7 @@ def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     if t % 2 == 0:                                             # even iterations: graph_message itself
         return graph_message(p, v, pose, batch["part_valids"], t)[0]
     e = edge_messages(p["f_edge"], class_max(getval(v), batch))                          # Eq. 1 on the pooled v_i
-    w = relation_weights(p[f_rel], class_max(pose_features(p["f_feat"], pose), batch))  # Eq. 3 on the pooled f_i
+    w = relation_weights(p[f_rel], class_max(mlp(p["f_feat"], pose), batch))           # Eq. 3 on the pooled f_i
     return aggregate_messages(e, w, batch["part_valids"])                                # Eq. 2
 
 
@@ -1827,22 +1845,24 @@ def aliased_pool(v, batch, t):
 
 
 def table2_iterations(params, batch, config, z):
-    """forward with the config's Table 2 switches (see Config) and release switches (RELEASE_SWITCHES);
+    """forward with the config's Table 2 switches (VARIANTS) and release switches (RELEASE_SWITCHES);
     all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
     NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
-    pcs, valid, rel = batch["part_pcs"], batch["part_valids"], config.release
+    pcs, valid, rel, var = batch["part_pcs"], batch["part_valids"], config.release, config.variant
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
-    noise = z if config.noise_in_decoder else None             # to f_pose: z [B, P, Z], "part-wise randomness"
-    h1 = initial_hidden(0 * z[:, 0] if config.noise_in_decoder else z, config.hidden_dim)   # [B, H]
+    noise = [z] if "noise_in_decoder" in var else []           # to f_pose: z [B, P, Z], "part-wise randomness"
+    h1 = initial_hidden(0 * z[:, 0] if noise else z, config.hidden_dim)   # [B, H]
+    g1 = h1
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
+    head = release_pose_head if "quat_eps" in rel else pose_head
     shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
     if "gru_dropout" in batch:                # one mask [T, P, 2F] per noise sample, shared by its shapes
         dropout = onp.repeat(onp.stack(batch["gru_dropout"]), len(z) // len(batch["gru_dropout"]), axis=0)
     v, pose, poses = v0, identity_pose(pcs.shape[:2], config.dtype) * ("T0_zero" not in rel), []    # T(0)
     for t, p in enumerate(params["iters"]):
-        p, graph_first = {**p, **shared}, config.graph and not config.sequential_first
+        p, graph_first = {**p, **shared}, not {"no_graph", "sequential_first"} & set(var)
         seen = getval(pose) if "detach_pose" in rel else pose           # release switches "detach_pose", "pooled_v"
-        tw = t if config.attention else 0                                 # without attention: w = 1, as at t = 0
+        tw = 0 if "no_attention" in var else t                            # without attention: w = 1, as at t = 0
         if not graph_first:
             m = 0 * v
         elif "pooling" in rel:
@@ -1852,17 +1872,27 @@ def table2_iterations(params, batch, config, z):
         vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
         r = np.concatenate([vr, m], axis=-1)                                        # [B, P, 2F]
         r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
-        a, b = progressive_encoder(p, r, valid, h1)
-        a = 0 * a if config.directions == "backward" else a
-        b = 0 * b if config.directions == "forward" else b
+        a, b = progressive_encoder(p, r, valid, h1, g1)
+        a = 0 * a if "backward" in var else a
+        b = 0 * b if "forward" in var else b
         v = f_concat(p["f_concat"], a, b)
-        if config.sequential_first:
+        if "sequential_first" in var:
             v = graph_message(p, v, seen, valid, tw)[0]
-        pose = pose_decoder(p["f_pose"], v, v0, pose, onehot, noise)
+        pose = head(p["f_pose"], np.concatenate([v, v0, pose, onehot] + noise, axis=-1))   # Eq. 10 (+ z)
         h_last = last_hidden(a, b, valid)
-        h1 = (h_last[0], h_last[1]) if config.hidden_from_previous else h1
+        h1, g1 = (h_last[0], h_last[1]) if "hidden_from_previous" in var else (h1, g1)
         poses.append(pose)
     return poses, h_last
+
+
+def release_pose_head(params, x):
+    """pose_head as the release's MLP5 normalises the quaternion, q / sqrt(1e-12 + |q|^2) (:278), where quat_normalize
+    takes q / max(|q|, 1e-12): smaller by a factor 1 - 1e-12 / (2 |q|^2), 5e-13 at |q| = 1 (all of the 6.2e-13 by
+    which rgl_min's poses and model_Ours.py's differed), and far smaller below |q| = 1e-6. x [B, P, D] -> [B, P, 7]."""
+    h = relu(linear(params["hidden"], x))
+    quat = linear(params["quat"], h) + onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
+    unit = quat / np.sqrt(1e-12 + np.sum(quat * quat, axis=-1, keepdims=True))
+    return np.concatenate([tanh(linear(params["trans"], h)), unit], axis=-1)
 
 
 def last_hidden(a, b, valid):
@@ -1887,16 +1917,20 @@ def forward_dgl(params, batch, config, z):
     """B-DGL ("Generative 3D Part Assembly via Dynamic Graph Learning", NeurIPS 2020) as released:
     5 iterations of messages (Eqs. 1-3, pooled at odd ones with f_rel2: pooled_graph_message) and a
     node update v = MLP([m; v]) of the pooled v (aliased_pool), no GRU; f_feat reads T(t) without its gradient
-    (copy.copy, model_dynamic.py :227). z [B, P, part_noise_dim]: per-part noise for the pose decoder.
-    NOTE: the aliased write also lands in the saved output of the release's last node-MLP ReLU (by torch's rules,
-    not run here), so its gradient mask reads the pooled values; here v's own."""
+    (copy.copy, model_dynamic.py :227). z [B, P, part_noise_dim]: per-part noise for the pose decoder. As released,
+    T(0) = 0, the quaternion too (model_dynamic.py :215), and geo class 0's instance one-hot is zero (test_dynamic.py
+    :180, train_dynamic.py :224).
+    NOTE: the release's in-place pooled writes (model_dynamic.py :234 into f_feat's ReLU output, :237 into v's storage)
+    make its backward pass raise under current torch, so the gradient it trained with is not known; here the
+    pooled v's gradient goes to v itself (aliased_pool)."""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
-    v, pose, poses = v0, identity_pose(v0.shape[:2], config.dtype), []
+    onehot = batch["instance_onehot"] * (batch["geo_part_ids"] != 0)[..., None]
+    v, pose, poses = v0, onp.zeros(v0.shape[:2] + (7,), config.dtype), []
     for t, it in enumerate(params["iters"]):
         p = {**it, **{k: params[k] for k in ("f_feat", "f_rel", "f_rel2")}}    # the shared modules
         m = pooled_graph_message(p, v, getval(pose), batch, t, "f_rel2")        # odd t pooled, with f_rel2
         v = mlp(it["node"], np.concatenate([m, aliased_pool(v, batch, t)], axis=-1))  # [B, P, 2F] -> [B, P, F]
-        pose = pose_decoder(it["f_pose"], v, v0, pose, batch["instance_onehot"], z)
+        pose = pose_head(it["f_pose"], np.concatenate([v, v0, pose, onehot, z], axis=-1))   # Eq. 10 + z
         poses.append(pose)
     return poses
 
@@ -1920,7 +1954,8 @@ def forward_global(params, batch, config, z):
     g = max_pool(np.where(valid[..., None] > 0, per_part, -1e9))        # [B, F]: over the valid points
     h = mlp(params["f_pose"]["hidden"], np.concatenate([g, z], -1))    # [B, F]
     slots = lambda p, k: np.reshape(linear(p, h), (B, M, k))[:, :P]   # [B, P, k]
-    return [pose_output(slots(params["f_pose"]["trans"], 3), slots(params["f_pose"]["quat"], 4))]
+    quat = slots(params["f_pose"]["quat"], 4) + onp.array([1.0, 0.0, 0.0, 0.0], getval(h).dtype)
+    return [np.concatenate([tanh(slots(params["f_pose"]["trans"], 3)), quat_normalize(quat)], axis=-1)]
 
 
 def init_lstm(rng, c):
@@ -1941,7 +1976,8 @@ def forward_lstm(params, batch, config, z):
     valid = batch["part_valids"]
     v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
     B, P, F = v.shape
-    a, b = progressive_encoder(params, v, valid, onp.zeros((B, config.hidden_dim), getval(v).dtype))
+    h_1 = onp.zeros((B, config.hidden_dim), getval(v).dtype)
+    a, b = progressive_encoder(params, v, valid, h_1, h_1)
     s, states = np.concatenate([*last_hidden(a, b, valid), z], -1), []   # [B, 2H + 16]
     inputs = onp.concatenate([onp.zeros((B, 1, F), getval(v).dtype), getval(v)[:, :-1]], 1)  # [B, P, F]
     for k in range(P):
@@ -1964,9 +2000,7 @@ def mean_pose_baseline(train_shapes, batch):
     return onp.broadcast_to(mean, (len(batch["part_pcs"]), P, 7))
 
 
-VARIANT_FORWARD = {"rgl": lambda *a: table2_iterations(*a)[0], "dgl": forward_dgl,
-                   "global": forward_global, "lstm": forward_lstm}
-BASELINE_INITS = {"dgl": init_dgl, "global": init_global, "lstm": init_lstm}
+BASELINES = {"dgl": (init_dgl, forward_dgl), "global": (init_global, forward_global), "lstm": (init_lstm, forward_lstm)}
 
 
 # ======================================================================================
@@ -1996,11 +2030,10 @@ PAPER = {  # the paper's numbers, Tables 1-4: (SCD, PA, CA)
 }
 MON = dict(noise_dim=32, mon=3)                                # "RGL-NET" with min-of-N in our tables
 ABLATIONS = {  # Tables 2-4 vary the full RGL-NET (with min-of-N), as the paper's do: name -> (changes, order)
-    "complete": ({}, "stored"), "bottom-to-top": (dict(directions="backward"), "stored"),
-    "top-to-bottom": (dict(directions="forward"), "stored"),
-    "hidden from previous": (dict(hidden_from_previous=True), "stored"),
-    "noise in decoder": (dict(noise_in_decoder=True), "stored"), "without graph": (dict(graph=False), "stored"),
-    "sequential first": (dict(sequential_first=True), "stored"), "without attention": (dict(attention=False), "stored"),
+    "complete": ({}, "stored"), **{name: (dict(variant=(switch,)), "stored") for name, switch in (
+        ("bottom-to-top", "backward"), ("top-to-bottom", "forward"), ("hidden from previous", "hidden_from_previous"),
+        ("noise in decoder", "noise_in_decoder"), ("without graph", "no_graph"),
+        ("sequential first", "sequential_first"), ("without attention", "no_attention"))},
     "all losses": ({}, "stored"), "L2 in Adam (as released)": ({}, "stored"),
     "decoupled decay": (dict(decoupled_decay=True), "stored"), "no weight decay": (dict(weight_decay=0.0), "stored"),
     "without L_s": (dict(w_shape=0.0), "stored"), "without L_t": (dict(w_trans=0.0), "stored"),
@@ -2037,7 +2070,6 @@ CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, a
 CURVE_STEPS = (150, 300, 600, 1200, 2400)   # learning curves: the test split scored after these steps and the last
 EARLY = 150                                 # the claims are also read at this budget, from the same runs' curves
 EXPERIMENT_COUNTS = {"Chair": 430, "Table": 430, "Lamp": 430}   # 70/10/20: 301 train, 86 test shapes each
-PROTOCOLS = ("paper", "release")
 RELEASE_BATCH = 4       # the B-DGL test code's batch: its CA keeps the best sample per batch of 4
 NOISE_DIMS, FRACTIONS = (0, 16, 32, 64), (0.0, 0.2, 0.4, 0.6)
 VERDICTS = ("agrees", "disagrees", "cannot tell")
@@ -2081,16 +2113,16 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
     """Every noise sample of every shape (smallest parts dropped first), one batched pass per batch_size
     shapes in the cell's part order, both protocols scoring the same prediction: {"paper", "release":
     sample_metrics, arrays [E, B]}; with loss, "paper" also holds each sample's Eq. 11 term."""
-    rng, out = onp.random.default_rng(seed), []
+    rng, out, model = onp.random.default_rng(seed), [], model_of(config)
     for k in range(0, len(shapes), batch_size):
         batch = make_batch(in_order([drop_smallest_parts(s, drop) for s in shapes[k:k + batch_size]], order, seed + k),
                            config.max_parts, config.dtype)
-        z, tiled = sample_noise(rng, config, samples, batch), tile_batch(batch, samples)
-        poses = config.network(params, tiled, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
+        z, tiled = sample_noise(rng, config, samples, batch, model), tile_batch(batch, samples)
+        poses = model.network(params, tiled, config, z.reshape((len(tiled["part_pcs"]),) + z.shape[2:]))
         final = poses[-1].reshape((samples, -1) + poses[-1].shape[1:])     # [E, B, P, 7]
-        out.append({p: sample_metrics(final, batch, p, config) for p in PROTOCOLS})
+        out.append({p: sample_metrics(final, batch, config, protocol) for p, protocol in PROTOCOLS.items()})
         if loss:
-            lt, lr, ls = config.losses(poses, tiled, samples)
+            lt, lr, ls = model.losses(poses, tiled, config, samples)
             loss_e = config.w_trans * lt + config.w_rot * lr + config.w_shape * ls          # [E x B]
             out[-1]["paper"]["loss"] = loss_e.reshape(samples, -1)
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
@@ -2108,7 +2140,8 @@ def run_cell(job):
         return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     size, kept = TEST_BATCHES.get(name, RELEASE_BATCH), out / "curve.json"       # the curve survives an interrupt
-    best = lambda r: {p: {k: v.tolist() for k, v in best_of(r[p], p, size).items()} for p in PROTOCOLS}
+    best = lambda r: {p: {k: v.tolist() for k, v in protocol.best(r[p], size).items()} for p, protocol in
+                      PROTOCOLS.items()}
     curve = json.loads(kept.read_text()) if (out / "checkpoint.npz").is_file() and kept.is_file() else {}
 
     def score(step, state):                                    # (the last step is scored below, once)
@@ -2176,15 +2209,17 @@ def mean_std(values, digits=1):
 
 
 def figure(m, metric, protocol="release"):
-    """A table figure from per-shape arrays [..., B], as summarise makes it: SCD (mean), PA and CA pooled
-    under "release", per shape under "paper" (CA over the shapes with contact pairs). -> [...]."""
+    """A table figure from per-shape arrays [..., B], as summarise and release_summarise make it: SCD (the mean), PA
+    and CA pooled under "release", per shape under "paper" (part_accuracy, connectivity_accuracy: CA over the shapes
+    with contact pairs). -> [...]."""
     m = {k: onp.asarray(v, float) for k, v in m.items()}
     if metric == "SCD":
         return m["scd"].mean(-1)
     hit, total = (m["right"], m["parts"]) if metric == "PA" else (m["kept"], m["pairs"])
-    if SCORING[protocol]["pooled"]:
+    if protocol == "release":
         return 100 * hit.sum(-1) / onp.maximum(total.sum(-1), 1)
-    return 100 * (hit / onp.maximum(total, 1)).sum(-1) / onp.maximum((total > 0).sum(-1), 1)
+    each = part_accuracy(hit, total) if metric == "PA" else connectivity_accuracy(hit, total)     # NaN: no pairs
+    return 100 * onp.nansum(each, -1) / onp.maximum((total > 0).sum(-1), 1)
 
 
 def stack(dicts):
@@ -2413,8 +2448,9 @@ def exp_subparts(ex, res):
         for seed in ex.seeds:
             params, config, test = load_cell(ex, model, "Chair", seed)
             batch = make_batch(test, max_parts=config.max_parts, dtype=config.dtype)
-            z = sample_noise(onp.random.default_rng(seed), config, 1, batch)
-            pred = predict_samples(params, batch, config, z)[0]
+            net = model_of(config)
+            z = sample_noise(onp.random.default_rng(seed), config, 1, batch, net)
+            pred = predict_samples(params, batch, config, z, net)[0]
             gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
             placed = part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])      # [B, P], once
             for k, n in names.items():
@@ -2609,7 +2645,7 @@ def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_st
         pa = [row[2] for row in history["val"]]
         if reached := len(pa) >= runs and onp.mean(pa[-runs:]) >= target:
             break
-    seconds, test = time.time() - t0, evaluate(params, test_s, config, 10, seed=seed)["best"]
+    seconds, test = time.time() - t0, evaluate(params, test_s, config, 10, seed=seed, model=model_of(config))["best"]
     return {"seconds": seconds, "steps": steps, "reached": bool(reached), "target": target, "val_PA": pa,
             "test_PA": test["PA"], "test_CA": test["CA"], "blas_threads": blas_threads()}
 
@@ -2864,11 +2900,12 @@ def plot_grid(path, rows, category=None, title=None):
 def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     """Panels per shape: input parts in their canonical frames on a grid (with steps: T(0)), prediction
     (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all their points."""
-    batch = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype)
-    z = sample_noise(onp.random.default_rng(seed), config, 1, batch)[0]
-    poses = config.network(params, batch, z)
+    batch, model = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype), model_of(config)
+    z = sample_noise(onp.random.default_rng(seed), config, 1, batch, model)[0]
+    poses = model.network(params, batch, config, z)
     target = match_equivalent_parts(poses[-1], batch["part_poses"], batch, config.match_points)
-    pa = part_accuracy(poses[-1], target, batch["part_pcs"], batch["part_valids"])       # Eq. 16 of what is drawn
+    right = part_correct(poses[-1], target, batch["part_pcs"], batch["part_valids"]).sum(1)
+    pa = part_accuracy(right, batch["part_valids"].sum(1))                             # Eq. 16 of what is drawn
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
     shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
     rows = []
@@ -2910,8 +2947,9 @@ def model_name(config):
 
 def results_table(rows):
     """A markdown table like the paper's Table 1: one row per (name, evaluate() result)."""
-    cells = lambda m: [f"{m['SCD']:.4f}", f"{m['PA_per_shape']:.1f}", f"{m['PA_pooled']:.1f}", f"{m['CA']:.1f}"]
-    head = ["model", "SCD (shape Chamfer distance)", "PA (%)", "PA pooled (%)", "CA (%)"]
+    cells = lambda m: [f"{m['SCD']:.4f}", f"{m['PA']:.1f}", f"{m['CA']:.1f}", f"{m['rotation_error']:.1f}"]
+    pooled = "pooled " if rows[0][1]["best"].get("pooled") else ""
+    head = ["model", "SCD (shape Chamfer distance)", f"PA {pooled}(%)", f"CA {pooled}(%)", "rotation error (degrees)"]
     return markdown(head, [[name] + cells(r["best"]) for name, r in rows])
 
 
@@ -2959,7 +2997,7 @@ def explain_lines(params, batch, config, zs, names):
     first, last, n, v0 = its[0], its[-1], len(names), its[0]["v"]
     pcs, valid, poses = batch["part_pcs"], batch["part_valids"], [s["T_new"] for s in its]
     bump = onp.eye(first["r"].shape[1])[n - 1][:, None]                                # 1 on r_P's entries
-    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1)
+    a2, b2 = progressive_encoder(params["iters"][0], first["r"] + bump, valid, h1, h1)
     moved = lambda x, y: " ".join(f"{d:.2f}".lstrip("0") for d in onp.abs(x - y).max(-1)[0])
     noise = onp.flatnonzero(h1[0])
     w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
@@ -2969,8 +3007,9 @@ def explain_lines(params, batch, config, zs, names):
     loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
         + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
     target = match_equivalent_parts(poses[-1], batch["part_poses"], batch, config.match_points)
-    d, ok = placed_part_chamfer(poses[-1], target, pcs)[0], part_correct(poses[-1], target, pcs, valid)[0]
-    parts = [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n)]
+    d = chamfer(transform(poses[-1], pcs), transform(target, pcs))[0]                 # Eq. 14 of each placed part
+    ok = part_correct(poses[-1], target, pcs, valid)[0]
+    parts, turn = [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n)], rotation_error(poses[-1], target)[0, :n]
     pairs, kept = contact_pairs(poses[-1], batch)
     samples = [float(mon_loss(params, batch, config, z[None])) for z in
                sample_noise(onp.random.default_rng(1), config, 10, batch)]
@@ -3012,12 +3051,14 @@ def explain_lines(params, batch, config, zs, names):
         ("Eq. 16", "PA = share of parts with d_c(T_i(P_i), T*_i(P_i)) < 0.01", "part_accuracy",
          listing("counted: ", [p for p, k in zip(parts, ok) if k])
          + listing("not counted: ", [p for p, k in zip(parts, ok) if not k])
-         + [f"PA = {float(part_accuracy(poses[-1], target, pcs, valid)[0]):.1%}"]),
+         + [f"PA = {float(part_accuracy(ok.sum(), n)):.1%}"]
+         + listing(f"rotation error (rotation_error, degrees; mean {turn.mean():.1f}): ",
+                   [f"{i + 1} {t:.0f}" for i, t in enumerate(turn)])),
         ("Eq. 17", "CA = share of contact pairs with |T_i(c_ij) - T_j(c_ji)|^2 < 0.01", "connectivity_accuracy",
          listing("kept: ", [f"{i + 1}-{j + 1} {names[i]}-{names[j]}" for (i, j), k in zip(pairs, kept) if k])
          + listing("lost: ", [f"{i + 1}-{j + 1}" for (i, j), k in zip(pairs, kept) if not k])
-         + [f"CA = {float(connectivity_accuracy(poses[-1], batch['contact_points'], valid)[0]):.1%}"
-            f" of {len(pairs)} pairs (each counted in both orders)"]),
+         + [f"CA = {float(connectivity_accuracy(2 * kept.sum(), 2 * len(pairs))):.1%} of {len(pairs)} pairs (each "
+            "counted in both orders)" if len(pairs) else "CA: none, this shape has no contact pairs"]),
         ("Eq. 18", "V_E = max - min of the loss over E noise samples", "variability",
          [f"E = 10: loss from {min(samples):.4f} to {max(samples):.4f}, V_E = "
           f"{variability(onp.array(samples)[:, None])[0]:.4f}"])]
@@ -3154,14 +3195,19 @@ def cmd_explain(args):
 
 def run_config(args, saved=None):
     """Config.tiny(), or the checkpoint's config `saved` (--resume), or the paper's Config, with the command line's
-    overrides (the parser stores the Table 2 and 3 switches under their Config fields' names)."""
+    overrides (the parser stores the Table 3 switches under their Config fields' names, Table 2's as variants)."""
     base = Config.tiny() if args.tiny else saved or Config()
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
     changes = {k: v for k, v in given.items() if v is not None}
+    variant = set(args.variants or ()) | ({args.directions} - {None, "both"})
+    if variant:
+        changes["variant"] = tuple(sorted(variant))
     if args.recipe:
         changes["release"] = tuple(RELEASE_SWITCHES) if args.recipe == "release" else ()
     try:
-        return dataclasses.replace(base, **changes)
+        config = dataclasses.replace(base, **changes)
+        check_config(config)
+        return config
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
         raise DataError(f"command line: {err}") from None
 
@@ -3178,9 +3224,10 @@ def load_splits(args, config, splits):
 def compare(params, train_shapes, test_shapes, config, seed, samples=10):
     """The trained network beside the untrained one and the mean-pose predictor."""
     mean_pose = lambda batch: mean_pose_baseline(train_shapes, batch)
-    name = model_name(config)
-    return [(f"{name} (trained)", evaluate(params, test_shapes, config, samples, seed=seed)),
-            (f"{name} (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed)),
+    name, model = model_name(config), model_of(config)
+    return [(f"{name} (trained)", evaluate(params, test_shapes, config, samples, seed=seed, model=model)),
+            (f"{name} (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed,
+                                             model=model)),
             ("mean pose per position", evaluate(None, test_shapes, config, predict=mean_pose))]
 
 
@@ -3190,7 +3237,9 @@ def size_and_time(config, shapes, seed):
     params, B = init_params(config, seed), min(config.batch_size, len(shapes))
     batch = make_batch([max(shapes, key=lambda s: len(s["part_pcs"]))], max_parts=config.max_parts, dtype=config.dtype)
     t0 = time.perf_counter()
-    value_and_grad(mon_loss)(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch))
+    model = model_of(config)
+    value_and_grad(mon_loss)(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch, model),
+                             model=model)
     step = (time.perf_counter() - t0) * B * config.mon
     hours = step * config.steps / 3600
     print(f"not the tiny preset: {flatten(params)[0].size:,} parameters, B {B}, P max {batch['part_valids'].size}, "
@@ -3224,7 +3273,8 @@ def cmd_train(args):
           f"(protocol: paper; its CA is low: a Chamfer loss cannot tell a part from the part turned "
           f"180 degrees, see the README); wall time {wall:.0f} s, peak memory {peak:.0f} MB\n")
     print(results_table(rows))
-    r = evaluate(params, test_s, config, 10, "release", seed=args.seed, batch_size=min(4, len(test_s)))
+    r = evaluate(params, test_s, config, 10, RELEASE_PROTOCOL, seed=args.seed, batch_size=min(4, len(test_s)),
+                 model=model_of(config))
     release = r["best"]
     print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
           f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
@@ -3256,7 +3306,8 @@ def divergence(history, pa):
 def cmd_eval(args):
     params, _, config = checkpoint(args)
     (shapes,) = load_splits(args, config, (args.split,))
-    r = evaluate(params, shapes, config, args.samples, args.protocol, args.seed, args.eval_batch)
+    r = evaluate(params, shapes, config, args.samples, PROTOCOLS[args.protocol], args.seed, args.eval_batch,
+                 model=model_of(config))
     print(f"{args.category} {args.split}: protocol {args.protocol}, {scored(r)}\n")
     print(results_table([(f"best of {args.samples}", r), ("single sample", {"best": r["single"]})]))
     path = args.json or pathlib.Path(args.ckpt).with_name(f"eval_{args.category}_{args.split}_{args.protocol}.json")
@@ -3327,8 +3378,7 @@ def cmd_make_data(args):
         n = [len(s["part_pcs"]) for v in splits.values() for s in v]
         pa = evaluate(None, splits["test"], config, predict=lambda b: mean_pose_baseline(splits["train"], b))
         print(f"{cat}: parts per shape min {min(n)} median {onp.median(n):g} max {max(n)}; "
-              f"mean-pose predictor on test: PA {pa['single']['PA']:.1f}% (per shape), "
-              f"{pa['single']['PA_pooled']:.1f}% (pooled)")
+              f"mean-pose predictor on test: PA {pa['single']['PA']:.1f}% (Eq. 16, per shape)")
     size = sum(f.stat().st_size for f in pathlib.Path(args.out).rglob("*") if f.is_file())
     print(f"wrote {args.out}: {size / 2 ** 20:.1f} MB in {time.time() - t0:.0f} s")
 
@@ -3408,12 +3458,10 @@ def parser():
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
     t.add_argument("--directions", choices=("both", "forward", "backward"),
                    help="Table 2: bidirectional GRU, or top-to-bottom / bottom-to-top only")
+    for switch in ("hidden_from_previous", "noise_in_decoder", "no_graph", "sequential_first", "no_attention"):
+        t.add_argument("--" + switch.replace("_", "-"), dest="variants", action="append_const", const=switch,
+                       help=("Table 2: " if switch != "no_attention" else "") + VARIANTS[switch])
     for flag, field, value, text in [
-            ("--hidden-from-previous", "hidden_from_previous", True, "Table 2: h_1 from the previous iteration"),
-            ("--noise-in-decoder", "noise_in_decoder", True, "Table 2: noise in f_pose, not in h_1"),
-            ("--no-graph", "graph", False, "Table 2: without graph learning (m_i = 0)"),
-            ("--sequential-first", "sequential_first", True, "Table 2: the GRU before the graph message"),
-            ("--no-attention", "attention", False, "without attention: w_ij = 1 at every iteration (Eqs. 2-3)"),
             ("--decoupled-decay", "decoupled_decay", True, "weight decay as AdamW's, outside Adam (default: L2)"),
             ("--no-lt", "w_trans", 0.0, "Table 3: without the translation loss L_t"),
             ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),

@@ -193,7 +193,11 @@ def test_config_rejects_noise_wider_than_the_hidden_state():
     with pytest.raises(ValueError, match="noise_dim 128 must be between 0 and hidden_dim 64"):
         R.Config.tiny(noise_dim=128)
     with pytest.raises(ValueError, match="variants of RGL-NET, not of model 'dgl'"):
-        R.Config.tiny(model="dgl", graph=False)
+        R.model_of(R.Config.tiny(model="dgl", variant=("no_graph",)))
+    for bad, what in ((dict(model="rnn"), "model 'rnn' is not one of"), (dict(variant=("sideways",)), "variant "
+                      "switches \\['sideways'\\]"), (dict(release=("fast",)), "release switches \\['fast'\\]")):
+        with pytest.raises(ValueError, match=what):
+            R.init_params(R.Config.tiny(**bad))
 
 
 def test_params_are_one_nested_dict_of_float_arrays():
@@ -318,7 +322,7 @@ def test_relation_weight_at_one_pair_by_hand():
     f_rel = [{"W": onp.array([[1.0], [0], [-1], [0]]), "b": onp.zeros(1)},   # h = relu(f_i[0] - f_j[0])
              {"W": onp.array([[-2.0]]), "b": onp.array([1.0])}]               # -2 h + 1, then the sigmoid
     pose = onp.array([[[1, 0, 0, 1, 0, 0, 0], [0, 5, 0, 1, 0, 0, 0.]]])      # T_0 at x = 1, T_1 at y = 5
-    feats = R.pose_features(f_feat, pose)
+    feats = R.mlp(f_feat, pose)
     onp.testing.assert_allclose(feats, [[[1, 0], [0, 5]]], atol=1e-12)     # f_0 = (1, 0), f_1 = (0, 5)
     w = R.relation_weights(f_rel, feats)[0]
     # w_01 = sigmoid(-2 relu(1 - 0) + 1) = sigmoid(-1) = 0.2689
@@ -332,7 +336,7 @@ def test_relation_weights_are_the_mlp_of_each_pair_of_pose_features():
     rng = onp.random.default_rng(20)
     it = R.init_params(MICRO, 1)["iters"][1]
     pose = onp.concatenate([rng.normal(size=(1, 3, 3)), random_quat(rng, (1, 3))], -1)
-    feats = R.pose_features(it["f_feat"], pose)
+    feats = R.mlp(it["f_feat"], pose)
     f2, f0 = layers(it["f_feat"], pose[0, 2]), layers(it["f_feat"], pose[0, 0])
     onp.testing.assert_allclose(feats[0, 2], f2, atol=1e-12)
     w = R.relation_weights(it["f_rel"], feats)
@@ -340,7 +344,7 @@ def test_relation_weights_are_the_mlp_of_each_pair_of_pose_features():
     assert w.shape == (1, 3, 3) and abs(w[0, 2, 0] - want) < 1e-12
     assert onp.all((w > 0) & (w < 1)) and differs(w[0, 2, 0], w[0, 0, 2])
     rev_check(R.relation_weights, it["f_rel"], feats)
-    rev_check(R.pose_features, it["f_feat"], pose)
+    rev_check(R.mlp, it["f_feat"], pose)
 
 
 def test_graph_message_weights_are_one_at_the_first_iteration():
@@ -352,7 +356,7 @@ def test_graph_message_weights_are_one_at_the_first_iteration():
     m0 = R.graph_message(params[0], v, pose, valid, 0)[0]
     onp.testing.assert_allclose(m0, R.aggregate_messages(e0, onp.ones((2, 4, 4)), valid), atol=1e-12)
     onp.testing.assert_allclose(R.graph_message(params[0], v, 0 * pose, valid, 0)[0], m0, atol=1e-12)
-    w1 = R.relation_weights(params[1]["f_rel"], R.pose_features(params[1]["f_feat"], pose))
+    w1 = R.relation_weights(params[1]["f_rel"], R.mlp(params[1]["f_feat"], pose))
     e1 = R.edge_messages(params[1]["f_edge"], v)
     m1 = R.graph_message(params[1], v, pose, valid, 1)[0]               # t > 0: Eq. 3's weights
     onp.testing.assert_allclose(m1, R.aggregate_messages(e1, w1, valid), atol=1e-12)
@@ -422,7 +426,7 @@ def assert_walk(out, gru, r, valid, start, order):
 # ---------------------------------------------------------------- Eqs. 5, 7: the forward recursion
 def test_forward_recursion_by_hand():
     params, r, valid, h1 = sign_gru()
-    a, _ = R.progressive_encoder(params, r, valid, h1)
+    a, _ = R.progressive_encoder(params, r, valid, h1, h1)
     # a_1 = h_2 = (sign(r_1) + h_1) / 2 = (1 + 0.5) / 2 = 0.75
     # a_2 = h_3 = (sign(r_2) + h_2) / 2 = (-1 + 0.75) / 2 = -0.125
     # a_3 = 0: part 3 is padding
@@ -431,7 +435,7 @@ def test_forward_recursion_by_hand():
 
 def test_forward_recursion_gives_every_a_i():
     it, r, valid, h1, _ = encoder_inputs(11)
-    a, b = R.progressive_encoder(it, r, valid, h1)
+    a, b = R.progressive_encoder(it, r, valid, h1, h1)
     assert a.shape == b.shape == (2, 4, MICRO.hidden_dim)
     assert_walk(a, it["gru_fwd"], r, valid, h1, range)     # a_i = h_{i+1} = GRU_fwd(r_i, h_i)
 
@@ -439,7 +443,7 @@ def test_forward_recursion_gives_every_a_i():
 # ---------------------------------------------------------------- Eqs. 6, 8: the backward recursion
 def test_backward_recursion_by_hand():
     params, r, valid, h1 = sign_gru()
-    _, b = R.progressive_encoder(params, r, valid, h1)
+    _, b = R.progressive_encoder(params, r, valid, h1, h1)
     # The backward walk starts at the last valid part, 2 (the padded part 3 is skipped), from g_N = 0.5:
     # b_2 = g_1 = (sign(r_2) + g_N) / 2 = (-1 + 0.5) / 2 = -0.25
     # b_1 = g_0 = (sign(r_1) + g_1) / 2 = (1 - 0.25) / 2 = 0.375
@@ -449,24 +453,23 @@ def test_backward_recursion_by_hand():
 
 def test_backward_recursion_gives_every_b_i():
     it, r, valid, h1, gN = encoder_inputs(12)
-    for start in (h1, (h1, gN)):                            # one h_1 = g_N, or one per direction
-        a, b = R.progressive_encoder(it, r, valid, start)
-        g0 = start if isinstance(start, onp.ndarray) else start[1]
+    for g_n in (h1, gN):                                    # g_N = h_1 (Eq. 4), or one of its own
+        a, b = R.progressive_encoder(it, r, valid, h1, g_n)
         # b_i = g_{i-1} = GRU_bwd(r_i, g_i), from the last valid part down
-        assert_walk(b, it["gru_bwd"], r, valid, g0, lambda n: reversed(range(n)))
-    a1, _ = R.progressive_encoder(it, r, valid, h1)
-    onp.testing.assert_allclose(a, a1, atol=1e-12)          # the pair's g_N leaves a_i alone
-    assert differs(b, R.progressive_encoder(it, r, valid, h1)[1])
+        assert_walk(b, it["gru_bwd"], r, valid, g_n, lambda n: reversed(range(n)))
+    a1, _ = R.progressive_encoder(it, r, valid, h1, h1)
+    onp.testing.assert_allclose(a, a1, atol=1e-12)          # g_N leaves a_i alone
+    assert differs(b, R.progressive_encoder(it, r, valid, h1, h1)[1])
 
 
 def test_progressive_encoder_padding_and_gradient():
     it, r, valid, h1, _ = encoder_inputs(13)
-    a, b = R.progressive_encoder(it, r, valid, h1)
+    a, b = R.progressive_encoder(it, r, valid, h1, h1)
     wider = onp.concatenate([r, onp.random.default_rng(0).normal(size=(2, 2, r.shape[2]))], axis=1)
-    a2, b2 = R.progressive_encoder(it, wider, onp.concatenate([valid, onp.zeros((2, 2))], 1), h1)
+    a2, b2 = R.progressive_encoder(it, wider, onp.concatenate([valid, onp.zeros((2, 2))], 1), h1, h1)
     onp.testing.assert_allclose(a2[:, :4], a, atol=1e-12)
     onp.testing.assert_allclose(b2[:, :4], b, atol=1e-12)
-    both = lambda it, r, h1: R.np.concatenate(R.progressive_encoder(it, r, valid, h1))
+    both = lambda it, r, h1: R.np.concatenate(R.progressive_encoder(it, r, valid, h1, h1))
     rev_check(both, it, r, h1)   # one array out: autograd does not trace a tuple of outputs
 
 
@@ -490,13 +493,33 @@ def test_f_concat_is_one_linear_layer_of_both_directions():
 
 
 # ---------------------------------------------------------------- Eq. 10: f_pose
-def test_pose_output_by_hand():
-    trans, quat = onp.array([[0, onp.log(3) / 2, -20]]), onp.array([[-1.0, 3, 0, 4]])
+def test_pose_head_by_hand():
+    # hidden: the identity (x >= 0, so the ReLU keeps it); trans picks (x_0, x_1, -x_2); quat (x_4, x_5, x_6) - (1, 0, 0, 0)
+    eye = onp.eye(7)
+    p = {"hidden": {"W": eye, "b": onp.zeros(7)}, "trans": {"W": eye[:, :3] * [1, 1, -1], "b": onp.zeros(3)},
+         "quat": {"W": onp.concatenate([onp.zeros((7, 1)), eye[:, 4:]], 1), "b": onp.array([-1.0, 0, 0, 0])}}
+    x = onp.array([[0, onp.log(3) / 2, 20, 0, 3, 0, 4]])
     # translation: tanh(0) = 0, tanh(ln(3) / 2) = (3 - 1) / (3 + 1) = 0.5, tanh(-20) = -1 (to 1e-17)
     # quaternion: (-1, 3, 0, 4) + (1, 0, 0, 0) = (0, 3, 0, 4), |.| = 5 -> (0, 0.6, 0, 0.8)
-    onp.testing.assert_allclose(R.pose_output(trans, quat), [[0, 0.5, -1, 0, 0.6, 0, 0.8]], atol=1e-12)
-    # a zero layer output is the identity pose: tanh(0) = 0 and (0, 0, 0, 0) + (1, 0, 0, 0)
-    onp.testing.assert_array_equal(R.pose_output(onp.zeros((1, 3)), onp.zeros((1, 4))), R.identity_pose((1,)))
+    onp.testing.assert_allclose(R.pose_head(p, x), [[0, 0.5, -1, 0, 0.6, 0, 0.8]], atol=1e-12)
+    # zero layers give the identity pose: tanh(0) = 0 and (0, 0, 0, 0) + (1, 0, 0, 0)
+    zero = {k: {"W": 0 * v["W"], "b": 0 * v["b"]} for k, v in p.items()}
+    onp.testing.assert_array_equal(R.pose_head(zero, x), R.identity_pose((1,)))
+
+
+def test_the_release_normalises_the_quaternion_its_own_way():
+    # q = (-1 + 1e-13, 0, 0, 0) + (1, 0, 0, 0) = (1e-13, 0, 0, 0): quat_normalize gives q / max(|q|, 1e-12) = 0.1,
+    # the release's MLP5 q / sqrt(1e-12 + |q|^2) = 1e-13 / 1e-6 = 1e-7; at |q| = 5 they differ by 1e-12 / 50 = 2e-14
+    eye, x = onp.eye(7), onp.array([[0, 0, 0, 0, 3, 0, 4.0]])
+    p = {"hidden": {"W": eye, "b": onp.zeros(7)}, "trans": {"W": eye[:, :3], "b": onp.zeros(3)},
+         "quat": {"W": 0 * eye[:, :4], "b": onp.array([-1 + 1e-13, 0, 0, 0])}}
+    onp.testing.assert_allclose(R.pose_head(p, x)[0, 3:], [0.1, 0, 0, 0], rtol=1e-3)
+    onp.testing.assert_allclose(R.release_pose_head(p, x)[0, 3:], [1e-7, 0, 0, 0], rtol=1e-3)
+    p["quat"] = {"W": onp.concatenate([onp.zeros((7, 1)), eye[:, 4:]], 1), "b": onp.array([-1.0, 0, 0, 0])}
+    paper, release = R.pose_head(p, x)[0, 3:], R.release_pose_head(p, x)[0, 3:]      # q = (0, 3, 0, 4)
+    onp.testing.assert_allclose(paper - release, paper * 1e-12 / 50, atol=5e-16)      # (0.6 rounds to 1e-16)
+    it, rng = R.init_params(MICRO, 3)["iters"][0], onp.random.default_rng(3)
+    rev_check(R.release_pose_head, it["f_pose"], rng.normal(size=(2, 3, it["f_pose"]["hidden"]["W"].shape[0])))
 
 
 def decoder_inputs(seed):
@@ -522,14 +545,6 @@ def test_pose_decoder_is_f_pose_of_the_concatenation():
     rev_check(lambda p, v, v0, prev: R.pose_decoder(p, v, v0, prev, onehot), it["f_pose"], v, v0, prev)
 
 
-def test_pose_decoder_appends_the_noise_last():
-    it, v, v0, prev, onehot = decoder_inputs(13)
-    noise = onp.random.default_rng(0).normal(size=(2, 3, 2))
-    p = R.init_pose_head(onp.random.default_rng(1), 2 * MICRO.feat_dim + 7 + MICRO.max_parts + 2, MICRO)
-    want = R.pose_head(p, onp.concatenate([v, v0, prev, onehot, noise], -1))
-    onp.testing.assert_allclose(R.pose_decoder(p, v, v0, prev, onehot, noise), want, atol=1e-12)
-
-
 # ---------------------------------------------------------------- Eqs. 1-10: the whole forward pass
 def test_forward_equals_the_equations_written_as_loops():
     rng = onp.random.default_rng(23)
@@ -552,7 +567,7 @@ def test_iteration_is_message_encoder_concat_decoder():
     v0, v = rng.normal(size=(2, 3, MICRO.feat_dim)), rng.normal(size=(2, 3, MICRO.feat_dim))
     pose, h1 = batch["part_poses"], rng.normal(size=(2, MICRO.hidden_dim))
     m = R.graph_message(it, v, pose, valid, 1)[0]
-    a, b = R.progressive_encoder(it, onp.concatenate([v, m], -1), valid, h1)   # r_i = [v_i; m_i]
+    a, b = R.progressive_encoder(it, onp.concatenate([v, m], -1), valid, h1, h1)   # r_i = [v_i; m_i]
     v_new = R.f_concat(it["f_concat"], a, b)
     want = R.pose_decoder(it["f_pose"], v_new, v0, pose, batch["instance_onehot"])
     got_v, got_pose, made = R.iteration(it, v, v0, pose, h1, batch, 1)
@@ -611,14 +626,13 @@ def test_padding_and_batch_independence():
 
 
 # ---------------------------------------------------------------- Eq. 11: min-of-N loss
-def test_min_of_n_by_hand(monkeypatch):
+def test_min_of_n_by_hand():
     # A stand-in network that puts both parts of a shape at the translation z, unrotated: sample s of
     # shape b is then off by exactly c = z[s, b] from the ground truth (both parts at 0), and
     # L_t = c^2, L_r = 0, L_s = 2 c^2 (one point per part: each point is c from its nearest, both ways),
     # so w_t L_t + w_r L_r + w_s L_s = 1 c^2 + 10 * 0 + 1 * 2 c^2 = 3 c^2.
     at_z = lambda params, batch, config, z: [onp.concatenate([onp.repeat(z[:, None], 2, 1), onp.zeros((len(z), 2, 4))
                                                               + [1, 0, 0, 0]], -1)]
-    monkeypatch.setattr(R, "forward", at_z)
     batch = {"part_pcs": onp.zeros((2, 2, 1, 3)), "part_valids": onp.ones((2, 2)),
              "part_poses": R.identity_pose((2, 2)), "groups": []}
     c = onp.array([[0.3, 0.3], [0.1, 0.5], [0.5, 0.1]])                  # [S, B]: x offset of sample s, shape b
@@ -631,7 +645,7 @@ def test_min_of_n_by_hand(monkeypatch):
     # Per shape the closest sample wins: sample 1 for shape 0, sample 2 for shape 1, L_mon = (0.03 + 0.03) / 2
     # = 0.03. (The release's minimum of the batch means would pick sample 0 for both: 0.27.)
     log = {}
-    assert abs(R.mon_loss(None, batch, config, z, log) - 0.03) < 1e-12
+    assert abs(R.mon_loss(None, batch, config, z, log, R.Model(network=at_z)) - 0.03) < 1e-12
     assert abs(log["L_t"] - 0.01) < 1e-12 and abs(log["L_s"] - 0.02) < 1e-12   # the winners' c = 0.1: c^2, 2 c^2
 
 
@@ -849,13 +863,14 @@ def test_train_step_is_one_adam_step_on_the_min_of_n_loss():
     flat, unflatten = R.flatten(R.init_params(config, 11))
     z = rng.normal(size=(2, 2, config.noise_dim))
     loss, g = R.value_and_grad(lambda x: R.mon_loss(unflatten(x), b, config, z))(flat)
-    new, opt, got, log = R.train_step(flat, unflatten, R.adam_init(flat), b, z, config)
+    new, opt, got, log = R.train_step(flat, unflatten, R.adam_init(flat), b, z, config, R.adam_step)
     want, want_opt = R.adam_step(flat, g, R.adam_init(flat), config)
     assert abs(got - loss) < 1e-12 and opt["step"] == 1 and set(log) >= {"L_t", "L_r", "L_s"}
     onp.testing.assert_allclose(new, want, atol=1e-12)
     onp.testing.assert_allclose(opt["m"], want_opt["m"], atol=1e-12)
     with pytest.raises(FloatingPointError):                           # NaN poses: no step
-        R.train_step(flat, unflatten, R.adam_init(flat), {**b, "part_poses": b["part_poses"] * onp.nan}, z, config)
+        R.train_step(flat, unflatten, R.adam_init(flat), {**b, "part_poses": b["part_poses"] * onp.nan}, z, config,
+                     R.adam_step)
 
 
 # ---------------------------------------------------------------- Eq. 16: part accuracy
@@ -879,10 +894,11 @@ def test_part_accuracy_is_the_fraction_of_parts_placed_within_tau():
     # nearest of -0.5, -0.25, 0.25, 0.5: (0.05^2 + 0.2^2 + 0.05^2 + 0.2^2) / 4 = 0.02125 each way, 0.0425 > 0.01
     onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid), [[1, 0], [1, 0]])
     # per shape: 1 of 2 parts, 1 of 1 (the second shape's part 1 is padding); pooled it would be 2 of 3
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [0.5, 1.0])
+    pa = lambda tau=0.01: R.part_accuracy(R.part_correct(pred, gt, pcs, valid, tau).sum(1), valid.sum(1))
+    onp.testing.assert_allclose(pa(), [0.5, 1.0])
     pred[:, 1, 0] = 1.05                     # moved by 0.05: Chamfer 2 x 0.0025 = 0.005 < 0.01
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid), [1.0, 1.0])
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau=0.004), [0.5, 1.0])
+    onp.testing.assert_allclose(pa(), [1.0, 1.0])
+    onp.testing.assert_allclose(pa(tau=0.004), [0.5, 1.0])
 
 
 def test_part_correct_matches_the_dense_chamfer():
@@ -895,7 +911,8 @@ def test_part_correct_matches_the_dense_chamfer():
     want = (d < tau) * valid
     onp.testing.assert_array_equal(R.part_correct(pred, gt, pcs, valid, tau), want)
     assert 0 < want.sum() < valid.sum()
-    onp.testing.assert_allclose(R.part_accuracy(pred, gt, pcs, valid, tau), want.sum(1) / [3, 2])
+    right = R.part_correct(pred, gt, pcs, valid, tau).sum(1)
+    onp.testing.assert_allclose(R.part_accuracy(right, valid.sum(1)), want.sum(1) / [3, 2])
 
 
 # ---------------------------------------------------------------- Eq. 17: connectivity accuracy
@@ -907,10 +924,11 @@ def test_connectivity_accuracy_by_hand():
     kept, pairs = R.contact_counts(pred, contacts, valid)
     onp.testing.assert_array_equal(kept, [0, 0])
     onp.testing.assert_array_equal(pairs, [2, 0])                      # padding has no contacts
-    onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid), [0, 0])
+    # CA = 0 / 2 for shape 0; shape 1 has no contact pair, so no CA (NaN), and the means leave it out
+    onp.testing.assert_allclose(R.connectivity_accuracy(kept, pairs), [0, onp.nan])
     pred[:, 1, 0] = 1.05                     # 0.05^2 = 0.0025 < 0.01: kept
     onp.testing.assert_array_equal(R.contact_counts(pred, contacts, valid)[0], [2, 0])
-    onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid), [1, 0])
+    onp.testing.assert_allclose(R.connectivity_accuracy(*R.contact_counts(pred, contacts, valid)), [1, onp.nan])
 
 
 # The sign flips the release's CA code really tries for a contact point (x, y, z).
@@ -943,7 +961,7 @@ def test_contact_counts_match_the_pairwise_loop():
         want = contact_loop(pred, contacts, valid, tau, onp.ones((1, 3)))
         onp.testing.assert_array_equal(got[0], want[0])
         onp.testing.assert_array_equal(got[1], want[1])
-        onp.testing.assert_allclose(R.connectivity_accuracy(pred, contacts, valid, tau), want[0] / want[1])
+        onp.testing.assert_allclose(R.connectivity_accuracy(*got), want[0] / want[1])
         release = R.release_contact_counts(pred, contacts, valid, tau)
         onp.testing.assert_array_equal(release, contact_loop(pred, contacts, valid, tau, RELEASE_CANDIDATES))
 
@@ -975,15 +993,17 @@ def test_best_of_e_is_the_closest_sample_by_hand():
     # Shape 1: sample 1 is closest (0.5 < 2) and places 1 of 2 parts, CA 1/2.
     m = {"scd": onp.array([[1.0, 2.0], [3.0, 0.5]]), "right": onp.array([[0, 0], [2, 1]]),
          "parts": onp.full((2, 2), 2), "kept": onp.array([[2, 0], [4, 1]]), "pairs": onp.array([[4, 2], [4, 2]])}
-    best = R.best_of(m, "paper", 16)
+    m["rot"] = onp.array([[90.0, 20.0], [0.0, 40.0]])          # rotation errors summed over the parts
+    best = R.closest_sample(m)
     assert list(best["scd"]) == [1.0, 0.5] and list(best["right"]) == [0, 1] and list(best["kept"]) == [2, 1]
-    got = R.summarise(best, "paper")
+    got = R.summarise(best)
     assert got["SCD"] == 0.75                                    # (1 + 0.5) / 2
     assert got["PA"] == 25.0                                     # Eq. 16 per shape: (0/2 + 1/2) / 2
-    assert got["CA"] == 50.0 and got["CA_pooled"] == 50.0       # Eq. 17 per shape: (2/4 + 1/2) / 2; pooled 3/6
+    assert got["CA"] == 50.0                                     # Eq. 17 per shape: (2/4 + 1/2) / 2
+    assert got["rotation_error"] == 32.5                         # per part, then shape: (90 / 2 + 40 / 2) / 2
     # The release's test keeps each metric's own best (PA 2/2 for shape 0 from sample 1) and CA's per batch:
     # batch {0, 1}: sample 1 keeps 4 + 1 = 5 contacts, sample 0 only 2 + 0.
-    rel = R.best_of(m, "release", 16)
+    rel = R.release_best(m, 16)
     assert list(rel["right"]) == [2, 1] and list(rel["kept"]) == [4, 1] and list(rel["scd"]) == [1.0, 0.5]
 
 
@@ -992,9 +1012,10 @@ def test_connectivity_accuracy_per_shape_against_pooled():
     # per shape (1/1 + 1/9) / 2 = 55.6 %; pooled over the split's pairs 2 / 10 = 20 %.
     m = {"scd": onp.zeros(3), "right": onp.ones(3), "parts": onp.ones(3), "kept": onp.array([1, 1, 0]),
          "pairs": onp.array([1, 9, 0])}
-    got = R.summarise(m, "paper")
-    assert got["CA"] == pytest.approx(100 * (1 + 1 / 9) / 2) and got["CA_pooled"] == pytest.approx(20.0)
-    assert R.summarise(m, "release")["CA"] == pytest.approx(20.0)            # the release pools
+    m["rot"] = onp.zeros(3)
+    got = R.summarise(m)
+    assert got["CA"] == pytest.approx(100 * (1 + 1 / 9) / 2)
+    assert R.release_summarise(m)["CA"] == pytest.approx(20.0)                # the release pools
     assert R.figure(m, "CA", "paper") == pytest.approx(got["CA"])
 
 
@@ -1134,10 +1155,11 @@ def test_ground_truth_scores_full_marks(data_dir):
     shapes = R.load_split(data_dir, "Chair", "train")
     b = R.make_batch(shapes)
     gt, pcs, valid = b["part_poses"], b["part_pcs"], b["part_valids"]
-    onp.testing.assert_array_equal(R.part_accuracy(gt, gt, pcs, valid), 1)
+    onp.testing.assert_array_equal(R.part_accuracy(R.part_correct(gt, gt, pcs, valid).sum(1), valid.sum(1)), 1)
     kept, pairs = R.contact_counts(gt, b["contact_points"], valid)
     assert onp.all(kept == pairs) and pairs.min() > 0
-    onp.testing.assert_array_equal(R.connectivity_accuracy(gt, b["contact_points"], valid), 1)
+    onp.testing.assert_array_equal(R.connectivity_accuracy(kept, pairs), 1)
+    onp.testing.assert_allclose(R.rotation_error(gt, gt), 0, atol=1e-5)
     assert onp.all(R.shape_loss(gt, gt, pcs, valid) == 0)
 
 
@@ -1389,7 +1411,7 @@ def test_metrics_match_equivalent_parts_first(small_batch):
     shape, legs = b["groups"][0]
     swapped = b["part_poses"].copy()
     swapped[shape, legs] = b["part_poses"][shape, onp.roll(legs, 1)]
-    m = R.sample_metrics(swapped[None], b, "paper", R.Config.tiny())
+    m = R.sample_metrics(swapped[None], b, R.Config.tiny())
     assert onp.all(m["right"] == m["parts"]) and onp.allclose(m["scd"], 0)
 
 
@@ -1463,7 +1485,7 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
 
 def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys):
     sid = micro_data[0]["shape_id"]
-    for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, graph=False)),
+    for name, config in (("variant", dataclasses.replace(MICRO_TRAIN, variant=("no_graph",))),
                          ("points", dataclasses.replace(MICRO_TRAIN, n_points=5000))):   # parts have 1,000 points
         flat = R.flatten(R.init_params(config))[0]
         ckpt = tmp_path / f"{name}.npz"
@@ -1912,10 +1934,10 @@ def test_a_diverging_run_is_flagged(micro_data, tmp_path):
 
 # ---------------------------------------------------------------- baselines and Table 2 variants
 VARIANTS = {"dgl": dict(model="dgl"), "global": dict(model="global"), "lstm": dict(model="lstm"),
-            "top-to-bottom": dict(directions="forward"), "bottom-to-top": dict(directions="backward"),
-            "hidden-from-previous": dict(hidden_from_previous=True),
-            "noise-in-decoder": dict(noise_in_decoder=True), "without-graph": dict(graph=False),
-            "sequential-first": dict(sequential_first=True)}
+            "top-to-bottom": dict(variant=("forward",)), "bottom-to-top": dict(variant=("backward",)),
+            "hidden-from-previous": dict(variant=("hidden_from_previous",)),
+            "noise-in-decoder": dict(variant=("noise_in_decoder",)), "without-graph": dict(variant=("no_graph",)),
+            "sequential-first": dict(variant=("sequential_first",))}
 
 
 @pytest.mark.parametrize("name", VARIANTS)
@@ -1925,17 +1947,17 @@ def test_variant_forward_shapes_gradients_and_padding(name):
     params = R.init_params(config, 7)
     batch = random_batch(rng, config, [3, 2])
     batch["geo_part_ids"] = onp.array([[0, 1, 1], [0, 0, -1]])
-    z = R.sample_noise(rng, config, 1, batch)[0]
-    poses = config.network(params, batch, z)
+    z = R.sample_noise(rng, config, 1, batch, R.model_of(config))[0]
+    poses = network(params, batch, config, z)
     assert len(poses) == {"dgl": 5, "global": 1, "lstm": 1}.get(name, 3)
     assert all(p.shape == (2, 3, 7) for p in poses)
     # B-DGL stops the gradient through its pooled part features (odd iterations) by design,
     # so finite differences and the gradient agree only on its first iteration's poses;
     # B-LSTM through its teacher-forced decoder input, so only on the first part's pose.
     last, parts = {"dgl": (0, 2), "lstm": (-1, 1)}.get(name, (-1, 2))
-    rev_check(lambda params: config.network(params, batch, z)[last][:, :parts], params)
+    rev_check(lambda params: network(params, batch, config, z)[last][:, :parts], params)
     alone = part_of(batch, slice(1, None), slice(0, 2))
-    onp.testing.assert_allclose(config.network(params, alone, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
+    onp.testing.assert_allclose(network(params, alone, config, z[1:, :2] if z.ndim == 3 else z[1:])[-1][0],
                                 poses[-1][1, :2], atol=1e-10)
 
 
@@ -1952,7 +1974,7 @@ def variant(seed=40, **changes):
     config = dataclasses.replace(MICRO, part_noise_dim=2, **changes)
     rng = onp.random.default_rng(seed)
     batch = random_batch(rng, config, [4, 2, 3])
-    z = R.sample_noise(rng, config, 1, batch)[0]
+    z = R.sample_noise(rng, config, 1, batch, R.model_of(config))[0]
     return config, R.init_params(config, seed), batch, z
 
 
@@ -1970,8 +1992,13 @@ def moved(params, *keys, edit=None):
     return new
 
 
+def network(params, batch, config, z):
+    """The network a run of config calls (model_of: the paper's forward, a baseline's or a variant's)."""
+    return R.model_of(config).network(params, batch, config, z)
+
+
 def run(params, batch, config, z):
-    return onp.stack(config.network(params, batch, z))            # [T, B, P, 7]
+    return onp.stack(network(params, batch, config, z))            # [T, B, P, 7]
 
 
 def last_states(a, b, valid):
@@ -1983,23 +2010,23 @@ def last_states(a, b, valid):
 @pytest.mark.parametrize("directions, unused, used", [("forward", "gru_bwd", "gru_fwd"),
                                                       ("backward", "gru_fwd", "gru_bwd")])
 def test_one_direction_ignores_the_other_gru(directions, unused, used):
-    config, params, batch, z = variant(directions=directions)
+    config, params, batch, z = variant(variant=(directions,))
     base = run(params, batch, config, z)
     onp.testing.assert_allclose(run(moved(params, unused), batch, config, z), base, atol=1e-12)
     assert differs(run(moved(params, used), batch, config, z), base)
 
 
 def test_without_graph_ignores_f_edge_f_rel_and_f_feat():
-    config, params, batch, z = variant(graph=False)
+    config, params, batch, z = variant(variant=("no_graph",))
     base = run(params, batch, config, z)
     graph_weights = moved(params, "f_edge", "f_rel", "f_feat")
     onp.testing.assert_allclose(run(graph_weights, batch, config, z), base, atol=1e-12)
-    complete = dataclasses.replace(config, graph=True)
+    complete = dataclasses.replace(config, variant=())
     assert differs(run(graph_weights, batch, complete, z), run(params, batch, complete, z))
 
 
 def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
-    config, params, batch, z = variant(noise_in_decoder=True, n_iters=1)
+    config, params, batch, z = variant(variant=("noise_in_decoder",), n_iters=1)
     other = z + 1.0
     poses, h_last = R.table2_iterations(params, batch, config, z)
     poses2, h_last2 = R.table2_iterations(params, batch, config, other)
@@ -2008,7 +2035,8 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
     it, valid = params["iters"][0], batch["part_valids"]
     v0 = R.pointnet(params["pointnet"], batch["part_pcs"])
     m = R.graph_message(it, v0, R.identity_pose((3, 4)), valid, 0)[0]
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, onp.zeros((3, MICRO.hidden_dim)))
+    zero = onp.zeros((3, MICRO.hidden_dim))
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, zero, zero)
     for got, want in zip(h_last, last_states(a, b, valid)):
         onp.testing.assert_allclose(got, want, atol=1e-12)              # h_1 = g_N = 0
     config, params, batch, z = variant(n_iters=1)
@@ -2017,23 +2045,26 @@ def test_noise_in_decoder_starts_the_gru_from_zero_and_feeds_z_to_f_pose():
 
 
 def test_hidden_from_previous_starts_each_iteration_from_the_last_states():
-    config, params, batch, z = variant(hidden_from_previous=True)
-    got = config.network(params, batch, z)
-    complete = MICRO.network(params, batch, z)
+    config, params, batch, z = variant(variant=("hidden_from_previous",))
+    got = network(params, batch, config, z)
+    complete = network(params, batch, MICRO, z)
     onp.testing.assert_allclose(got[0], complete[0], atol=1e-12)         # iteration 0 is the same
     assert differs(got[1], complete[1])
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
     h1 = R.initial_hidden(z, config.hidden_dim)
     m = R.graph_message(it, v0, T0, valid, 0)[0]
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1)
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, m], -1), valid, h1, h1)
     v1, T1, _ = R.iteration(it, v0, v0, T0, h1, batch, 0)
-    _, T2, _ = R.iteration(params["iters"][1], v1, v0, T1, last_states(a, b, valid), batch, 1)
+    it1 = params["iters"][1]                                   # iteration 1 from h_1, g_N = the last states
+    m1 = R.graph_message(it1, v1, T1, valid, 1)[0]
+    a1, b1 = R.progressive_encoder(it1, onp.concatenate([v1, m1], -1), valid, *last_states(a, b, valid))
+    T2 = R.pose_decoder(it1["f_pose"], R.f_concat(it1["f_concat"], a1, b1), v0, T1, batch["instance_onehot"])
     onp.testing.assert_allclose(got[1], T2, atol=1e-12)
 
 
 def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
-    config, params, batch, z = variant(sequential_first=True)
+    config, params, batch, z = variant(variant=("sequential_first",))
     F = config.feat_dim
 
     def message_half(a, rng):                                    # the GRU weights that read m_i
@@ -2047,23 +2078,24 @@ def test_sequential_first_runs_the_gru_on_v_alone_then_the_graph():
     assert differs(run(moved(params, "f_edge"), batch, config, z), base)   # the graph still acts
     it, valid = params["iters"][0], batch["part_valids"]
     v0, T0 = R.pointnet(params["pointnet"], batch["part_pcs"]), R.identity_pose((3, 4))
-    a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, R.initial_hidden(z, config.hidden_dim))
+    h1 = R.initial_hidden(z, config.hidden_dim)
+    a, b = R.progressive_encoder(it, onp.concatenate([v0, 0 * v0], -1), valid, h1, h1)
     v1 = R.graph_message(it, R.f_concat(it["f_concat"], a, b), T0, valid, 0)[0]   # our reading
     want = R.pose_decoder(it["f_pose"], v1, v0, T0, batch["instance_onehot"])
     onp.testing.assert_allclose(base[0], want, atol=1e-12)
 
 
 def test_without_attention_ignores_f_feat_and_f_rel_and_weighs_every_pair_one():
-    config, rng = dataclasses.replace(MICRO, attention=False), onp.random.default_rng(1)
+    config, rng = dataclasses.replace(MICRO, variant=("no_attention",)), onp.random.default_rng(1)
     batch, params = random_batch(rng, config, [4, 3]), R.init_params(config, 0)
     z = rng.normal(size=(2, config.noise_dim))
     moved = copy.deepcopy(params)
     for it in moved["iters"][1:]:
         for layer in it["f_rel"] + it["f_feat"]:
             layer["W"] += 1.0
-    off = [config.network(p, batch, z)[-1] for p in (params, moved)]
+    off = [network(p, batch, config, z)[-1] for p in (params, moved)]
     onp.testing.assert_array_equal(off[0], off[1])                      # w_ij = 1 whatever f_rel says
-    on = [MICRO.network(p, batch, z)[-1] for p in (params, moved)]
+    on = [network(p, batch, MICRO, z)[-1] for p in (params, moved)]
     assert differs(on[0], on[1], by=1e-12)                              # with attention, f_rel matters
 
 
@@ -2072,20 +2104,20 @@ def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
     # of lr = 0.1 towards 0; AdamW's decoupled decay takes lr wd x = 0.1 x 1e-5 x 2 = 2e-6 off.
     x, g = onp.full(3, 2.0), onp.zeros(3)
     config = R.Config.tiny(lr=0.1, weight_decay=1e-5)
-    l2, _ = config.optimiser_step(x, g, R.adam_init(x))
-    adamw, _ = dataclasses.replace(config, decoupled_decay=True).optimiser_step(x, g, R.adam_init(x))
+    l2, _ = R.adam_step(x, g, R.adam_init(x), config)
+    adamw, _ = R.adam_step(x, g, R.adam_init(x), dataclasses.replace(config, decoupled_decay=True))
     onp.testing.assert_allclose(l2, 2.0 - 0.1 * 2e-5 / (2e-5 + 1e-8), rtol=1e-9)   # (Adam's epsilon 1e-8)
     onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
     with pytest.raises(ValueError, match="weight_decay -1"):
         R.Config.tiny(weight_decay=-1.0)
     with pytest.raises(ValueError, match="without attention .* pooling"):       # not built together
-        R.Config.tiny(attention=False, release=("pooling",))
+        R.check_config(R.Config.tiny(variant=("no_attention",), release=("pooling",)))
 
 
 def test_table2_iterations_without_a_switch_is_forward():
     config, params, batch, z = variant()
     poses, h_last = R.table2_iterations(params, batch, config, z)
-    for a, b in zip(poses, config.network(params, batch, z)):
+    for a, b in zip(poses, network(params, batch, config, z)):
         onp.testing.assert_array_equal(a, b)
     assert onp.shape(h_last) == (2, 3, MICRO.hidden_dim)
 
@@ -2102,9 +2134,9 @@ def permuted(batch, z, model, seed=42):
 @pytest.mark.parametrize("model", ["dgl", "rgl"])
 def test_only_rgl_depends_on_the_order_of_the_parts(model):
     config, params, batch, z = variant(model=model)
-    poses = config.network(params, batch, z)[-1]
+    poses = network(params, batch, config, z)[-1]
     shuffled, z2, order = permuted(batch, z, model)
-    got = config.network(params, shuffled, z2)[-1]
+    got = network(params, shuffled, config, z2)[-1]
     want = onp.take_along_axis(poses, order[..., None], axis=1)         # the same poses, reordered
     if model == "rgl":
         assert differs(got, want)                                        # the GRU reads a sequence
@@ -2116,7 +2148,7 @@ def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_alia
     config, batch = dataclasses.replace(RELEASE, model="dgl"), release_batch()
     batch["part_pcs"][:, 1] += 0.1                      # parts 0 and 1: one geo class, not the same points
     params, F = R.init_params(config, 0), config.feat_dim
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
     assert all(set(it) == {"f_edge", "node", "f_pose"} for it in params["iters"])   # f_feat, f_rel, f_rel2: shared
     base = run(params, batch, config, z)
     for key, first in (("f_feat", 1), ("f_rel2", 1), ("f_rel", 2)):      # the first iteration that reads each
@@ -2124,7 +2156,7 @@ def test_b_dgl_as_released_shares_f_feat_and_f_rel_per_parity_and_reads_the_alia
         onp.testing.assert_array_equal(got[:first], base[:first])
         assert differs(got[first], base[first], by=1e-13)                 # (the tiny net's w_ij matter little)
     node = recorded(monkeypatch, "mlp")
-    config.network(params, batch, z)
+    network(params, batch, config, z)
     inputs = [[a[1] for a in node if a[0] is params["iters"][t]["node"]][0] for t in (0, 1)]   # [m; v] at t = 0, 1
     v1 = R.mlp(params["iters"][0]["node"], inputs[0])                                       # v after iteration 1
     assert differs(v1[:, 0], v1[:, 1])
@@ -2141,38 +2173,38 @@ def test_match_points_0_trains_and_scores_without_matching_as_b_lstm_scripts_do(
         config = dataclasses.replace(RELEASE, model="lstm", match_points=match_points)
         lt = R.assembly_losses([swapped], batch, config)[0]
         assert (lt.max() < 1e-12) == free
-        for protocol in R.PROTOCOLS:
-            right = R.sample_metrics(swapped[None], batch, protocol, config)["right"]
+        for protocol in R.PROTOCOLS.values():
+            right = R.sample_metrics(swapped[None], batch, config, protocol)["right"]
             assert (right == 3).all() == free and (right >= 1).all()
 
 
 def test_lstm_decoder_is_teacher_forced_and_starts_from_the_encoder():
     config, params, batch, z = variant(model="lstm")
-    poses = config.network(params, batch, z)[0]
+    poses = network(params, batch, config, z)[0]
     later = {k: batch[k].copy() for k in NET_KEYS}
     later["part_pcs"][0, 3] += 0.5                               # the last part of shape 0 ...
-    assert differs(config.network(params, later, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
+    assert differs(network(params, later, config, z)[0][0, 0], poses[0, 0])   # ... moves part 0 (encoder)
     mute = copy.deepcopy(params)                                 # an encoder whose states stay 0
     for d in ("gru_fwd", "gru_bwd"):
         mute[d] = {k: 0 * v for k, v in mute[d].items()}
     second = {k: batch[k].copy() for k in NET_KEYS}
     second["part_pcs"][0, 1] += 0.5                              # part 1 is read by steps 2, 3 only
-    a, b = (config.network(mute, x, z)[0][0] for x in (batch, second))
+    a, b = (network(mute, x, config, z)[0][0] for x in (batch, second))
     onp.testing.assert_allclose(a[:2], b[:2], atol=1e-12)
     assert differs(a[2], b[2]) and differs(a[3], b[3])
 
 
 # ---------------------------------------------------------------- the release reading
 def test_noise_in_decoder_is_part_wise():
-    config = dataclasses.replace(MICRO, noise_in_decoder=True)
+    config = dataclasses.replace(MICRO, variant=("noise_in_decoder",))
     batch = random_batch(onp.random.default_rng(30), config, [3, 2])
-    z = R.sample_noise(onp.random.default_rng(31), config, 2, batch)
+    z = R.sample_noise(onp.random.default_rng(31), config, 2, batch, R.model_of(config))
     assert z.shape == (2, 2, 3, config.noise_dim)                 # [S, B, P, Z]
     assert onp.abs(z[0, 0, 0] - z[0, 0, 1]).min() > 0             # two parts of one shape differ
     params = R.init_params(config, 0)
     swapped = z[0].copy()
     swapped[0, 1] = z[0, 0, 2]                                    # change only part 1's noise
-    before, after = (config.network(params, batch, zz)[0] for zz in (z[0], swapped))
+    before, after = (network(params, batch, config, zz)[0] for zz in (z[0], swapped))
     assert onp.abs(before[0, 1] - after[0, 1]).max() > 1e-6       # part 1's first pose moves
     onp.testing.assert_allclose(before[0, [0, 2]], after[0, [0, 2]], atol=1e-12)  # the others do not
 
@@ -2182,7 +2214,7 @@ def test_b_global_as_released_sees_only_the_union_of_the_points():
     batch = random_batch(onp.random.default_rng(32), config, [3, 2])
     params, z = R.init_params(config, 0), onp.random.default_rng(33).normal(size=(2, 2))
     swapped = {**batch, "part_pcs": batch["part_pcs"][:, [1, 0, 2]]}   # the same points, parts reordered
-    (poses,), (again,) = config.network(params, batch, z), config.network(params, swapped, z)
+    (poses,), (again,) = network(params, batch, config, z), network(params, swapped, config, z)
     onp.testing.assert_allclose(poses, again, atol=1e-12)              # slot k's pose: no per-part feature
     assert onp.abs(poses[0, 0] - poses[0, 1]).max() > 1e-6             # but each slot has its own pose
 
@@ -2206,7 +2238,7 @@ def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample()
         gt = batch["part_poses"]
         poses = onp.stack([gt[:, [1, 2, 0, 3]], gt + onp.r_[0.01 * rng.normal(size=3), [0] * 4]])   # [S, B, P, 7]
         for protocol in ("paper", "release"):
-            both, alone = (R.sample_metrics(p, batch, protocol, config) for p in (poses, poses[1:]))
+            both, alone = (R.sample_metrics(p, batch, config, R.PROTOCOLS[protocol]) for p in (poses, poses[1:]))
             same = all(onp.allclose(both[k][1], alone[k][0]) for k in ("scd", "right"))
             assert same or protocol == "release"          # the paper protocol scores each sample alone
             differs += [not same] if protocol == "release" else []
@@ -2216,9 +2248,9 @@ def test_release_protocol_carries_the_permuted_ground_truth_to_the_next_sample()
 def test_release_protocol_scores_batches_of_4_and_drops_the_last(data_dir):
     shapes = R.load_split(data_dir, "Chair", "train", n_points=16)[:6]
     gt = lambda batch: batch["part_poses"]
-    r = R.evaluate(None, shapes, MICRO, protocol="release", predict=gt)
+    r = R.evaluate(None, shapes, MICRO, protocol=R.RELEASE_PROTOCOL, predict=gt)
     assert (r["shapes"], r["of_shapes"], r["batch_size"]) == (4, 6, 4)
-    assert R.evaluate(None, shapes, MICRO, protocol="release", predict=gt, batch_size=3)["shapes"] == 6
+    assert R.evaluate(None, shapes, MICRO, protocol=R.RELEASE_PROTOCOL, predict=gt, batch_size=3)["shapes"] == 6
     assert R.evaluate(None, shapes, MICRO, predict=gt)["shapes"] == 6                  # paper: every shape
 
 
@@ -2244,18 +2276,18 @@ def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each
     onp.testing.assert_allclose(per_shape["scd_weight"], [1 / 9] * 3 + [1 / 12] * 4)   # 1 / (batch size x 3 batches)
     config = dataclasses.replace(MICRO, max_parts=20)
     off = lambda batch: batch["part_poses"] + onp.r_[0.05, 0, 0, 0, 0, 0, 0]
-    r = R.evaluate(None, shapes, config, protocol="release", predict=off)
+    r = R.evaluate(None, shapes, config, protocol=R.RELEASE_PROTOCOL, predict=off)
     assert (r["shapes"], r["of_shapes"]) == (7, 9)
-    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol="release", predict=off, batch_size=len(g))
+    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol=R.RELEASE_PROTOCOL, predict=off, batch_size=len(g))
              for g in groups if len(g)]
     want = sum(a["best"]["SCD"] for a in alone) / 3          # the empty batch counts in the divisor
     onp.testing.assert_allclose(r["best"]["SCD"], want, rtol=1e-12)
     stripped = [{k: v for k, v in s.items() if k != "index"} for s in shapes]     # filtered, then batched
-    assert R.evaluate(None, stripped, config, protocol="release", predict=off)["shapes"] == 8
+    assert R.evaluate(None, stripped, config, protocol=R.RELEASE_PROTOCOL, predict=off)["shapes"] == 8
     m = {"scd": onp.zeros((2, 3)), "right": onp.ones((2, 3)), "parts": onp.ones((2, 3)), "pairs": onp.full((2, 3), 9),
          "kept": onp.array([[1, 0, 5], [0, 2, 0]]), "batch": onp.array([[0, 0, 2]] * 2)}
-    assert R.best_of(m, "release", 4)["kept"].tolist() == [0, 2, 5]          # CA's best sample per batch
-    assert R.best_of({k: v for k, v in m.items() if k != "batch"}, "release", 4)["kept"].tolist() == [1, 0, 5]
+    assert R.release_best(m, 4)["kept"].tolist() == [0, 2, 5]                 # CA's best sample per batch
+    assert R.release_best({k: v for k, v in m.items() if k != "batch"}, 4)["kept"].tolist() == [1, 0, 5]
     pooled = lambda key: sum(a["best"][key] * a["best"]["shapes"] for a in alone) / 7
     assert abs(r["best"]["PA_per_shape"] - pooled("PA_per_shape")) < 1e-9
     assert R.release_batches(shapes[:8], 4)[0][1].tolist() == [4, 5, 6, 7]   # not a whole split: as it stands
@@ -2291,11 +2323,11 @@ def recorded(monkeypatch, name):
 
 def test_table2_iterations_with_every_switch_off_is_forward():
     batch, params = release_batch(), R.init_params(RELEASE, 0)
-    z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch)[0]
-    for a, b in zip(RELEASE.network(params, batch, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
+    z = R.sample_noise(onp.random.default_rng(0), RELEASE, 1, batch, R.model_of(RELEASE))[0]
+    for a, b in zip(network(params, batch, RELEASE, z), R.table2_iterations(params, batch, RELEASE, z)[0]):
         onp.testing.assert_allclose(a, b, atol=1e-14)
     with pytest.raises(ValueError, match="release switches"):
-        R.Config(release=("nope",))
+        R.model_of(R.Config(release=("nope",)))
 
 
 def test_release_shares_f_feat_and_f_concat():
@@ -2306,11 +2338,11 @@ def test_release_shares_f_feat_and_f_concat():
     for it in paper["iters"]:
         it["f_concat"] = params["f_concat"]
     paper["iters"][2]["f_feat"] = params["f_feat"]
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    for a, b in zip(config.network(params, batch, z), RELEASE.network(paper, batch, z)):
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
+    for a, b in zip(network(params, batch, config, z), network(paper, batch, RELEASE, z)):
         onp.testing.assert_allclose(a, b, atol=1e-14)
-    own = RELEASE.network(R.init_params(RELEASE, 0), batch, z)[-1]
-    assert onp.abs(own - RELEASE.network(paper, batch, z)[-1]).max() > 1e-6
+    own = network(R.init_params(RELEASE, 0), batch, RELEASE, z)[-1]
+    assert onp.abs(own - network(paper, batch, RELEASE, z)[-1]).max() > 1e-6
 
 
 def test_release_start_pose_and_instance_label(monkeypatch):
@@ -2318,14 +2350,16 @@ def test_release_start_pose_and_instance_label(monkeypatch):
     # weights drawn i.i.d., so they cannot change the distribution of any result.)
     config = dataclasses.replace(RELEASE, release=("T0_zero", "matching"))
     batch, params = release_batch(), R.init_params(config, 0)
-    gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_decoder")
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    config.network(params, batch, z)
-    _, r, _, h1 = gru[0]
+    gru, decoder = recorded(monkeypatch, "progressive_encoder"), recorded(monkeypatch, "pose_head")
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
+    network(params, batch, config, z)
+    _, r, _, h1, g1 = gru[0]
     F, H, Z = config.feat_dim, config.hidden_dim, config.noise_dim
     onp.testing.assert_allclose(r[..., :F], R.pointnet(params["pointnet"], batch["part_pcs"]))   # [v(0); m]
     onp.testing.assert_allclose(h1, onp.concatenate([z, onp.zeros((2, H - Z))], 1))              # [z; 0]
-    _, _, _, start, onehot = decoder[0][:5]
+    onp.testing.assert_array_equal(h1, g1)
+    x = decoder[0][1]                                             # f_pose's input [v(1); v(0); T(0); one-hot]
+    start, onehot = x[..., 2 * F:2 * F + 7], x[..., 2 * F + 7:]
     assert onp.all(start == 0)                                                                    # T(0) = 0
     assert onp.all(onehot[0, 2] == 0) and onp.all(onehot[0, :2].sum(-1) == 1)                   # geo 0: zeros
 
@@ -2346,11 +2380,11 @@ def test_release_pooled_v_feeds_each_class_maximum_to_the_gru_with_v_own_gradien
     batch = release_batch()
     config = dataclasses.replace(RELEASE, release=("pooled_v",))
     params, F = R.init_params(config, 0), config.feat_dim
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
     gru = recorded(monkeypatch, "progressive_encoder")
-    config.network(params, batch, z)
-    RELEASE.network(params, batch, z)
-    (v0, v1, _), (w0, w1, _) = ([r[..., :F] for _, r, _, _ in gru[k:k + 3]] for k in (0, 3))   # v_i halves of r_i
+    network(params, batch, config, z)
+    network(params, batch, RELEASE, z)
+    (v0, v1, _), (w0, w1, _) = ([r[..., :F] for _, r, *_ in gru[k:k + 3]] for k in (0, 3))   # v_i halves of r_i
     onp.testing.assert_allclose(v0, w0)                                       # t = 0: as the paper
     onp.testing.assert_allclose(v1[:, 0], v1[:, 1])                           # t = 1: parts 0 and 1 (geo class 1)
     onp.testing.assert_allclose(v1[:, 0], onp.maximum(w1[:, 0], w1[:, 1]))    # read their maximum
@@ -2372,7 +2406,7 @@ def pose_to_pose_gradient(config, params, batch, z, scale=3.0):
     for k in ("f_edge", "f_feat", "f_rel", "f_rel2"):
         for layer in params["iters"][1].get(k, params.get(k, [])):
             layer["W"] *= scale
-    g = R.grad(lambda p: R.np.sum(config.network(p, batch, z)[1]))(params)
+    g = R.grad(lambda p: R.np.sum(network(p, batch, config, z)[1]))(params)
     return onp.abs(R.flatten(g["iters"][0]["f_pose"])[0]).max()
 
 
@@ -2380,8 +2414,8 @@ def test_release_detach_pose_stops_the_relation_weights_gradient_into_earlier_po
     batch = release_batch()
     config = dataclasses.replace(RELEASE, release=("detach_pose",))
     params = R.init_params(config, 0)
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    for a, b in zip(config.network(params, batch, z), RELEASE.network(params, batch, z)):
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
+    for a, b in zip(network(params, batch, config, z), network(params, batch, RELEASE, z)):
         onp.testing.assert_allclose(a, b, atol=1e-14)                         # the same poses
     assert pose_to_pose_gradient(config, params, batch, z) == 0.0
     assert pose_to_pose_gradient(RELEASE, params, batch, z) > 1e-5          # the paper's: it flows
@@ -2390,20 +2424,22 @@ def test_release_detach_pose_stops_the_relation_weights_gradient_into_earlier_po
 def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_dir):
     config = dataclasses.replace(RELEASE, release=("dropout",), mon=2)
     batch = release_batch()
-    mask = R.release_dropout(onp.random.default_rng(36), config, batch)
+    mask = onp.stack(R.release_dropout(onp.random.default_rng(36), config, batch)["gru_dropout"])
     assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
     assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
-    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    on, off = (R.mon_loss(params, b, config, z) for b in ({**batch, "gru_dropout": list(mask)}, batch))
-    ones = R.mon_loss(params, {**batch, "gru_dropout": list(onp.ones_like(mask))}, config, z)
+    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
+    model = R.model_of(config)
+    on, off = (R.mon_loss(params, b, config, z, model=model) for b in ({**batch, "gru_dropout": list(mask)}, batch))
+    ones = R.mon_loss(params, {**batch, "gru_dropout": list(onp.ones_like(mask))}, config, z, model=model)
     assert abs(on - off) > 1e-6 and abs(ones - off) < 1e-12
     same = {**batch, "part_pcs": batch["part_pcs"][[0, 0]], "part_valids": batch["part_valids"][[0, 0]],
             "instance_onehot": batch["instance_onehot"][[0, 0]], "geo_part_ids": batch["geo_part_ids"][[0, 0]]}
     zs = onp.repeat(z[:, :1], 2, axis=1)           # two copies of one shape with the same noise
-    poses = R.forward(params, {**R.tile_batch(same, 1), "gru_dropout": [mask[0]]}, config, zs[0])
+    poses = network(params, {**R.tile_batch(same, 1), "gru_dropout": [mask[0]]}, config, zs[0])
     onp.testing.assert_allclose(poses[-1][0], poses[-1][1], atol=1e-12)   # one mask shared by the batch's shapes
     shapes = R.load_split(data_dir, "Chair", "test", n_points=config.n_points)
-    a, b = (R.evaluate(params, shapes, c, 2)["best"] for c in (config, dataclasses.replace(config, release=())))
+    a, b = (R.evaluate(params, shapes, c, 2, model=R.model_of(c))["best"]
+            for c in (config, dataclasses.replace(config, release=())))
     assert a == b                                  # evaluation: no dropout
 
 
@@ -2413,9 +2449,10 @@ def test_release_losses_matching_shape_loss_and_min_of_batch_means():
     swapped = gt[:, [1, 0, 2]]                     # the equivalent parts exchanged: free after matching
     for geo, kept in (([1, 1, 0], 0), ([0, 0, 2], 1e-3)):   # geo class 0 is never matched by the release
         b = {**batch, "geo_part_ids": onp.array([geo, geo])}
-        lt = dataclasses.replace(RELEASE, release=("matching",)).losses([swapped], b, 1)[0]
+        matching = dataclasses.replace(RELEASE, release=("matching",))
+        lt = R.model_of(matching).losses([swapped], b, matching, 1)[0]
         assert (lt[0] < 1e-12) == (kept == 0) and lt[0] >= kept
-    ls = lambda c: c.losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, 1)[2]
+    ls = lambda c: R.model_of(c).losses([gt + [0.3, 0, 0, 0, 0, 0, 0]], batch, c, 1)[2]
     want = R.release_shape_chamfer(gt + [0.3, 0, 0, 0, 0, 0, 0], gt, pcs, valid, 20, 3)
     onp.testing.assert_allclose(ls(dataclasses.replace(RELEASE, release=("shape_loss",))), want)
     assert onp.all(want < ls(RELEASE))             # n / 20 of d_c (and the origin can be nearest)
@@ -2423,7 +2460,7 @@ def test_release_losses_matching_shape_loss_and_min_of_batch_means():
     config = dataclasses.replace(RELEASE, release=("mon_batch",))
     params, z = R.init_params(config, 0), rng.normal(size=(3, 2, config.noise_dim))
     per_sample = [sum(w * l for w, l in
-                      zip((1, 10, 1), R.assembly_losses(config.network(params, batch, z[s]), batch, config)))
+                      zip((1, 10, 1), R.assembly_losses(network(params, batch, config, z[s]), batch, config)))
                   for s in range(3)]
     onp.testing.assert_allclose(R.mon_loss(params, batch, config, z), min(onp.mean(per_sample, axis=1)))
     per = onp.array(per_sample)                                   # [S, B]
@@ -2436,7 +2473,7 @@ def test_release_adam_does_not_clip():
     state = R.adam_init(x)
     unclipped = R.adam_step(x, g, state, dataclasses.replace(config, clip_norm=onp.inf))[0]
     no_clip = dataclasses.replace(config, release=("no_clip",))
-    onp.testing.assert_allclose(no_clip.optimiser_step(x, g, state)[0], unclipped)
+    onp.testing.assert_allclose(R.optimiser_of(no_clip)(x, g, state, no_clip)[0], unclipped)
     assert onp.abs(R.adam_step(x, g, state, config)[0] - unclipped).max() > 1e-6
 
 
@@ -2447,9 +2484,9 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
     batch, params = release_batch(), R.init_params(config, 0)
-    batch["gru_dropout"] = list(R.release_dropout(onp.random.default_rng(0), config, batch))
-    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch)[0]
-    rev_check(lambda p: config.network(p, batch, z)[0], params)   # (pooling stops gradients at t = 1)
+    batch = R.release_dropout(onp.random.default_rng(0), config, batch)
+    z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
+    rev_check(lambda p: network(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)
 
 
 # ---------------------------------------------------------------- experiments
@@ -2596,9 +2633,9 @@ def test_figure_is_summarise_vectorised():
     rng = onp.random.default_rng(12)
     parts, pairs = rng.integers(2, 9, 7), rng.integers(0, 6, 7)
     m = {"scd": rng.random(7), "parts": parts, "right": rng.integers(0, 2, 7) * parts // 2,
-         "pairs": pairs, "kept": pairs // 2}
-    for protocol in R.PROTOCOLS:
-        want = R.summarise(m, protocol)
+         "pairs": pairs, "kept": pairs // 2, "rot": rng.random(7)}
+    for protocol, scoring in R.PROTOCOLS.items():
+        want = scoring.summarise(m)
         for metric in ("SCD", "PA", "CA"):
             assert abs(R.figure(m, metric, protocol) - want[metric]) < 1e-12
 
@@ -2616,8 +2653,9 @@ def test_one_prediction_scored_as_evaluate_scores_it(micro_data):
     params, shapes = R.init_params(MICRO_TRAIN, 0), micro_data[:5]
     res = R.sample_results(params, shapes, MICRO_TRAIN, seed=4, loss=True, samples=3)
     for protocol, metrics in (("paper", ("SCD", "PA", "CA")), ("release", ("SCD", "PA"))):
-        want = R.evaluate(params, shapes, MICRO_TRAIN, 3, protocol, seed=4, batch_size=len(shapes))["best"]
-        got = R.summarise(R.best_of(res[protocol], protocol, R.RELEASE_BATCH), protocol)
+        scoring = R.PROTOCOLS[protocol]
+        want = R.evaluate(params, shapes, MICRO_TRAIN, 3, scoring, seed=4, batch_size=len(shapes))["best"]
+        got = scoring.summarise(scoring.best(res[protocol], R.RELEASE_BATCH))
         assert all(abs(got[m] - want[m]) < 1e-9 for m in metrics)
     assert res["paper"]["loss"].shape == (3, 5) and (res["paper"]["loss"] > 0).all()
 
@@ -2631,8 +2669,8 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
 def test_float32_end_to_end():
     config = R.Config.tiny()
     batch = R.bench_batch(config, 2, 5, config.n_points)
-    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch)
-    assert all(p.dtype == onp.float32 for p in config.network(params, batch, z[0]))
+    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
+    assert all(p.dtype == onp.float32 for p in network(params, batch, config, z[0]))
     loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
 
@@ -2652,10 +2690,10 @@ def test_flatten_equals_autograds_and_passes_gradients():
 def test_train_step_gradient_on_the_flat_vector_equals_the_nested_one():
     from autograd.misc import flatten
     batch = R.bench_batch(MICRO, 2, 4, MICRO.n_points)
-    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch)
+    params, z = R.init_params(MICRO, 2), R.sample_noise(onp.random.default_rng(2), MICRO, 2, batch, R.model_of(MICRO))
     loss, g = R.value_and_grad(R.mon_loss)(params, batch, MICRO, z)            # autograd's lookups, level by level
     flat, unflatten = R.flatten(params)
-    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO)
+    new, _, got, _ = R.train_step(flat, unflatten, R.adam_init(flat), batch, z, MICRO, R.adam_step)
     want, _ = R.adam_step(flat, flatten(g)[0], R.adam_init(flat), MICRO)
     assert got == loss
     onp.testing.assert_array_equal(new, want)
@@ -2694,7 +2732,7 @@ def test_fast_primitives_equal_the_plain_layers():
 def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
     batch = R.make_batch(micro_data[:4], max_parts=MICRO_TRAIN.max_parts, dtype="float64")
     pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
-                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
+                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch, R.model_of(MICRO_TRAIN)))[0]
     gt = batch["part_poses"]
     right = R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])
     for counts in (R.contact_counts, R.release_contact_counts):
@@ -2783,17 +2821,17 @@ def test_forward_trace_records_what_each_equation_made(small_batch):
         if t == 0:
             w = onp.ones(s["e"].shape[:3])
         else:
-            w = R.relation_weights(p["f_rel"], R.pose_features(p["f_feat"], s["T"]))
+            w = R.relation_weights(p["f_rel"], R.mlp(p["f_feat"], s["T"]))
         onp.testing.assert_allclose(s["w"], w, atol=1e-12)                                              # Eq. 3
         onp.testing.assert_allclose(s["m"], R.aggregate_messages(s["e"], s["w"], valid), atol=1e-12)    # Eq. 2
         onp.testing.assert_allclose(s["r"], onp.concatenate([s["v"], s["m"]], -1), atol=1e-12)
-        a, b = R.progressive_encoder(p, s["r"], valid, h1)                                             # Eqs. 5-8
+        a, b = R.progressive_encoder(p, s["r"], valid, h1, h1)                                         # Eqs. 5-8
         onp.testing.assert_allclose(s["a"], a, atol=1e-12)
         onp.testing.assert_allclose(s["b"], b, atol=1e-12)
         onp.testing.assert_allclose(s["v_new"], R.f_concat(p["f_concat"], a, b), atol=1e-12)           # Eq. 9
         if t:
             onp.testing.assert_array_equal(s["T"], its[t - 1]["T_new"])                            # chained
-    for s, want in zip(its, config.network(params, batch, z)):
+    for s, want in zip(its, network(params, batch, config, z)):
         onp.testing.assert_array_equal(s["T_new"], want)
 
 
@@ -2804,7 +2842,7 @@ def test_relation_attention_matches_a_loop_over_parts(data_dir):
     share, uniform, to, rng = {}, {}, {}, onp.random.default_rng(5)
     for k in range(0, len(shapes), 2):
         batch = R.make_batch(shapes[k:k + 2], dtype=config.dtype)
-        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch)[0])[1]
+        its = R.traced(params, batch, config, R.sample_noise(rng, config, 1, batch, R.model_of(config))[0])[1]
         for b, s in enumerate(shapes[k:k + 2]):
             names = R.class_names("Chair", s["part_ids"])
             for t, it in enumerate(its[1:], 1):

@@ -16,11 +16,11 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
     PART 1  THE MODEL (§3)          config | quaternions and poses | Chamfer (Eq. 14) |
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
-    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
+    PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | rotation error | Eq. 18 (§4.7)
     APPENDIX A  parameters (init_params, adam_init), data files and checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
     APPENDIX C  Table 1 baselines, the Table 2 variants, the release's reading; the Config users see (tiny)
-    APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)
+    APPENDIX D  experiments (Tables 1-4, §4.4-4.8 in miniature)
     APPENDIX E  bench (not in the paper)
     APPENDIX F  speed-ups: primitives with hand-written gradients (not in the paper)
     APPENDIX G  figures, explain (one shape through the equations) and the command line
@@ -134,8 +134,6 @@ class Config:
         if not 0 <= self.noise_dim <= self.hidden_dim:
             raise ValueError(f"Config: noise_dim {self.noise_dim} must be between 0 and hidden_dim "
                              f"{self.hidden_dim} (h_1 = [z; 0], Eq. 4)")
-        if not self.weight_decay >= 0:
-            raise ValueError(f"Config: weight_decay {self.weight_decay} must be a number >= 0")
 
     @classmethod
     def tiny(cls, **changes):
@@ -275,8 +273,8 @@ def mlp(layers, x, last_relu=True):
 
 def pointnet(params, part_pcs):
     """v_i(0) (§3.1): shared per-point MLP, max over the points, linear. [B, P, N, 3] -> [B, P, F].
-    NOTE: paper: not stated; release: BatchNorm after every layer here and in f_edge; here: none, so that a shape's
-    prediction never depends on its batch-mates or on padding.
+    NOTE: paper: not stated; release: BatchNorm after every layer, here and in f_edge; here: none.
+    So a shape's prediction never depends on its batch-mates or on padding.
     Fast path: dense_max (appendix F) = max_pool(relu(linear(params[-2], .))) without the [B, P, N, 1024]
     activations (tested equal)."""
     per_point = mlp(params[:-2], part_pcs)                     # [B, P, N, 128]
@@ -485,24 +483,20 @@ def assembly_losses(poses, batch, config, S=1):
 
 
 # ---- Batches: padding, the instance one-hot of Eq. 10, the groups of equivalent parts ----
-def pad_stack(arrays, P, fill):
-    """Stack per-shape arrays [P_b, ...] into [B, P, ...], padding with `fill`."""
-    return onp.stack([onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])
-                      for a in arrays])
-
-
 def make_batch(shapes, max_parts=20, dtype="float64"):
     """Pad shapes (parts in the order given) to the batch's largest P -> the dict forward() takes plus ground
     truth. Network inputs: part_pcs [B, P, N, 3], part_valids [B, P], instance_onehot [B, P, max_parts]. Ground
     truth: part_poses [B, P, 7] (identity when padded), part_ids, geo_part_ids [B, P] (-1 when padded),
     contact_points [B, P, P, 4]. groups: (shape index, part indices) of each class of 2+ equivalent parts."""
     P = max(len(s["part_pcs"]) for s in shapes)
-    field = lambda k, fill: pad_stack([s[k] for s in shapes], P, fill)
+    pad = lambda a, fill: onp.concatenate([a, onp.full((P - len(a),) + a.shape[1:], fill, a.dtype)])  # [P, ...]
+    pad_stack = lambda arrays, fill: onp.stack([pad(a, fill) for a in arrays])                            # [B, P, ...]
+    field = lambda k, fill: pad_stack([s[k] for s in shapes], fill)
     contacts = [onp.pad(s["contact_points"], ((0, P - len(s["part_pcs"])),) * 2 + ((0, 0),)) for s in shapes]
     before = [onp.tril(s["geo_part_ids"][:, None] == s["geo_part_ids"], -1) for s in shapes]  # [k, j]: j < k, k's class
-    instance = pad_stack([m.sum(1) for m in before], P, max_parts)   # each part's index in its geo class
+    instance = pad_stack([m.sum(1) for m in before], max_parts)      # each part's index in its geo class
     batch = {"part_pcs": field("part_pcs", 0.0).astype(dtype),
-             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], P, 0),
+             "part_valids": pad_stack([onp.ones(len(s["part_pcs"]), dtype) for s in shapes], 0),
              "instance_onehot": onp.eye(max_parts + 1, max_parts, dtype=dtype)[instance],  # pad: 0
              "part_poses": field("part_poses", 0.0).astype(dtype),
              "part_ids": field("part_ids", -1), "geo_part_ids": field("geo_part_ids", -1),
@@ -598,7 +592,7 @@ def train(config, train_shapes, state, optimiser_step, seed=0, order=None, after
 
 
 # ======================================================================================
-# PART 3  EVALUATION (§4.3, and Eq. 18 of §4.7)
+# PART 3  EVALUATION (§4.3, and §4.7's Eq. 18)
 # Never differentiated. Per-shape values; appendix C's RELEASE_PROTOCOL scores as B-DGL's test code.
 # ======================================================================================
 
@@ -758,8 +752,7 @@ def init_gru(rng, n_in, hidden, dtype):
 def init_iteration(rng, c, t, extra_inputs=0):
     """The weights of graph-learning iteration t (f_feat and f_rel are unused at t = 0); extra_inputs
     widens f_pose's input (a variant's noise, appendix C).
-    NOTE: paper: f_feat and f_concat written without t (not stated); here: each iteration's own (the release
-    shares them)."""
+    NOTE: paper: f_feat and f_concat written without t; release: one of each, shared; here: each iteration's own."""
     F, H, dt = c.feat_dim, c.hidden_dim, c.dtype
     it = {"f_edge": init_mlp(rng, (2 * F,) + c.edge_widths + (F,), dt),
           "gru_fwd": init_gru(rng, 2 * F, H, dt), "gru_bwd": init_gru(rng, 2 * F, H, dt),
@@ -794,7 +787,8 @@ def adam_init(flat):
 def adam_step(x, g, state, config):
     """One Adam step, train's optimiser_step: weight decay (L2 added to the gradient as torch's Adam, as released, or
     decoupled as AdamW's), gradient-norm clipping, lr x lr_decay every decay_every steps. x, g flat [D]; state: m, v,
-    step. NOTE: paper: not stated; release: no clipping; here: the gradient's norm clipped to clip_norm."""
+    step.
+    NOTE: paper: not stated; release: no clipping; here: the gradient's norm clipped to clip_norm."""
     g = g * min(1.0, config.clip_norm / (onp.linalg.norm(g) + 1e-12))   # clip the loss gradient,
     g = g + config.weight_decay * x * (not config.decoupled_decay)      # then L2, as torch's Adam adds it
     t = state["step"] + 1
@@ -1050,7 +1044,7 @@ def subsample_points(part_pcs, n_points, seed, who):
     return onp.take_along_axis(part_pcs, idx[:, :, None], axis=1)
 
 
-# ---- Part orders (Table 4), missing parts (§4.6), batches ----------------------------
+# ---- Missing parts (§4.5), part orders (Table 4 of §4.8) ---------------------------
 def part_volumes(shape):
     """Axis-aligned box volume of each part's canonical points: [P]."""
     pcs = shape["part_pcs"]
@@ -1113,7 +1107,7 @@ def select_parts(shape, keep):
 
 
 def drop_smallest_parts(shape, fraction):
-    """§4.6's missing parts: whole groups of equivalent parts are deleted, smallest first (a
+    """§4.5's missing parts: whole groups of equivalent parts are deleted, smallest first (a
     group's volume is its smallest part's box volume), while fewer than fraction x P are gone;
     a group that would leave fewer than 2 parts is kept instead."""
     P, vol, geo = len(shape["part_pcs"]), part_volumes(shape), shape["geo_part_ids"]
@@ -1352,14 +1346,15 @@ def sample_cylinder(rng, radius, height, n=N_PTS, r_top=None, caps=(True, True))
     return onp.stack([rad * onp.cos(phi), y, rad * onp.sin(phi)], 1)
 
 
-def place(pts, t, R=None):
-    """World points R @ p + t of local points (n, 3)."""
-    return (pts if R is None else pts @ onp.asarray(R).T) + onp.asarray(t, float)
+def place(pts, t, q=None):
+    """World points R(q) p + t of local points (n, 3), q a unit quaternion (4,)."""
+    return (pts if q is None else quat_rotate(q, pts)) + onp.asarray(t, float)
 
 
 def rot(axis, angle):
-    """(3, 3) rotation by angle (rad) about an axis (3,)."""
-    return Rotation.from_rotvec(onp.asarray(axis, float) / onp.linalg.norm(axis) * angle).as_matrix()
+    """The unit quaternion (4,) of a rotation by angle (rad) about an axis (3,)."""
+    unit = onp.asarray(axis, float) / onp.linalg.norm(axis)
+    return onp.concatenate([[onp.cos(angle / 2)], onp.sin(angle / 2) * unit])
 
 
 def segment(rng, p0, p1, thick, kind):
@@ -1371,8 +1366,8 @@ def segment(rng, p0, p1, thick, kind):
     d = (p1 - p0) / L
     axis = onp.cross([0.0, 1.0, 0.0], d)
     s, sy = onp.linalg.norm(axis), onp.sign(d[1])                 # along +-y (s = 0): the identity or a half-turn
-    R = rot(axis, onp.arctan2(s, d[1])) if s >= 1e-12 else onp.diag([1.0, sy, sy])
-    return place(local, (p0 + p1) / 2, R)
+    q = rot(axis, onp.arctan2(s, d[1])) if s >= 1e-12 else rot([1, 0, 0], onp.pi * (sy < 0))
+    return place(local, (p0 + p1) / 2, q)
 
 
 def vary(rng, x):
@@ -1477,7 +1472,7 @@ def make_lamp(rng):
     rb, sh = vary(rng, 0.12), vary(rng, 0.18)
     rt = rb * rng.uniform(0.2, 0.45)
     Rs = rot([onp.cos(a := rng.uniform(0, 2 * onp.pi)), 0, onp.sin(a)], rng.uniform(0, 0.4))
-    Rs = Rs @ rot([1, 0, 0], onp.pi) if rng.random() < 0.3 else Rs        # uplighter: opening up
+    Rs = quat_mul(Rs, rot([1, 0, 0], onp.pi)) if rng.random() < 0.3 else Rs   # uplighter: opening up (then Rs)
     shade = sample_cylinder(rng, rb, sh, r_top=rt, caps=(False, True))
     parts.append((place(shade - [0, sh / 2, 0], end, Rs), "shade"))
     if rng.random() < 0.5:                                       # bulb: a sphere's surface, normalised Gaussians
@@ -1635,8 +1630,10 @@ VARIANTS = {  # Config.variant: Table 2's architecture variants, and the attenti
 
 
 def check_config(config):
-    """A ValueError unless the config's appendix-C fields name a model, variants and release switches that exist
-    and go together."""
+    """A ValueError unless the weight decay is >= 0 and the appendix-C fields name a model, variants and release
+    switches that exist and go together."""
+    if not config.weight_decay >= 0:
+        raise ValueError(f"Config: weight_decay {config.weight_decay} must be a number >= 0")
     if config.model not in ("rgl", "dgl", "global", "lstm"):
         raise ValueError(f"Config: model {config.model!r} is not one of rgl, dgl, global, lstm")
     for field, known in (("variant", VARIANTS), ("release", RELEASE_SWITCHES)):
@@ -1726,7 +1723,7 @@ def release_shape_chamfer(pred, gt, part_pcs, valid, max_parts=20, padded_to=Non
     only the query side masked, so a shape of n < max_parts parts has padded points at the origin
     among both sides' neighbours, and the value is n / max_parts of a Chamfer that can use them
     (padded_to: the slots padded; B-DGL's test pads to max_parts, the release's training to P). -> [B].
-    NOTE: the release's padded predicted points sit at the slots' predicted translations; here at 0."""
+    NOTE: release: the padded predicted points sit at the slots' predicted translations; here: at 0."""
     B, P, N, _ = part_pcs.shape
     n, dt = valid.sum(1), part_pcs.dtype
     whole = lambda pose: np.concatenate([np.reshape(transform(pose, part_pcs) * valid[..., None, None], (B, P * N, 3)),
@@ -1812,9 +1809,9 @@ def release_summarise(m):
             "CA": 100 * float(m["kept"].sum() / max(m["pairs"].sum(), 1)), "pooled": True}
 
 
-# NOTE: paper: one sample per shape, the closest; here: the release protocol is B-DGL's test code (RGL-NET
-# ships none): the raw index in batches of 4, drop_last (release_batches), pooled PA and CA, per-metric
-# best of E, mirrored contacts.
+# NOTE: paper: one sample per shape, the closest; release protocol: B-DGL's test code (RGL-NET ships none).
+# That is: the raw index in batches of 4, drop_last (release_batches), pooled PA and CA, each metric's own best
+# of E, mirrored contacts.
 RELEASE_PROTOCOL = Protocol("release", 4, release_batches, release_truth, release_shape_chamfer, release_contact_counts,
                             release_best, release_summarise)
 PROTOCOLS = {"paper": PAPER_PROTOCOL, "release": RELEASE_PROTOCOL}
@@ -1847,7 +1844,7 @@ def aliased_pool(v, batch, t):
 def table2_iterations(params, batch, config, z):
     """forward with the config's Table 2 switches (VARIANTS) and release switches (RELEASE_SWITCHES);
     all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
-    NOTE: sequential_first, our reading of the paper's one line: the GRU first, the graph over its outputs."""
+    NOTE: paper: "sequential before graph", one line of Table 2; here: the GRU first, the graph over its outputs."""
     pcs, valid, rel, var = batch["part_pcs"], batch["part_valids"], config.release, config.variant
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = [z] if "noise_in_decoder" in var else []           # to f_pose: z [B, P, Z], "part-wise randomness"
@@ -1920,9 +1917,9 @@ def forward_dgl(params, batch, config, z):
     (copy.copy, model_dynamic.py :227). z [B, P, part_noise_dim]: per-part noise for the pose decoder. As released,
     T(0) = 0, the quaternion too (model_dynamic.py :215), and geo class 0's instance one-hot is zero (test_dynamic.py
     :180, train_dynamic.py :224).
-    NOTE: the release's in-place pooled writes (model_dynamic.py :234 into f_feat's ReLU output, :237 into v's storage)
-    make its backward pass raise under current torch, so the gradient it trained with is not known; here the
-    pooled v's gradient goes to v itself (aliased_pool)."""
+    NOTE: release: its backward pass raises under current torch; here: the pooled v's gradient goes to v (aliased_pool).
+    (The in-place pooled writes, model_dynamic.py :234 into f_feat's ReLU output and :237 into v's storage, are what
+    current torch refuses; the gradient the release trained with, under the torch it pinned, is not known.)"""
     v0 = pointnet(params["pointnet"], batch["part_pcs"])
     onehot = batch["instance_onehot"] * (batch["geo_part_ids"] != 0)[..., None]
     v, pose, poses = v0, onp.zeros(v0.shape[:2] + (7,), config.dtype), []
@@ -1947,7 +1944,7 @@ def forward_global(params, batch, config, z):
     """B-Global as B-DGL released it (hyperplane-lab/Generative-3D-Part-Assembly, exps/Baseline-Global): a PointNet
     (3-64-64-64-128-F) max-pooled over every point gives g; [g; z] (z [B, 16]) goes through 2F -> F ReLU layers to
     max_parts x 7 outputs, slot k being part k's pose (released: F = feat_len 128, so 256 -> 128). No per-part features.
-    NOTE: padded parts' points are left out (the release's max also sees the padded slots' zeros); no BatchNorm."""
+    NOTE: release: the max also sees the padded slots' zeros, with BatchNorm; here: padded parts left out, none."""
     pcs, valid = batch["part_pcs"], batch["part_valids"]
     (B, P), M = pcs.shape[:2], config.max_parts
     per_part = max_pool(mlp(params["pointnet_global"], pcs))            # [B, P, F]: each part's maximum
@@ -1970,9 +1967,9 @@ def forward_lstm(params, batch, config, z):
     PQ-NET-style sequence-to-sequence model: a bidirectional GRU reads the v_i; s = [h_fwd; h_bwd; z]
     (z [B, 16]) starts a GRU decoder that, teacher-forced, reads 0, v_1, ..., v_{n-1} (no gradient) and
     emits a code per part (two linear layers: the release's LeakyReLU(True) has slope 1) for f_pose.
-    NOTE: the release has two GRU layers in both (only the first reach the output), flips a coin
-    (p = 0.5, also at test) between teacher forcing and its own codes, and drops 20 % of the decoder
-    input: here one layer, always teacher forcing, no dropout; the encoder skips padding (packed)."""
+    NOTE: release: two GRU layers, teacher forcing p = 0.5 (at test too), 20 % dropout; here: one, always, none.
+    (Only the release's first layers reach its output; its coin picks teacher forcing or its own codes per pass, and
+    the dropout is on the decoder input.) The encoder skips padding (packed)."""
     valid = batch["part_valids"]
     v = pointnet(params["pointnet"], batch["part_pcs"])                # [B, P, F]
     B, P, F = v.shape
@@ -1991,7 +1988,9 @@ def mean_pose_baseline(train_shapes, batch):
     """The trivial predictor: part k gets the mean training pose at stored position k (mean translation;
     mean quaternion, sign-aligned to (1, 0, 0, 0), renormalised; identity beyond). -> [B, P, 7]."""
     P = batch["part_pcs"].shape[1]
-    poses = pad_stack([s["part_poses"][:P] for s in train_shapes], P, onp.nan)      # [S, P, 7]
+    poses = onp.full((len(train_shapes), P, 7), onp.nan)                          # [S, P, 7]: NaN beyond a shape
+    for pose, s in zip(poses, train_shapes):
+        pose[:len(s["part_poses"][:P])] = s["part_poses"][:P]
     poses[..., 3:] *= onp.where(poses[..., 3:4] < 0, -1, 1)
     seen = ~onp.isnan(poses[..., 0])
     mean = onp.nansum(poses, axis=0) / onp.maximum(seen.sum(0), 1)[:, None]      # nanmean, without its warning
@@ -2411,7 +2410,7 @@ def exp_noise(ex, res):
 
 
 def exp_missing(ex, res):
-    """§4.6: PA and CA with the smallest parts removed, for models trained on complete chairs."""
+    """§4.5: PA and CA with the smallest parts removed, for models trained on complete chairs."""
     best = {(n, f, p): [(res[n, "Chair", s]["missing"][str(f)] if f else res[n, "Chair", s])[p] for s in ex.seeds]
             for n in ("RGL-NET", "B-DGL") for f in FRACTIONS for p in PROTOCOLS}
     fig = lambda n, f, m, p: figure(stack(best[n, f, p]), m)
@@ -2469,6 +2468,7 @@ def exp_subparts(ex, res):
 
 
 def exp_recovery(ex, res):
+    """§4.6: whole shapes recovered from the frozen network's last GRU states by a tree decoder."""
     scds = []
     for seed in ex.seeds:
         params, config, test_s = load_cell(ex, "RGL-NET", "Chair", seed)

@@ -69,16 +69,6 @@ def random_quat(rng, shape=()):
     return R.quat_normalize(rng.normal(size=shape + (4,)))
 
 
-def quat_mul(q, r):
-    """Hamilton product q * r of quaternions [..., 4] (w, x, y, z): R(q * r) = R(q) R(r) checks quat_to_matrix."""
-    w1, x1, y1, z1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    w2, x2, y2, z2 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
-    return onp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
-
-
 NET_KEYS = ("part_pcs", "part_valids", "instance_onehot", "geo_part_ids")
 
 
@@ -226,8 +216,38 @@ def test_quat_sign_length_and_composition():
     onp.testing.assert_allclose(R.quat_rotate(-q, p), R.quat_rotate(q, p), atol=1e-12)
     onp.testing.assert_allclose(onp.linalg.norm(R.quat_rotate(q, p), axis=-1),
                                 onp.linalg.norm(p, axis=-1), atol=1e-12)
-    onp.testing.assert_allclose(R.quat_to_matrix(quat_mul(q, r)),
+    onp.testing.assert_allclose(R.quat_to_matrix(R.quat_mul(q, r)),
                                 R.quat_to_matrix(q) @ R.quat_to_matrix(r), atol=1e-12)
+
+
+def test_quat_mul_by_hand_and_against_scipy():
+    # i j = k: (0, 1, 0, 0) (0, 0, 1, 0) = (0, 0, 0, 1), and j i = -k (the product does not commute)
+    i, j = onp.array([0.0, 1, 0, 0]), onp.array([0.0, 0, 1, 0])
+    onp.testing.assert_array_equal(R.quat_mul(i, j), [0, 0, 0, 1])
+    onp.testing.assert_array_equal(R.quat_mul(j, i), [0, 0, 0, -1])
+    # two quarter turns about z make a half turn: (c, 0, 0, s)^2 = (c^2 - s^2, 0, 0, 2 c s) = (0, 0, 0, 1)
+    quarter = onp.array([onp.cos(onp.pi / 4), 0, 0, onp.sin(onp.pi / 4)])
+    onp.testing.assert_allclose(R.quat_mul(quarter, quarter), [0, 0, 0, 1], atol=1e-15)
+    rng = onp.random.default_rng(4)
+    q, r = random_quat(rng, (6,)), random_quat(rng, (6,))
+    scipy = lambda q: Rotation.from_quat(q[..., [1, 2, 3, 0]])          # scalar-last
+    want = (scipy(q) * scipy(r)).as_quat()[:, [3, 0, 1, 2]]             # first r, then q
+    got = R.quat_mul(q, r)
+    onp.testing.assert_allclose(got * onp.sign(got[:, :1]), want * onp.sign(want[:, :1]), atol=1e-12)
+    rev_check(R.quat_mul, q, r)
+
+
+def test_compose_poses_is_one_pose_after_the_other():
+    rng = onp.random.default_rng(5)
+    pose = lambda: onp.concatenate([rng.normal(size=(3, 3)), random_quat(rng, (3,))], -1)
+    a, b, p = pose(), pose(), rng.normal(size=(3, 5, 3))
+    onp.testing.assert_allclose(R.transform(R.compose_poses(a, b), p), R.transform(a, R.transform(b, p)), atol=1e-12)
+    ra, rb = (Rotation.from_quat(x[:, [4, 5, 6, 3]]) for x in (a, b))    # the same with scipy's Rotation
+    for k in range(3):
+        want = ra[k].apply(rb[k].apply(p[k]) + b[k, :3]) + a[k, :3]
+        onp.testing.assert_allclose(R.transform(R.compose_poses(a, b)[k], p[k]), want, atol=1e-12)
+    onp.testing.assert_allclose(R.compose_poses(R.identity_pose((3,)), b), b, atol=1e-15)
+    rev_check(R.compose_poses, a, b)
 
 
 def test_transform_and_identity_pose():
@@ -494,7 +514,7 @@ def test_f_concat_is_one_linear_layer_of_both_directions():
 
 # ---------------------------------------------------------------- Eq. 10: f_pose
 def test_pose_head_by_hand():
-    # hidden: the identity (x >= 0, so the ReLU keeps it); trans picks (x_0, x_1, -x_2); quat (x_4, x_5, x_6) - (1, 0, 0, 0)
+    # hidden: the identity (x >= 0, so the ReLU keeps it); trans: (x_0, x_1, -x_2); quat: (x_4, x_5, x_6) - (1, 0, 0, 0)
     eye = onp.eye(7)
     p = {"hidden": {"W": eye, "b": onp.zeros(7)}, "trans": {"W": eye[:, :3] * [1, 1, -1], "b": onp.zeros(3)},
          "quat": {"W": onp.concatenate([onp.zeros((7, 1)), eye[:, 4:]], 1), "b": onp.array([-1.0, 0, 0, 0])}}
@@ -987,6 +1007,23 @@ def test_shape_chamfer_and_the_release_scaling():
     onp.testing.assert_allclose(scd_r, scd * valid.sum(1) / 20)
 
 
+def test_rotation_error_by_hand_and_against_scipy():
+    # a quarter turn about z against the identity: q = (cos 45, 0, 0, sin 45), angle 2 atan2(sin 45, cos 45) = 90;
+    # -q is the same rotation (0); a half turn about x is 180, though a box-like part would sit right
+    gt = R.identity_pose((1, 3))
+    pred = gt.copy()
+    pred[0, 0, 3:] = [onp.cos(onp.pi / 4), 0, 0, onp.sin(onp.pi / 4)]
+    pred[0, 1, 3:] = [-1, 0, 0, 0]
+    pred[0, 2, 3:] = [0, 1, 0, 0]
+    onp.testing.assert_allclose(R.rotation_error(pred, gt), [[90, 0, 180]], atol=1e-12)
+    rng = onp.random.default_rng(6)
+    a, b = random_quat(rng, (2, 5)), random_quat(rng, (2, 5))
+    pose = lambda q: onp.concatenate([onp.zeros(q.shape[:-1] + (3,)), q], -1)
+    scipy = lambda q: Rotation.from_quat(q.reshape(-1, 4)[:, [1, 2, 3, 0]])
+    want = onp.degrees((scipy(b).inv() * scipy(a)).magnitude()).reshape(2, 5)
+    onp.testing.assert_allclose(R.rotation_error(pose(a), pose(b)), want, atol=1e-9)
+
+
 def test_best_of_e_is_the_closest_sample_by_hand():
     # Two samples of two shapes. Shape 0: sample 0 is closest (SCD 1 < 3), though sample 1 places more
     # parts (PA 2/2 against 0/2): §4.3 scores the closest shape, so shape 0 gets PA 0/2 and CA 2/4.
@@ -1107,6 +1144,84 @@ def test_symbols_beside_equation_numbers_carry_the_paper_numbers():
                 if n not in numbers(m.group(1)):
                     bad.append(f"{where}: {m.group(0)!r} (the paper's {EQUATIONS[n][0]} is Eq. {n})")
     assert not bad, "\n".join(bad)
+
+
+# The paper's sections as the compiled paper numbers them, transcribed once (REFERENCE.md), and the subjects a
+# "§" beside them must be about: a subject's nearest "§" (within 60 characters, on its line) must cover its section.
+PAPER_SECTIONS = {"3": "the method", "3.1": "graph learning backbone", "3.2": "progressive message encoding",
+                  "4": "experiments", "4.1": "dataset", "4.2": "loss functions", "4.3": "evaluation metrics",
+                  "4.4": "results and comparisons", "4.5": "performance with missing parts",
+                  "4.6": "shape recovery from latent space", "4.7": "bounds of performance", "4.8": "ablation studies"}
+SECTION_SUBJECTS = {r"missing": "4.5", r"recover": "4.6", r"Eq\. 18|bounds of": "4.7",
+                    r"ablation|Tables? [234]\b": "4.8",
+                    r"Table 1\b": "4.4", r"PointNet|v_i\(0\)": "3.1", r"Eqs\. 4-8|progressive encod": "3.2",
+                    r"Eqs\. 1[1-5]-1[1-5]|Eqs\. 11-15": "4.2", r"Eqs\. 16-17|Eq\. 1[67]\b": "4.3"}
+
+
+def section_mentions(line):
+    """(position, the sections covered) of each "§3.1" / "§4.4-4.8" on a line."""
+    out = []
+    for m in re.finditer(r"§ ?(\d(?:\.\d)?)(?:\s*-\s*(\d\.\d))?", line):
+        a, b = m.group(1), m.group(2)
+        covered = {a} if not b else {f"4.{k}" for k in range(int(a[-1]), int(b[-1]) + 1)}
+        covered |= {s for s in PAPER_SECTIONS if "." not in a and s.startswith(a + ".")}   # §3 holds §3.1 and §3.2
+        out.append((m.start(), covered))
+    return out
+
+
+def test_every_section_reference_is_the_papers():
+    bad = []
+    for name in ("rgl_min.py", "README.md"):
+        for k, line in enumerate((HERE / name).read_text().splitlines(), 1):
+            mentions = section_mentions(line)
+            bad += [f"{name}:{k}: § of {sorted(c)}, not a printed section" for _, c in mentions
+                    if not c <= set(PAPER_SECTIONS)]
+            for subject, section in SECTION_SUBJECTS.items():
+                for m in re.finditer(subject, line, re.I):
+                    near = min(mentions, key=lambda p: abs(p[0] - m.start()), default=None)
+                    if near and abs(near[0] - m.start()) <= 60 and section not in near[1]:
+                        bad.append(f"{name}:{k}: {m.group(0)!r} is §{section} ({PAPER_SECTIONS[section]}): {line}")
+    assert not bad, "\n".join(bad)
+    assert section_mentions("missing parts (§4.6)")[0][1] == {"4.6"}                # the check sees a wrong one
+
+
+# ---------------------------------------------------------------- Parts 1-3 read alone
+def part_names():
+    """(names defined at the top of Parts 1-3, names defined at the top elsewhere, the Parts' syntax trees)."""
+    import ast
+    text = (HERE / "rgl_min.py").read_text()
+    lines = text.splitlines()
+    start = next(k for k, s in enumerate(lines, 1) if s.startswith("# PART 1"))
+    end = next(k for k, s in enumerate(lines, 1) if s.startswith("# APPENDIX A"))
+    inside, outside, trees = set(), {}, []
+    for node in ast.parse(text).body:
+        names = ([node.name] if isinstance(node, (ast.FunctionDef, ast.ClassDef)) else
+                 [t.id for t in getattr(node, "targets", [getattr(node, "target", None)]) if isinstance(t, ast.Name)])
+        if start <= node.lineno < end:
+            inside |= set(names)
+            trees.append(node)
+        else:
+            outside.update({n: node.lineno for n in names})
+    return inside, outside, trees, (start, end)
+
+
+def test_parts_1_to_3_reach_no_appendix_but_the_speed_ups_and_nothing_rebinds_them():
+    import ast
+    inside, outside, trees, (start, end) = part_names()
+    reached = set()
+    for tree in trees:                                   # a name bound inside a function is its own (a local)
+        local = {n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Store)}
+        local |= {a.arg for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.Lambda)) for a in n.args.args}
+        reached |= {n.id for n in ast.walk(tree) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)
+                    and n.id in outside and n.id not in inside and n.id not in local}
+    assert reached <= {"dense_max", "nearest_valid", "take_rows", "gru_step"}, sorted(reached)
+    assert {"dense_max", "nearest_valid", "take_rows", "gru_step"} <= reached      # the check sees them
+    rebound = {n: k for n, k in outside.items() if n in inside and not start <= k < end}
+    assert not rebound, f"appendix lines rebind Part 1-3 names: {rebound}"
+    text = (HERE / "rgl_min.py").read_text()
+    for name in inside:                                  # no attribute or item written into a Part 1-3 name later
+        assert not re.search(rf"^{name}(\.\w+|\[[^]]+\])\s*=", text, re.M), name
+    assert end - start <= 640, f"Parts 1-3 run {end - start} lines (at most 640)"
 
 
 # ---------------------------------------------------------------- data: layout, safety, validation
@@ -2109,7 +2224,7 @@ def test_decoupled_weight_decay_shrinks_where_l2_takes_a_whole_step():
     onp.testing.assert_allclose(l2, 2.0 - 0.1 * 2e-5 / (2e-5 + 1e-8), rtol=1e-9)   # (Adam's epsilon 1e-8)
     onp.testing.assert_allclose(adamw, 2.0 - 2e-6, rtol=1e-12)
     with pytest.raises(ValueError, match="weight_decay -1"):
-        R.Config.tiny(weight_decay=-1.0)
+        R.check_config(R.Config.tiny(weight_decay=-1.0))
     with pytest.raises(ValueError, match="without attention .* pooling"):       # not built together
         R.check_config(R.Config.tiny(variant=("no_attention",), release=("pooling",)))
 
@@ -2278,7 +2393,8 @@ def test_release_protocol_batches_the_raw_index_and_drops_big_shapes_inside_each
     off = lambda batch: batch["part_poses"] + onp.r_[0.05, 0, 0, 0, 0, 0, 0]
     r = R.evaluate(None, shapes, config, protocol=R.RELEASE_PROTOCOL, predict=off)
     assert (r["shapes"], r["of_shapes"]) == (7, 9)
-    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol=R.RELEASE_PROTOCOL, predict=off, batch_size=len(g))
+    alone = [R.evaluate(None, [shapes[k] for k in g], config, protocol=R.RELEASE_PROTOCOL, predict=off,
+                        batch_size=len(g))
              for g in groups if len(g)]
     want = sum(a["best"]["SCD"] for a in alone) / 3          # the empty batch counts in the divisor
     onp.testing.assert_allclose(r["best"]["SCD"], want, rtol=1e-12)
@@ -2427,7 +2543,8 @@ def test_release_dropout_masks_parts_not_shapes_and_is_off_at_evaluation(data_di
     mask = onp.stack(R.release_dropout(onp.random.default_rng(36), config, batch)["gru_dropout"])
     assert mask.shape == (2, 3, 3, 2 * config.feat_dim) and set(onp.unique(mask)) == {0, 1.25}
     assert 0.1 < (mask == 0).mean() < 0.3 and onp.any(mask[0, 0, 0] != mask[0, 0, 1])        # per part
-    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
+    params = R.init_params(config, 0)
+    z = R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
     model = R.model_of(config)
     on, off = (R.mon_loss(params, b, config, z, model=model) for b in ({**batch, "gru_dropout": list(mask)}, batch))
     ones = R.mon_loss(params, {**batch, "gru_dropout": list(onp.ones_like(mask))}, config, z, model=model)
@@ -2669,7 +2786,8 @@ def test_experiments_refuses_zero_seeds(tmp_path, capsys):
 def test_float32_end_to_end():
     config = R.Config.tiny()
     batch = R.bench_batch(config, 2, 5, config.n_points)
-    params, z = R.init_params(config, 0), R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
+    params = R.init_params(config, 0)
+    z = R.sample_noise(onp.random.default_rng(0), config, 2, batch, R.model_of(config))
     assert all(p.dtype == onp.float32 for p in network(params, batch, config, z[0]))
     loss, g = R.value_and_grad(lambda p: R.mon_loss(p, batch, config, z))(params)
     assert loss.dtype == onp.float32 and R.flatten(g)[0].dtype == onp.float32
@@ -2732,7 +2850,7 @@ def test_fast_primitives_equal_the_plain_layers():
 def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
     batch = R.make_batch(micro_data[:4], max_parts=MICRO_TRAIN.max_parts, dtype="float64")
     pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
-                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch, R.model_of(MICRO_TRAIN)))[0]
+                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
     gt = batch["part_poses"]
     right = R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])
     for counts in (R.contact_counts, R.release_contact_counts):

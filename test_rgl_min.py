@@ -1056,6 +1056,22 @@ def test_connectivity_accuracy_per_shape_against_pooled():
     assert R.figure(m, "CA", "paper") == pytest.approx(got["CA"])
 
 
+def test_evaluate_scores_with_eqs_16_and_17s_functions_and_reports_the_rotation_error(micro_data, monkeypatch):
+    params, shapes = R.init_params(MICRO_TRAIN, 0), micro_data[:5]
+    calls = {}
+    for name in ("part_accuracy", "connectivity_accuracy", "rotation_error"):
+        real = getattr(R, name)
+        monkeypatch.setattr(R, name, lambda *a, real=real, name=name: calls.setdefault(name, []).append(a) or real(*a))
+    r = R.evaluate(params, shapes, MICRO_TRAIN, 3, seed=2)
+    assert set(calls) == {"part_accuracy", "connectivity_accuracy", "rotation_error"}   # what evaluate runs
+    right, parts = calls["part_accuracy"][0]                                            # the closest samples' counts
+    assert r["best"]["PA"] == pytest.approx(100 * onp.mean(right / parts))
+    kept, pairs = calls["connectivity_accuracy"][0]
+    assert r["best"]["CA"] == pytest.approx(100 * onp.mean((kept / pairs)[pairs > 0]))   # no contacts: left out
+    assert 0 < r["best"]["rotation_error"] <= 180 and set(r["best"]) >= {"SCD", "PA", "CA", "rotation_error"}
+    assert "rotation error (degrees)" in R.results_table([("x", r)]).splitlines()[0]     # eval's and train's table
+
+
 # ---------------------------------------------------------------- Eq. 18: variability V_E
 def test_variability_is_best_minus_worst_per_shape():
     values = onp.array([[1.0, 0.5, 0.2], [0.5, 0.5, 0.6], [0.0, 0.5, 0.4]])   # [E, B]
@@ -2889,6 +2905,8 @@ def check_explained(out, data_dir, config):
     want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
             "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
     assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
+    turns = re.search(r"rotation error \(rotation_error, degrees; mean ([\d.]+)\): (.*)", out)
+    assert turns and len(re.findall(r"\b\d+ \d+\b", turns.group(2))) >= 1      # part i, its error (wrapped on)
     shown = re.findall(r"\[([A-Z0-9*, ]+)\] = \[([\d, ]+)\]", out)
     assert len(shown) == 19
     for dims, real in shown:

@@ -52,11 +52,13 @@ if __name__ == "__main__":                  # (an exception raised here could be
         signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
 
 import argparse
+import collections
 import concurrent.futures
 import contextlib
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import math
 import multiprocessing
@@ -841,10 +843,11 @@ class SafeUnpickler(pickle._Unpickler):
     dispatch = dict(pickle._Unpickler.dispatch)
     NDARRAY = ("numpy.ndarray",)                               # a token, not callable
     MAX_DEPTH = 32                                             # a shape file nests 5 deep at most
+    WHAT = "numeric numpy arrays, dtypes and builtin containers in a shape file"
 
     def __init__(self, file, path):
         super().__init__(file)
-        self.path, self.budget = path, os.fstat(file.fileno()).st_size
+        self.path, self.budget = path, path.stat().st_size
 
     def load(self):
         """The object, refused if it nests deeper than MAX_DEPTH or holds more elements than the
@@ -863,8 +866,7 @@ class SafeUnpickler(pickle._Unpickler):
         return obj
 
     def refuse(self, what):
-        raise DataError(f"{self.path}: refused to unpickle {what}: only numeric numpy arrays, "
-                        "dtypes and builtin containers are allowed in a shape file")
+        raise DataError(f"{self.path}: refused to unpickle {what}: only {self.WHAT} are allowed")
 
     def find_class(self, module, name):
         module = module.replace("numpy.core.", "numpy._core.")  # files written by numpy < 2
@@ -1314,6 +1316,228 @@ def stop_training(signum, frame):
     for s in STOP_SIGNALS:
         signal.signal(s, signal.SIG_IGN)
     raise KeyboardInterrupt
+
+
+# ---- Torch checkpoints: read and write without torch ---------------------------------
+class TorchUnpickler(SafeUnpickler):
+    """SafeUnpickler for torch.save's pickles: also, by name, torch's tensor rebuild, its storage types and an empty
+    OrderedDict; nothing of torch is imported or run. A storage is a 1-D array of its numel, which read_torch fills
+    (its location, "cuda:0" too, is not read: CPU); a tensor is a read-only view of it."""
+    WHAT = "tensors, OrderedDicts and builtin containers in a torch checkpoint"
+    STORAGES = {"Float": "<f4", "Double": "<f8", "Half": "<f2", "Long": "<i8", "Int": "<i4", "Byte": "u1", "Bool": "?"}
+
+    def __init__(self, file, path):
+        super().__init__(file, path)
+        self.storages = {}
+
+    def find_class(self, module, name):
+        if module == "torch" and name.endswith("Storage") and name[:-7] in self.STORAGES:
+            return onp.dtype(self.STORAGES[name[:-7]])
+        known = {("torch._utils", "_rebuild_tensor_v2"): self.tensor, ("collections", "OrderedDict"): self.ordered_dict}
+        return known.get((module, name)) or super().find_class(module, name)
+
+    def ordered_dict(self, *args):                             # empty: its items come by SETITEMS, their keys checked
+        return self.refuse("an OrderedDict built from arguments") if args else collections.OrderedDict()
+
+    def persistent_load(self, pid):
+        """('storage', dtype, key, location, numel), in the legacy format with a sixth entry, None -> the storage."""
+        if not (type(pid) is tuple and len(pid) in (5, 6) and pid[0] == "storage" and isinstance(pid[1], onp.dtype)
+                and type(pid[2]) is str and type(pid[4]) is int and 0 <= pid[4] * pid[1].itemsize <= self.budget
+                and pid[5:] in ((), (None,))):
+            self.refuse(f"the persistent id {str(pid)[:80]}: not a storage that fits in the file")
+        storage = self.storages.setdefault(pid[2], onp.zeros(pid[4], pid[1]))
+        if storage.shape != (pid[4],) or storage.dtype != pid[1]:
+            self.refuse(f"storage {pid[2]} named twice, the second time as {pid[4]} of {pid[1]}")
+        return storage
+
+    def tensor(self, storage, offset, size, stride, requires_grad=False, hooks=None, metadata=None):
+        """torch._utils._rebuild_tensor_v2: the view of `storage` at offset with size and stride (in elements)."""
+        ok = (isinstance(storage, onp.ndarray) and type(size) is tuple and type(stride) is tuple
+              and len(size) == len(stride) and all(type(k) is int and k >= 0 for k in (offset, *size, *stride)))
+        if not (ok and (math.prod(size) == 0 or offset + sum((n - 1) * s for n, s in zip(size, stride)) < storage.size)):
+            self.refuse(f"a tensor of size {str(size)[:40]}, stride {str(stride)[:40]} at {str(offset)[:20]} "
+                        "outside its storage")
+        return onp.lib.stride_tricks.as_strided(storage[offset:], size, [s * storage.itemsize for s in stride],
+                                                writeable=False)
+
+
+def read_torch(path):
+    """A file torch.save wrote -> its object, each tensor a numpy array; torch is never imported. Either format: the
+    zip archive (torch >= 1.6: <name>/data.pkl, each storage in <name>/data/<key>), or the legacy file (pickles of
+    torch's magic number, 1001, sys_info, the object and its storage keys; then each storage: 8-byte numel, bytes)."""
+    with reading(path, "torch checkpoint") as path, open(path, "rb") as f:
+        if f.read(4) == b"PK\x03\x04":
+            archive = zipfile.ZipFile(f)
+            pkl = [n for n in archive.namelist() if n.endswith("/data.pkl") and n.count("/") == 1]
+            expect(len(pkl) == 1, path, "data.pkl", "one <name>/data.pkl (torch's zip format)", pkl[:3] or "none")
+            prefix = pkl[0][:-len("data.pkl")]
+            little = prefix + "byteorder" not in archive.namelist() or archive.read(prefix + "byteorder") == b"little"
+            expect(little, path, "byteorder", "little (this machine's)", "big")
+            unpickler = TorchUnpickler(archive.open(pkl[0]), path)
+            obj, stored = unpickler.load(), {}
+            for key, storage in unpickler.storages.items():   # the size first: a deflated record could be any size
+                info = archive.getinfo(f"{prefix}data/{key}")
+                stored[key] = info.file_size // storage.itemsize, info.file_size == storage.nbytes and archive.read(info)
+        else:
+            f.seek(0)
+            unpickler = TorchUnpickler(f, path)
+            head = [unpickler.load() for _ in range(3)]
+            expect(head[:2] == [0x1950a86a20f9469cfc6c, 1001] and isinstance(head[2], dict) and head[2].get(
+                "little_endian"), path, "<header>", "torch's magic number, protocol 1001, little-endian", str(head)[:80])
+            obj, keys = unpickler.load(), unpickler.load()
+            expect(isinstance(keys, list) and sorted(keys) == sorted(unpickler.storages), path, "<storage keys>",
+                   f"the keys of the object's {len(unpickler.storages)} storages", str(keys)[:80])
+            stored = {k: (int.from_bytes(f.read(8), "little"), f.read(unpickler.storages[k].nbytes)) for k in keys}
+    for key, storage in unpickler.storages.items():
+        numel, data = stored[key]
+        expect(numel == storage.size and len(data or b"") == storage.nbytes, path, f"storage {key}",
+               f"{storage.size} elements of {storage.dtype}", f"{numel}, {len(data or b'')} bytes read (truncated?)")
+        storage[:] = onp.frombuffer(data, storage.dtype)
+    return obj
+
+
+class TorchName(typing.NamedTuple):     # a global of torch's, which TorchPickler writes by name
+    module: str
+    name: str
+
+
+class TorchPickler(pickle._Pickler):
+    """data.pkl as torch.save writes it (protocol 2, tested byte for byte): an array as torch._utils.
+    _rebuild_tensor_v2 of a storage, the persistent id ('storage', torch.<Type>Storage, key, 'cpu', numel), its bytes
+    appended to self.storages; torch's names are written as pickle's GLOBAL, nothing of torch is imported."""
+    dispatch = dict(pickle._Pickler.dispatch)
+    NAMES = {**{onp.dtype(v): TorchName("torch", k + "Storage") for k, v in TorchUnpickler.STORAGES.items()},
+             "tensor": TorchName("torch._utils", "_rebuild_tensor_v2")}
+
+    class Storage(tuple):                                      # a persistent id, as persistent_id returns it
+        pass
+
+    def __init__(self, file):
+        super().__init__(file, protocol=2)
+        self.storages = []
+
+    def persistent_id(self, x):
+        return tuple(x) if type(x) is self.Storage else None
+
+    def save_name(self, x):
+        self.write(pickle.GLOBAL + f"{x.module}\n{x.name}\n".encode())
+        self.memoize(x)
+    dispatch[TorchName] = save_name
+
+    def save_tensor(self, x):
+        self.storages.append(x.astype(x.dtype.newbyteorder("<")).tobytes())          # C order
+        storage = self.Storage(("storage", self.NAMES[x.dtype], str(len(self.storages) - 1), "cpu", x.size))
+        stride = tuple(math.prod(x.shape[k + 1:]) for k in range(x.ndim))           # contiguous, in elements
+        self.save(self.NAMES["tensor"])
+        self.save((storage, 0, x.shape, stride, False, collections.OrderedDict()))
+        self.write(pickle.REDUCE)
+        self.memoize(x)
+    dispatch[onp.ndarray] = save_tensor
+
+
+def write_torch(path, state):
+    """The dict of arrays `state` as torch.save writes it: a zip of data.pkl, byteorder, data/<key>, version 3."""
+    buffer = io.BytesIO()
+    pickler = TorchPickler(buffer)
+    pickler.dump(collections.OrderedDict(state))
+    records = {"data.pkl": buffer.getvalue(), "byteorder": "little",
+               **{f"data/{k}": data for k, data in enumerate(pickler.storages)}, "version": "3\n"}
+
+    def write(f):
+        with zipfile.ZipFile(f, "w") as archive:
+            for name, data in records.items():
+                archive.writestr(f"archive/{name}", data)
+    atomic_write(path, write)
+
+
+# RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params
+BN_EPS = 1e-5                      # nn.BatchNorm1d's default, the release's (a state_dict does not hold eps)
+UNUSED = ("mlp4_", "seq2seqae_4.", "seq2seqae_5.")    # model_Ours.py holds them; its forward pass never runs them
+
+
+def authors_tensors(c):
+    """Where rgl_min keeps model_Ours.py's tensors: ([(key, path in params, rows, columns)], [(layer path, its
+    BatchNorm)]). rgl_min's array is the tensor (a dense layer's weight: transposed, [in, out]) with its rows and
+    columns in that order (None: as they are): the release reads [f_j; f_i] in f_rel, [m; v] into the GRUs, and
+    starts them from [0; z] (rgl_min: [z; 0]), so each gate's hidden units, and f_concat's inputs, roll by Z."""
+    tensors, folds, F, H, P = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths)
+    swap = lambda n: onp.roll(onp.arange(2 * n), n)                                # [x; y] read as [y; x]
+    units = lambda n: (onp.arange(n) - c.noise_dim) % H + onp.arange(n) // H * H   # in each block of H
+
+    def dense(module, at, bn=None, order=None):
+        tensors.extend([(module + ".weight", at + ("W",), order, None), (module + ".bias", at + ("b",), None, None)])
+        folds.extend([(at, bn)] * bool(bn))
+    for k in range(P + 1):
+        dense(f"mlp2.conv{k + 1}" if k < P else "mlp2.mlp1", ("pointnet", k), f"mlp2.bn{k + 1}")
+    for k in range(len(c.feat_widths)):
+        dense(f"pose_extractor.mlp{k + 1}", ("f_feat", k))                      # the shared f_feat
+    dense("feature_refiner", ("f_concat",), order=units(2 * H))                 # the shared f_concat
+    for t, module in ((1, "relation_predictor"), (2, "relation_predictor_dense")):
+        for k in range(len(c.rel_widths) + 1):
+            dense(f"{module}.mlp{k + 1}", ("iters", t, "f_rel", k), order=None if k else swap(c.feat_widths[-1]))
+    for t in range(c.n_iters):
+        for k in range(len(c.edge_widths) + 1):
+            dense(f"mlp3_{t + 1}.conv{k + 1}", ("iters", t, "f_edge", k), f"mlp3_{t + 1}.bn{k + 1}")
+        for module, p in (("mlp", "hidden"), ("trans", "trans"), ("quat", "quat")):
+            dense(f"mlp5_{t + 1}.{module}", ("iters", t, "f_pose", p))
+        for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse")):
+            gru, at = f"seq2seqae_{t + 1}.forward_decoder.gru.", ("iters", t, d)
+            tensors += [(f"{gru}weight_ih_l0{end}", at + ("W_ih",), units(3 * H), swap(F)),
+                        (f"{gru}weight_hh_l0{end}", at + ("W_hh",), units(3 * H), units(H)),
+                        (f"{gru}bias_ih_l0{end}", at + ("b_ih",), units(3 * H), None),
+                        (f"{gru}bias_hh_l0{end}", at + ("b_hh",), units(3 * H), None)]
+    return tensors, folds
+
+
+def from_authors(state, config, path):
+    """model_Ours.py's state_dict -> rgl_min's params (config: `--recipe release`), each eval-mode BatchNorm folded
+    into the layer before it: gamma (W x + b - mean) / sqrt(var + eps) + beta = s W x + s (b - mean) + beta, s =
+    gamma / sqrt(var + eps) per output. A key missing, of another shape, or not the Network's is refused by name."""
+    params, left = init_params(config), {k: v for k, v in state.items() if not k.startswith(UNUSED)}
+    tensors, folds = authors_tensors(config)
+
+    def take(key, shape):
+        expect(key in left, path, key, "a tensor of model_Ours.py's Network", "none")
+        x = onp.asarray(left.pop(key), "float64")
+        expect(x.shape == shape, path, key, f"shape {shape} (the paper's sizes)", x.shape)
+        return x
+    for key, at, rows, cols in tensors:
+        node = functools.reduce(lambda tree, k: tree[k], at[:-1], params)
+        like = node[at[-1]].shape
+        if at[-1] == "W":                                          # a dense layer's [out, in] (, 1 for a Conv1d)
+            node[at[-1]] = permuted(take(key, like[::-1] + (1,) * (".conv" in key)).reshape(like[::-1]).T, rows)
+        else:
+            node[at[-1]] = permuted(take(key, like), rows, cols)
+    for at, bn in folds:
+        p = functools.reduce(lambda tree, k: tree[k], at, params)
+        n = p["b"].shape
+        s = take(bn + ".weight", n) / onp.sqrt(take(bn + ".running_var", n) + BN_EPS)
+        p.update(W=p["W"] * s, b=s * (p["b"] - take(bn + ".running_mean", n)) + take(bn + ".bias", n))
+        left.pop(bn + ".num_batches_tracked", None)
+    expect(not left, path, ", ".join(sorted(left)[:3]), "only the tensors of model_Ours.py's Network", "others")
+    return tree_map(lambda x: x.astype(config.dtype), params)
+
+
+def to_authors(params, config):
+    """rgl_min's params -> model_Ours.py's state_dict, which Network.load_state_dict takes (strict=False: the UNUSED
+    modules keep their initialisation), each BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0,
+    running variance 1 - eps: sqrt(var + eps) = 1, so from_authors gives the params back bit for bit)."""
+    state, inverse = collections.OrderedDict(), lambda order: None if order is None else onp.argsort(order)
+    tensors, folds = authors_tensors(config)
+    for key, at, rows, cols in tensors:
+        x = permuted(functools.reduce(lambda tree, k: tree[k], at, params), inverse(rows), inverse(cols))
+        state[key] = (x.T[..., None] if ".conv" in key else x.T) if at[-1] == "W" else x
+    for at, bn in folds:
+        one = onp.ones_like(functools.reduce(lambda tree, k: tree[k], at, params)["b"])
+        state.update({bn + ".weight": one, bn + ".bias": 0 * one, bn + ".running_mean": 0 * one,
+                      bn + ".running_var": one - BN_EPS, bn + ".num_batches_tracked": onp.array(0)})
+    return state
+
+
+def permuted(x, rows=None, cols=None):
+    """x with its rows, then its columns, in those orders (None: as they are)."""
+    x = x if rows is None else x[rows]
+    return x if cols is None else x[:, cols]
 
 
 # ======================================================================================
@@ -3383,9 +3607,46 @@ def cmd_make_data(args):
     print(f"wrote {args.out}: {size / 2 ** 20:.1f} MB in {time.time() - t0:.0f} s")
 
 
+def cmd_import(args):
+    """--pth, RGL-NET's network as released and trained (train.py's {"epoch", "state_dict", "acc"}, or a state_dict),
+    as an ordinary rgl_min run in --out: checkpoint.npz (step 0; the file, its sha256 and record in the run record)."""
+    obj, out = read_torch(args.pth), pathlib.Path(args.out)
+    state = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
+    expect(isinstance(state, dict) and all(isinstance(v, onp.ndarray) for v in state.values()), args.pth,
+           "state_dict", "a state_dict (names -> tensors)", type(state).__name__)
+    expect(args.noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", args.noise_dim)
+    config = Config(release=tuple(RELEASE_SWITCHES), noise_dim=args.noise_dim)
+    flat, _ = flatten(from_authors(state, config, args.pth))
+    run = {"seed": 0, "order": "stored", "category": args.category, "imported": {
+        "file": str(args.pth), "sha256": hashlib.sha256(pathlib.Path(args.pth).read_bytes()).hexdigest(),
+        "skipped": sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
+        **({k: str(v)[:80] for k, v in obj.items() if k != "state_dict"} if state is not obj else {})}}
+    expect(args.overwrite or not (out / "checkpoint.npz").exists(), out, "checkpoint.npz",
+           "no run there (--overwrite replaces it)", "a run")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", {**dataclasses.asdict(config), "run": run})
+    save_checkpoint(out / "checkpoint.npz", flat, adam_init(flat), run, config, {"train": [], "val": []})
+    print(f"wrote {out}/checkpoint.npz: RGL-NET as released (--recipe release) from {args.pth}, each BatchNorm folded;"
+          f" eval --ckpt {out}/checkpoint.npz --protocol release scores it as the authors' test code")
+
+
 def cmd_export(args):
     """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
-    or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it)."""
+    or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it);
+    or, --torch, --ckpt's network as the authors' state_dict (to_authors), a .pth their Network.load_state_dict takes."""
+    if args.torch:                                             # the network, for the authors' code
+        expect(args.ckpt, "--torch", "--ckpt", "the checkpoint to write for model_Ours.py", "none")
+        params, _, config = checkpoint(args)
+        sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
+                             "pose_width", "n_iters", "max_parts") if getattr(config, k) != getattr(Config(), k)]
+        ours = config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES) and not config.variant
+        expect(ours and not sizes, args.ckpt, "config", "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
+               f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
+        out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
+        write_torch(out, to_authors(params, config))
+        return print(f"wrote {out}: model_Ours.py's state_dict (load_state_dict(..., strict=False))")
+    if args.shape is None:
+        raise DataError("export: --shape is needed (or --torch with --ckpt)")
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
     if args.ckpt:
         params, _, config = checkpoint(args)
@@ -3514,8 +3775,16 @@ def parser():
                     "reaches 85 %% on make-data's 430 chairs (made once in runs/), then test PA and CA")
     x = sub.add_parser("export", parents=[data], help="one shape's parts assembled, as a coloured PLY point cloud")
     x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
-    x.add_argument("--shape", type=int, required=True, help="shape id")
+    x.add_argument("--shape", type=int, help="shape id")
     x.add_argument("--out", help="PLY path (default runs/shape_<id>.ply, with --ckpt beside it: prediction_<id>.ply)")
+    x.add_argument("--torch", action="store_true", help="instead: --ckpt's network as model_Ours.py's state_dict, a "
+                   ".pth (default --out: network.pth beside the checkpoint)")
+    i = sub.add_parser("import", help="RGL-NET's trained network as released (a torch checkpoint) as an rgl_min run")
+    i.add_argument("--pth", required=True, help="model_Ours.py's weights: best_acc.pth, <epoch>_net_network.pth")
+    i.add_argument("--noise-dim", type=at_least(0), required=True, help="its noise width (its run's name: -noise-<Z>-)")
+    i.add_argument("--category", required=True, help="the category it was trained on (Chair, Table, Lamp ...)")
+    i.add_argument("--out", required=True, help="the run directory to write")
+    i.add_argument("--overwrite", action="store_true", help="replace the run in --out (else refused)")
     for q in (e, g, w, x):
         q.add_argument("--category-mismatch-ok", action="store_true", help="use the checkpoint on another category")
     return p
@@ -3529,7 +3798,7 @@ def main(argv=None):
     later = RUN_DEFAULTS if getattr(args, "resume", False) else ["category"] * bool(getattr(args, "ckpt", None))
     vars(args).update({k: v for k, v in RUN_DEFAULTS.items() if getattr(args, k, v) is None and k not in later})
     run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
-           "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
+           "export": cmd_export, "import": cmd_import, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
     try:
         with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
             if STOPPED:                                        # one came while the modules loaded

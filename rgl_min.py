@@ -1321,8 +1321,8 @@ def stop_training(signum, frame):
 # ---- Torch checkpoints: read and write without torch ---------------------------------
 class TorchUnpickler(SafeUnpickler):
     """SafeUnpickler for torch.save's pickles: also, by name, torch's tensor rebuild, its storage types and an empty
-    OrderedDict; nothing of torch is imported or run. A storage is a 1-D array of its numel, which read_torch fills
-    (its location, "cuda:0" too, is not read: CPU); a tensor is a read-only view of it."""
+    OrderedDict (nothing of torch imported or run). A storage is a 1-D array that read_torch fills (its location,
+    "cuda:0" too, is not read: CPU); a tensor, a read-only view of it."""
     WHAT = "tensors, OrderedDicts and builtin containers in a torch checkpoint"
     STORAGES = {"Float": "<f4", "Double": "<f8", "Half": "<f2", "Long": "<i8", "Int": "<i4", "Byte": "u1", "Bool": "?"}
 
@@ -1341,9 +1341,9 @@ class TorchUnpickler(SafeUnpickler):
 
     def persistent_load(self, pid):
         """('storage', dtype, key, location, numel), in the legacy format with a sixth entry, None -> the storage."""
-        if not (type(pid) is tuple and len(pid) in (5, 6) and pid[0] == "storage" and isinstance(pid[1], onp.dtype)
-                and type(pid[2]) is str and type(pid[4]) is int and 0 <= pid[4] * pid[1].itemsize <= self.budget
-                and pid[5:] in ((), (None,))):
+        ok = (type(pid) is tuple and len(pid) in (5, 6) and pid[0] == "storage" and isinstance(pid[1], onp.dtype)
+              and type(pid[2]) is str and type(pid[4]) is int and pid[5:] in ((), (None,)))
+        if not (ok and 0 <= pid[4] * pid[1].itemsize <= self.budget):
             self.refuse(f"the persistent id {str(pid)[:80]}: not a storage that fits in the file")
         storage = self.storages.setdefault(pid[2], onp.zeros(pid[4], pid[1]))
         if storage.shape != (pid[4],) or storage.dtype != pid[1]:
@@ -1354,7 +1354,7 @@ class TorchUnpickler(SafeUnpickler):
         """torch._utils._rebuild_tensor_v2: the view of `storage` at offset with size and stride (in elements)."""
         ok = (isinstance(storage, onp.ndarray) and type(size) is tuple and type(stride) is tuple
               and len(size) == len(stride) and all(type(k) is int and k >= 0 for k in (offset, *size, *stride)))
-        if not (ok and (math.prod(size) == 0 or offset + sum((n - 1) * s for n, s in zip(size, stride)) < storage.size)):
+        if not (ok and (0 in size or offset + sum((n - 1) * s for n, s in zip(size, stride)) < storage.size)):
             self.refuse(f"a tensor of size {str(size)[:40]}, stride {str(stride)[:40]} at {str(offset)[:20]} "
                         "outside its storage")
         return onp.lib.stride_tricks.as_strided(storage[offset:], size, [s * storage.itemsize for s in stride],
@@ -1377,37 +1377,38 @@ def read_torch(path):
             obj, stored = unpickler.load(), {}
             for key, storage in unpickler.storages.items():   # the size first: a deflated record could be any size
                 info = archive.getinfo(f"{prefix}data/{key}")
-                stored[key] = info.file_size // storage.itemsize, info.file_size == storage.nbytes and archive.read(info)
+                data = archive.read(info) if info.file_size == storage.nbytes else b""
+                stored[key] = info.file_size // storage.itemsize, data
         else:
             f.seek(0)
             unpickler = TorchUnpickler(f, path)
             head = [unpickler.load() for _ in range(3)]
-            expect(head[:2] == [0x1950a86a20f9469cfc6c, 1001] and isinstance(head[2], dict) and head[2].get(
-                "little_endian"), path, "<header>", "torch's magic number, protocol 1001, little-endian", str(head)[:80])
+            expect(head[:2] == [0x1950a86a20f9469cfc6c, 1001] and isinstance(head[2], dict), path, "<header>",
+                   "torch's magic number and protocol 1001 (torch.save's legacy format)", str(head)[:80])
+            expect(head[2].get("little_endian"), path, "sys_info", "little-endian (this machine's)", str(head[2])[:80])
             obj, keys = unpickler.load(), unpickler.load()
             expect(isinstance(keys, list) and sorted(keys) == sorted(unpickler.storages), path, "<storage keys>",
                    f"the keys of the object's {len(unpickler.storages)} storages", str(keys)[:80])
             stored = {k: (int.from_bytes(f.read(8), "little"), f.read(unpickler.storages[k].nbytes)) for k in keys}
     for key, storage in unpickler.storages.items():
         numel, data = stored[key]
-        expect(numel == storage.size and len(data or b"") == storage.nbytes, path, f"storage {key}",
-               f"{storage.size} elements of {storage.dtype}", f"{numel}, {len(data or b'')} bytes read (truncated?)")
+        expect(numel == storage.size and len(data) == storage.nbytes, path, f"storage {key}",
+               f"{storage.size} elements of {storage.dtype}", f"{numel}, {len(data)} bytes read (truncated?)")
         storage[:] = onp.frombuffer(data, storage.dtype)
     return obj
 
 
-class TorchName(typing.NamedTuple):     # a global of torch's, which TorchPickler writes by name
-    module: str
-    name: str
+class TorchName(str):                   # a global of torch's, "module\nname\n", which TorchPickler writes by name
+    pass
 
 
 class TorchPickler(pickle._Pickler):
-    """data.pkl as torch.save writes it (protocol 2, tested byte for byte): an array as torch._utils.
-    _rebuild_tensor_v2 of a storage, the persistent id ('storage', torch.<Type>Storage, key, 'cpu', numel), its bytes
-    appended to self.storages; torch's names are written as pickle's GLOBAL, nothing of torch is imported."""
+    """data.pkl as torch.save writes it (protocol 2; tested byte for byte): an array as torch._utils.
+    _rebuild_tensor_v2 of a storage, its persistent id ('storage', torch.<Type>Storage, key, 'cpu', numel) and its
+    bytes appended to self.storages; torch's names written as pickle's GLOBAL, nothing of torch imported."""
     dispatch = dict(pickle._Pickler.dispatch)
-    NAMES = {**{onp.dtype(v): TorchName("torch", k + "Storage") for k, v in TorchUnpickler.STORAGES.items()},
-             "tensor": TorchName("torch._utils", "_rebuild_tensor_v2")}
+    NAMES = {**{onp.dtype(v): TorchName(f"torch\n{k}Storage\n") for k, v in TorchUnpickler.STORAGES.items()},
+             "tensor": TorchName("torch._utils\n_rebuild_tensor_v2\n")}
 
     class Storage(tuple):                                      # a persistent id, as persistent_id returns it
         pass
@@ -1420,7 +1421,7 @@ class TorchPickler(pickle._Pickler):
         return tuple(x) if type(x) is self.Storage else None
 
     def save_name(self, x):
-        self.write(pickle.GLOBAL + f"{x.module}\n{x.name}\n".encode())
+        self.write(pickle.GLOBAL + x.encode())
         self.memoize(x)
     dispatch[TorchName] = save_name
 
@@ -1451,21 +1452,22 @@ def write_torch(path, state):
 
 
 # RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params
-BN_EPS = 1e-5                      # nn.BatchNorm1d's default, the release's (a state_dict does not hold eps)
+BN_EPS = 1e-5                     # nn.BatchNorm1d's default, the release's (a state_dict does not hold eps)
 UNUSED = ("mlp4_", "seq2seqae_4.", "seq2seqae_5.")    # model_Ours.py holds them; its forward pass never runs them
+ALL = slice(None)
 
 
 def authors_tensors(c):
-    """Where rgl_min keeps model_Ours.py's tensors: ([(key, path in params, rows, columns)], [(layer path, its
-    BatchNorm)]). rgl_min's array is the tensor (a dense layer's weight: transposed, [in, out]) with its rows and
-    columns in that order (None: as they are): the release reads [f_j; f_i] in f_rel, [m; v] into the GRUs, and
-    starts them from [0; z] (rgl_min: [z; 0]), so each gate's hidden units, and f_concat's inputs, roll by Z."""
+    """Where rgl_min keeps model_Ours.py's tensors: ([(key, path in params, rows, columns)], [(dense layer, its
+    BatchNorm)]). rgl_min's array is the tensor (a dense layer's weight transposed, [in, out]) with its rows and
+    columns in those orders: the release reads [f_j; f_i] in f_rel, [m; v] into the GRUs and starts them from [0; z]
+    (rgl_min: [z; 0]), so the GRUs' hidden units, and f_concat's inputs, roll by Z in each block of H."""
     tensors, folds, F, H, P = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths)
     swap = lambda n: onp.roll(onp.arange(2 * n), n)                                # [x; y] read as [y; x]
-    units = lambda n: (onp.arange(n) - c.noise_dim) % H + onp.arange(n) // H * H   # in each block of H
+    units = lambda n: (onp.arange(n) - c.noise_dim) % H + onp.arange(n) // H * H   # [z; 0] read as [0; z]
 
-    def dense(module, at, bn=None, order=None):
-        tensors.extend([(module + ".weight", at + ("W",), order, None), (module + ".bias", at + ("b",), None, None)])
+    def dense(module, at, bn=None, order=ALL):
+        tensors.extend([(module + ".weight", at + ("W",), order, ALL), (module + ".bias", at + ("b",), ALL, ALL)])
         folds.extend([(at, bn)] * bool(bn))
     for k in range(P + 1):
         dense(f"mlp2.conv{k + 1}" if k < P else "mlp2.mlp1", ("pointnet", k), f"mlp2.bn{k + 1}")
@@ -1474,7 +1476,7 @@ def authors_tensors(c):
     dense("feature_refiner", ("f_concat",), order=units(2 * H))                 # the shared f_concat
     for t, module in ((1, "relation_predictor"), (2, "relation_predictor_dense")):
         for k in range(len(c.rel_widths) + 1):
-            dense(f"{module}.mlp{k + 1}", ("iters", t, "f_rel", k), order=None if k else swap(c.feat_widths[-1]))
+            dense(f"{module}.mlp{k + 1}", ("iters", t, "f_rel", k), order=ALL if k else swap(c.feat_widths[-1]))
     for t in range(c.n_iters):
         for k in range(len(c.edge_widths) + 1):
             dense(f"mlp3_{t + 1}.conv{k + 1}", ("iters", t, "f_edge", k), f"mlp3_{t + 1}.bn{k + 1}")
@@ -1482,11 +1484,14 @@ def authors_tensors(c):
             dense(f"mlp5_{t + 1}.{module}", ("iters", t, "f_pose", p))
         for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse")):
             gru, at = f"seq2seqae_{t + 1}.forward_decoder.gru.", ("iters", t, d)
-            tensors += [(f"{gru}weight_ih_l0{end}", at + ("W_ih",), units(3 * H), swap(F)),
-                        (f"{gru}weight_hh_l0{end}", at + ("W_hh",), units(3 * H), units(H)),
-                        (f"{gru}bias_ih_l0{end}", at + ("b_ih",), units(3 * H), None),
-                        (f"{gru}bias_hh_l0{end}", at + ("b_hh",), units(3 * H), None)]
+            tensors += [(f"{gru}{name}_l0{end}", at + (k,), units(3 * H), cols) for k, name, cols in (
+                ("W_ih", "weight_ih", swap(F)), ("W_hh", "weight_hh", units(H)), ("b_ih", "bias_ih", ALL),
+                ("b_hh", "bias_hh", ALL))]
     return tensors, folds
+
+
+def at_path(tree, path):
+    return functools.reduce(lambda node, k: node[k], path, tree)
 
 
 def from_authors(state, config, path):
@@ -1502,14 +1507,14 @@ def from_authors(state, config, path):
         expect(x.shape == shape, path, key, f"shape {shape} (the paper's sizes)", x.shape)
         return x
     for key, at, rows, cols in tensors:
-        node = functools.reduce(lambda tree, k: tree[k], at[:-1], params)
-        like = node[at[-1]].shape
-        if at[-1] == "W":                                          # a dense layer's [out, in] (, 1 for a Conv1d)
-            node[at[-1]] = permuted(take(key, like[::-1] + (1,) * (".conv" in key)).reshape(like[::-1]).T, rows)
+        shape = at_path(params, at).shape
+        if at[-1] == "W":                                      # a dense layer's [out, in] (, 1 in a Conv1d), transposed
+            x = take(key, shape[::-1] + (1,) * (".conv" in key)).reshape(shape[::-1]).T
         else:
-            node[at[-1]] = permuted(take(key, like), rows, cols)
+            x = take(key, shape)
+        at_path(params, at[:-1])[at[-1]] = x[rows][..., cols]
     for at, bn in folds:
-        p = functools.reduce(lambda tree, k: tree[k], at, params)
+        p = at_path(params, at)
         n = p["b"].shape
         s = take(bn + ".weight", n) / onp.sqrt(take(bn + ".running_var", n) + BN_EPS)
         p.update(W=p["W"] * s, b=s * (p["b"] - take(bn + ".running_mean", n)) + take(bn + ".bias", n))
@@ -1522,22 +1527,16 @@ def to_authors(params, config):
     """rgl_min's params -> model_Ours.py's state_dict, which Network.load_state_dict takes (strict=False: the UNUSED
     modules keep their initialisation), each BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0,
     running variance 1 - eps: sqrt(var + eps) = 1, so from_authors gives the params back bit for bit)."""
-    state, inverse = collections.OrderedDict(), lambda order: None if order is None else onp.argsort(order)
+    state, undo = collections.OrderedDict(), lambda order: order if order is ALL else onp.argsort(order)
     tensors, folds = authors_tensors(config)
     for key, at, rows, cols in tensors:
-        x = permuted(functools.reduce(lambda tree, k: tree[k], at, params), inverse(rows), inverse(cols))
+        x = at_path(params, at)[undo(rows)][..., undo(cols)]
         state[key] = (x.T[..., None] if ".conv" in key else x.T) if at[-1] == "W" else x
     for at, bn in folds:
-        one = onp.ones_like(functools.reduce(lambda tree, k: tree[k], at, params)["b"])
+        one = onp.ones_like(at_path(params, at)["b"])
         state.update({bn + ".weight": one, bn + ".bias": 0 * one, bn + ".running_mean": 0 * one,
                       bn + ".running_var": one - BN_EPS, bn + ".num_batches_tracked": onp.array(0)})
     return state
-
-
-def permuted(x, rows=None, cols=None):
-    """x with its rows, then its columns, in those orders (None: as they are)."""
-    x = x if rows is None else x[rows]
-    return x if cols is None else x[:, cols]
 
 
 # ======================================================================================

@@ -20,6 +20,7 @@ import io
 import pathlib
 import pickle
 import re
+import zipfile
 
 import rgl_min as R      # first: it sets one BLAS thread before numpy loads (unless the environment sets one)
 
@@ -2487,6 +2488,351 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     batch = R.release_dropout(onp.random.default_rng(0), config, batch)
     z = R.sample_noise(onp.random.default_rng(0), config, 1, batch, R.model_of(config))[0]
     rev_check(lambda p: network(p, batch, config, z)[0], params)   # (pooling stops gradients at t = 1)
+
+
+# ---------------------------------------------------------------- torch checkpoints
+STORAGE_TYPES = {"float32": "FloatStorage", "float64": "DoubleStorage", "int64": "LongStorage", "float16": "HalfStorage"}
+SYS_INFO = {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 4}}
+
+
+def torch_pickle(tensors, location="cpu", legacy=False, metadata=()):
+    """The pickle torch.save writes for a state_dict, opcode by opcode (protocol 2), built here without torch's code:
+    every object but ints, False, None and () is memoised where it is first written (BINPUT) and met again by
+    BINGET: the globals, 'storage', the location 'cpu' and a storage's key. tensors: {name: (storage key, storage
+    [n], offset, size, stride)}; a tensor is _rebuild_tensor_v2((persistent id), offset, size, stride, False,
+    OrderedDict()); the legacy format's persistent id ends in None (no view). metadata: two or more (module,
+    version) pairs, the _metadata torch's state_dict carries (BUILD). torch 2.13's torch.save writes the same bytes
+    (test_the_release_network_in_torch_computes_what_rgl_min_imports checks it)."""
+    out, memo = [b"\x80\x02"], {}
+    index = lambda op, n: op[0:1] + bytes([n]) if n < 256 else op[1:2] + n.to_bytes(4, "little")
+
+    def put(key=None):                                  # BINPUT (LONG_BINPUT past 255)
+        memo[object() if key is None else key] = len(memo)
+        out.append(index(b"qr", len(memo) - 1))
+
+    def once(key, raw):                                 # raw and BINPUT the first time, BINGET after
+        out.append(index(b"hj", memo[key])) if key in memo else (out.append(raw), put(key))
+
+    def text(s, key=None):
+        once(key or object(), b"X" + len(s.encode()).to_bytes(4, "little") + s.encode())
+
+    def integer(n):
+        out.append(b"K" + bytes([n]) if n < 256 else b"M" + n.to_bytes(2, "little") if n < 1 << 16
+                   else b"J" + n.to_bytes(4, "little", signed=True))
+
+    def ints(ns):
+        out.append(b"(" * (len(ns) > 3))
+        for n in ns:
+            integer(n)
+        out.append(b"t" if len(ns) > 3 else b")\x85\x86\x87"[len(ns):len(ns) + 1])
+        put() if ns else None
+    glob = lambda module, name: once((module, name), f"c{module}\n{name}\n".encode())
+    glob("collections", "OrderedDict"), out.append(b")R"), put(), out.append(b"(")
+    for name, (key, storage, offset, size, stride) in tensors.items():
+        text(name)
+        glob("torch._utils", "_rebuild_tensor_v2")
+        out.append(b"((")
+        text("storage", "storage"), glob("torch", STORAGE_TYPES[storage.dtype.name]), text(key, ("key", key))
+        text(location, "location" if location == "cpu" else None), integer(storage.size)
+        out.append(b"Nt" if legacy else b"t"), put(), out.append(b"Q")
+        integer(offset), ints(size), ints(stride), out.append(b"\x89")
+        glob("collections", "OrderedDict"), out.append(b")R"), put(), out.append(b"t"), put(), out.append(b"R"), put()
+    out.append(b"u")
+    if metadata:
+        out.append(b"}"), put(), text("_metadata"), glob("collections", "OrderedDict"), out.append(b")R"), put()
+        out.append(b"(")
+        for module, version in metadata:
+            text(module), out.append(b"}"), put(), text("version", "version"), integer(version), out.append(b"s")
+        out.append(b"us")
+        out.append(b"b")
+    return b"".join(out) + b"."
+
+
+def contiguous(state):
+    """{name: array} as torch.save stores a state_dict: each array its own storage, keys '0', '1' ..."""
+    strides = lambda shape: tuple(int(onp.prod(shape[k + 1:])) for k in range(len(shape)))
+    return {k: (str(n), onp.ascontiguousarray(x).ravel(), 0, x.shape, strides(x.shape)) for n, (k, x) in
+            enumerate(state.items())}
+
+
+def zip_with(path, pkl, records=()):
+    """A zip of archive/data.pkl (the bytes pkl) and archive/<name> for each (name, bytes) of records."""
+    with zipfile.ZipFile(path, "w") as z:
+        for name, data in [("data.pkl", pkl)] + list(records):
+            z.writestr(f"archive/{name}", data)
+    return path
+
+
+def torch_zip(path, tensors, metadata=()):
+    """A zip-format torch.save file: data.pkl, the records torch 2.13 adds, data/<key> for each storage, version."""
+    storages = {key: storage.tobytes() for key, storage, *_ in tensors.values()}
+    return zip_with(path, torch_pickle(tensors, metadata=metadata), [(".format_version", "1"), (
+        ".storage_alignment", "64"), ("byteorder", "little")] + [(f"data/{k}", v) for k, v in storages.items()] + [
+        ("version", "3\n")])
+
+
+def torch_legacy(path, tensors, location="cuda:0", metadata=()):
+    """A legacy torch.save file (torch < 1.6): magic number, protocol, sys_info, the object (persistent ids ending
+    in None), its sorted storage keys, then each storage: its numel (8 bytes), its bytes."""
+    storages = {key: storage for key, storage, *_ in tensors.values()}
+    head = b"".join(pickle.dumps(x, protocol=2) for x in (0x1950a86a20f9469cfc6c, 1001, SYS_INFO))
+    body = torch_pickle(tensors, location, True, metadata) + pickle.dumps(sorted(storages), protocol=2)
+    path.write_bytes(head + body + b"".join(storages[k].size.to_bytes(8, "little") + storages[k].tobytes()
+                                            for k in sorted(storages)))
+    return path
+
+
+def sample_tensors(rng):
+    """A conv weight, a float64 vector, an int64 scalar and, as a CUDA GRU's flat weights are saved, two views of
+    one storage (offset 6, a transposed stride)."""
+    flat = rng.normal(size=20).astype("float32")
+    tensors = contiguous({"conv.weight": rng.normal(size=(4, 3, 1)).astype("float32"),
+                          "bias": rng.normal(size=5), "bn.num_batches_tracked": onp.array(7)})
+    tensors.update({"gru.weight": ("9", flat, 0, (2, 3), (3, 1)), "gru.weight_t": ("9", flat, 6, (3, 2), (1, 3))})
+    want = {k: onp.lib.stride_tricks.as_strided(s[o:], size, [k * s.itemsize for k in stride])
+            for k, (_, s, o, size, stride) in tensors.items()}
+    return tensors, want
+
+
+def test_torch_checkpoints_of_both_formats_are_read_without_torch(tmp_path):
+    tensors, want = sample_tensors(onp.random.default_rng(0))
+    for path in (torch_zip(tmp_path / "zip.pth", tensors, [("", 1), ("bn", 2)]),
+                 torch_legacy(tmp_path / "legacy.pth", tensors)):             # saved from a GPU: read as CPU
+        got = R.read_torch(path)
+        assert list(got) == list(want) and isinstance(got, dict)
+        for k in want:
+            assert got[k].dtype == want[k].dtype and onp.array_equal(got[k], want[k]), (path, k)
+    assert got["gru.weight_t"][2, 1] == tensors["gru.weight"][1][6 + 2 * 1 + 1 * 3] and not got["bias"].flags.writeable
+    assert not re.search(r"^\s*(import|from)\s+torch\b", (ROOT / "rgl_min.py").read_text(), re.M)
+    run = python(f"import sys, rgl_min as R; R.read_torch({str(path)!r}); print('torch' in sys.modules)")
+    assert run.stdout.split() == ["False"], run.stderr[-2000:]              # torch is never imported
+
+
+def test_rgl_min_writes_data_pkl_byte_for_byte_as_torch(tmp_path):
+    state = {"conv.weight": onp.arange(12.0, dtype="float32").reshape(4, 3, 1), "bias": onp.ones(3),
+             "n": onp.array(0)}
+    R.write_torch(tmp_path / "out.pth", state)
+    with zipfile.ZipFile(tmp_path / "out.pth") as z:
+        assert z.read("archive/data.pkl") == torch_pickle(contiguous(state))
+        assert z.read("archive/byteorder") == b"little" and z.read("archive/version") == b"3\n"
+        assert z.read("archive/data/0") == state["conv.weight"].tobytes()
+    got = R.read_torch(tmp_path / "out.pth")
+    assert all(onp.array_equal(got[k], state[k]) and got[k].dtype == state[k].dtype for k in state)
+
+
+RELEASE_PAPER = R.Config(release=tuple(R.RELEASE_SWITCHES), noise_dim=32, dtype="float64")
+
+
+@pytest.fixture(scope="module")
+def release_state():
+    """model_Ours.py's state_dict of random rgl_min weights (paper sizes), its BatchNorms' statistics randomised,
+    with two of the modules its forward pass never runs."""
+    params, rng = R.init_params(RELEASE_PAPER, 5), onp.random.default_rng(6)
+    state = R.to_authors(params, RELEASE_PAPER)
+    state.update({"mlp4_2.bn1.running_var": onp.ones(512), "seq2seqae_5.forward_decoder.gru.bias_hh_l0": onp.ones(768)})
+    for key in [k for k in state if ".bn" in k and not k.endswith("tracked")]:
+        state[key] = (rng.uniform(0.5, 1.5, state[key].shape) if key.endswith(("weight", "var"))
+                      else 0.1 * rng.normal(size=state[key].shape))
+    return params, state
+
+
+def test_batchnorm_folding_by_hand(release_state):
+    params, state = release_state
+    state = dict(state, **{"mlp2.bn6.weight": onp.full(256, 3.0), "mlp2.bn6.bias": onp.full(256, 0.5),
+                           "mlp2.bn6.running_mean": onp.ones(256), "mlp2.bn6.running_var": onp.full(256, 4 - 1e-5)})
+    folded = R.from_authors(state, RELEASE_PAPER, "x.pth")["pointnet"][5]
+    # BN(W x + b) = 3 (W x + b - 1) / sqrt(4 - 1e-5 + 1e-5) + 0.5 = 1.5 W x + 1.5 b - 1
+    W, b = state["mlp2.mlp1.weight"].T, state["mlp2.mlp1.bias"]
+    onp.testing.assert_allclose(folded["W"], 1.5 * W, rtol=1e-14)
+    onp.testing.assert_allclose(folded["b"], 1.5 * b - 1, rtol=1e-14)
+    onp.testing.assert_array_equal(W, params["pointnet"][5]["W"])
+
+
+def test_folded_pointnet_is_the_releases_mlp2_with_batchnorm_in_eval_mode(release_state):
+    _, state = release_state
+    pcs = onp.random.default_rng(7).normal(size=(2, 3, 50, 3))
+    bn = lambda k, x: ((x - state[f"mlp2.bn{k}.running_mean"]) / onp.sqrt(state[f"mlp2.bn{k}.running_var"] + 1e-5)
+                       * state[f"mlp2.bn{k}.weight"] + state[f"mlp2.bn{k}.bias"])
+    x = pcs
+    for k in range(1, 6):                                       # relu(bn(conv1d(x))), conv1d with kernel size 1
+        x = relu(bn(k, x @ state[f"mlp2.conv{k}.weight"][:, :, 0].T + state[f"mlp2.conv{k}.bias"]))
+    want = relu(bn(6, x.max(axis=2) @ state["mlp2.mlp1.weight"].T + state["mlp2.mlp1.bias"]))
+    got = R.pointnet(R.from_authors(state, RELEASE_PAPER, "x.pth")["pointnet"], pcs)
+    onp.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_the_releases_gru_f_rel_and_f_concat_read_the_imported_weights_in_their_own_orders(release_state):
+    _, state = release_state
+    params, rng = R.from_authors(state, RELEASE_PAPER, "x.pth"), onp.random.default_rng(8)
+    F, H, Z = 256, 256, RELEASE_PAPER.noise_dim
+    v, m, z, gru_in = rng.normal(size=F), rng.normal(size=F), rng.normal(size=Z), "seq2seqae_2.forward_decoder.gru."
+    theirs = gru({k: state[gru_in + name + "_l0_reverse"] for k, name in (("W_ih", "weight_ih"), ("W_hh", "weight_hh"),
+                                                                       ("b_ih", "bias_ih"), ("b_hh", "bias_hh"))},
+                 onp.r_[m, v], onp.r_[onp.zeros(H - Z), z])              # the release: [m; v], from [0; z]
+    ours = R.gru_cell(params["iters"][1]["gru_bwd"], onp.r_[v, m][None], onp.r_[z, onp.zeros(H - Z)][None])[0]
+    onp.testing.assert_allclose(theirs, onp.roll(ours, -Z), rtol=1e-12)  # the same units, rolled by Z
+    f = rng.normal(size=(1, 2, 128))
+    theirs = sig(layers([{"W": state[f"relation_predictor_dense.mlp{k}.weight"].T,
+                          "b": state[f"relation_predictor_dense.mlp{k}.bias"]} for k in (1, 2, 3)],
+                        onp.r_[f[0, 1], f[0, 0]], last_relu=False))      # w_01 from [f_1; f_0]
+    onp.testing.assert_allclose(theirs[0], R.relation_weights(params["iters"][2]["f_rel"], f)[0, 0, 1], rtol=1e-12)
+    a, b = rng.normal(size=(2, 1, 1, H))
+    theirs = dense({"W": state["feature_refiner.weight"].T, "b": state["feature_refiner.bias"]},
+                   onp.r_[onp.roll(a[0, 0], -Z), onp.roll(b[0, 0], -Z)])
+    onp.testing.assert_allclose(theirs, R.f_concat(params["f_concat"], a, b)[0, 0], rtol=1e-12)
+
+
+def test_export_and_import_give_back_the_params_bit_for_bit(tmp_path):
+    for dtype in ("float32", "float64"):
+        config = dataclasses.replace(RELEASE_PAPER, dtype=dtype)
+        params = R.init_params(config, 9)
+        R.write_torch(tmp_path / "net.pth", R.to_authors(params, config))
+        state = R.read_torch(tmp_path / "net.pth")
+        back = R.from_authors(state, config, tmp_path / "net.pth")
+        assert onp.array_equal(R.flatten(back)[0], R.flatten(params)[0]) and R.flatten(back)[0].dtype == dtype
+    assert len([k for k in state if ".bn" not in k]) == 90 and not any(k.startswith(R.UNUSED) for k in state)
+    identity = {"weight": 1, "bias": 0, "running_mean": 0, "num_batches_tracked": 0}     # each BatchNorm's
+    for key in [k for k in state if ".bn" in k]:
+        x, kind = state[key], key.rsplit(".", 1)[1]
+        assert onp.all(onp.sqrt(x + R.BN_EPS) == 1 if kind == "running_var" else x == identity[kind]), key
+
+
+def test_torch_file_refusals_name_the_file_and_the_key(tmp_path, release_state):
+    tensors, _ = sample_tensors(onp.random.default_rng(0))
+    good = torch_zip(tmp_path / "good.pth", tensors).read_bytes()
+    legacy = torch_legacy(tmp_path / "legacy.pth", tensors).read_bytes()
+    big = dict(tensors, bias=("1", onp.broadcast_to(0.0, 10 ** 7), 0, (5,), (1,)))   # 80 MB claimed, none stored
+    outside = dict(tensors, bias=("1", onp.zeros(5), 3, (5,), (1,)))
+    marker = tmp_path / "pwned"
+    files = {"truncated.pth": (good[:len(good) // 2], "not a readable torch checkpoint (BadZipFile"),
+             "cut.pth": (legacy[:-10], "field 'storage 9': expected 20 elements of float32, found 20, 70 bytes read"),
+             "big.pth": (zip_with(tmp_path / "b", torch_pickle(big)).read_bytes(),
+                         "refused to unpickle the persistent id ('storage', dtype('float64'), '1', 'cpu', 10000000)"),
+             "outside.pth": (zip_with(tmp_path / "o", torch_pickle(outside), [("data/1", bytes(40))]).read_bytes(),
+                             "refused to unpickle a tensor of size (5,), stride (1,) at 3 outside its storage"),
+             "module.pth": (zip_with(tmp_path / "m", b"\x80\x02ctorch.nn.modules.linear\nLinear\n)\x81.").read_bytes(),
+                            "refused to unpickle torch.nn.modules.linear.Linear: only tensors, OrderedDicts"),
+             "open.pth": (pickle.dumps(Boom(marker), protocol=2), "refused to unpickle io.open")}
+    for name, (data, message) in files.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(R.DataError) as err:
+            R.read_torch(tmp_path / name)
+        text = str(err.value)
+        assert text.startswith(f"{tmp_path / name}: ") and message in text and "\n" not in text, (name, text)
+    assert not marker.exists()                          # refused before it ran
+    _, state = release_state
+    for change, message in [(lambda s: s.pop("mlp5_2.quat.bias"), "'mlp5_2.quat.bias': expected a tensor of"),
+                            (lambda s: s.update(extra=onp.ones(1)), "'extra': expected only the tensors of"),
+                            (lambda s: s.update({"mlp2.mlp1.bias": onp.ones(64)}),
+                             "'mlp2.mlp1.bias': expected shape (256,) (the paper's sizes), found (64,)")]:
+        bad = dict(state)
+        change(bad)
+        with pytest.raises(R.DataError, match=re.escape(message)):
+            R.from_authors(bad, RELEASE_PAPER, "x.pth")
+
+
+def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, data_dir, capsys):
+    params, state = release_state
+    pth, out = tmp_path / "best_acc.pth", tmp_path / "authors"
+    R.write_torch(pth, {"epoch": 812, "state_dict": state, "acc": 0.49})   # train.py's best_acc.pth
+    argv = [str(a) for a in ["import", "--pth", pth, "--noise-dim", 32, "--category", "Chair", "--out", out]]
+    assert R.main(argv) == 0
+    imported, opt, run, config, _ = R.load_checkpoint(out / "checkpoint.npz")
+    assert config == dataclasses.replace(RELEASE_PAPER, dtype="float32") and opt["step"] == 0
+    assert run["category"] == "Chair" and run["imported"]["epoch"] == "812" and run["imported"]["acc"] == "0.49"
+    assert run["imported"]["sha256"] == R.hashlib.sha256(pth.read_bytes()).hexdigest() and run["imported"][
+        "skipped"] == ["mlp4_2", "seq2seqae_5"]
+    want = R.from_authors(state, config, pth)
+    assert onp.array_equal(R.flatten(imported)[0], R.flatten(want)[0])
+    code, err = cli(argv, capsys)
+    assert code == 2 and err.endswith("field 'checkpoint.npz': expected no run there (--overwrite replaces it), found a run")
+    assert cli(["import", "--pth", pth, "--noise-dim", 300, "--category", "Chair", "--out", out], capsys)[1].endswith(
+        "field 'Z': expected at most 256, found 300")
+    assert R.main(["export", "--torch", "--ckpt", str(out / "checkpoint.npz")]) == 0
+    again = R.read_torch(out / "network.pth")
+    assert onp.array_equal(R.flatten(R.from_authors(again, config, "n"))[0], R.flatten(imported)[0])
+    flat = R.flatten(R.init_params(MICRO))[0]
+    R.save_checkpoint(tmp_path / "tiny.npz", flat, R.adam_init(flat), {}, MICRO, {})
+    code, err = cli(["export", "--torch", "--ckpt", tmp_path / "tiny.npz"], capsys)
+    assert code == 2 and "expected RGL-NET --recipe release at the paper's sizes" in err
+
+
+def release_poses(torch, mod, net, batch, z, dtype):
+    """model_Ours.py's Network.forward on an rgl_min batch (its inputs as train.py builds them), noise z [B, Z]."""
+    valid, geo = batch["part_valids"], batch["geo_part_ids"]
+    classes = [[list(onp.flatnonzero((geo[b] == g) & (valid[b] > 0))) for g in onp.unique(geo[b][valid[b] > 0])]
+               for b in range(len(valid))]                          # utils.obtain_same_class_list
+    onehot = batch["instance_onehot"] * (geo != 0)[..., None]      # class 0: zeros (utils.py)
+    mod.np = type("numpy", (), {"float32": onp.float32, "random": type("r", (), {"normal": lambda **k: z[None]})})
+    t = lambda x: torch.tensor(x, dtype=dtype)
+    with torch.no_grad():
+        poses = net(mod.conf, t(valid[:, :, None] * valid[:, None, :]), t(valid), t(batch["part_pcs"]),
+                    t(onehot[:, :, :valid.shape[1]]), classes)
+    return [p.numpy() for p in poses]
+
+
+@pytest.mark.skipif(not R.os.environ.get("RGL_NET_RELEASE"), reason="RGL_NET_RELEASE names no checkout of the release")
+def test_the_release_network_in_torch_computes_what_rgl_min_imports(tmp_path, monkeypatch, capsys):
+    """The measuring instrument (torch, outside rgl_min): RGL-NET's model_Ours.py (RGL_NET_RELEASE=<its files>),
+    loaded with rgl_min's export, its BatchNorm statistics randomised, in eval mode, against rgl_min's import of
+    the same file: the poses of every iteration, chair, table and lamp batches with padding; the release in float64
+    (its .float() casts made no-ops) to 1e-12, in its own float32 to 1e-6. And torch_zip and torch_legacy above
+    write what torch.save writes, byte for byte."""
+    torch = pytest.importorskip("torch")
+    import importlib.util
+    for name in ("ipdb", "cd", "cd.chamfer", "quaternion"):       # imported by model_Ours.py, unused in forward
+        monkeypatch.setitem(sys.modules, name, type(sys)(name))
+    sys.modules["cd.chamfer"].chamfer_distance = sys.modules["quaternion"].qrot = None
+    release = pathlib.Path(R.os.environ["RGL_NET_RELEASE"]) / "models" / "model_Ours.py"
+    spec = importlib.util.spec_from_file_location("model_Ours", release)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(torch.Tensor, "cuda", lambda self, *args, **kwargs: self)     # on the CPU
+    config, rng = RELEASE_PAPER, onp.random.default_rng(10)
+    mod.conf = type("conf", (), dict(feat_len=256, max_num_part=20, hidden_size=256, noise_dim=config.noise_dim,
+                                     iter=3, noise_scale=1.0, device="cpu"))
+    R.write_torch(tmp_path / "export.pth", R.to_authors(R.init_params(config, 11), config))
+    torch.manual_seed(0)
+    net = mod.Network(mod.conf)
+    left = net.load_state_dict(torch.load(tmp_path / "export.pth"), strict=False)
+    assert not left.unexpected_keys and all(k.startswith(R.UNUSED) for k in left.missing_keys)
+    for bn in [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)]:
+        for x, low, high in ((bn.weight.data, 0.5, 1.5), (bn.bias.data, -0.2, 0.2), (bn.running_mean, -0.2, 0.2),
+                             (bn.running_var, 0.5, 1.5)):
+            x.copy_(torch.tensor(rng.uniform(low, high, x.shape)))
+    torch.save(net.state_dict(), tmp_path / "randomised.pth")
+    params = R.from_authors(R.read_torch(tmp_path / "randomised.pth"), config, "randomised.pth")
+    net.eval()
+    worst = {}
+    for category in ("Chair", "Table", "Lamp"):
+        shapes = R.load_split(R.DATA_SAMPLE, category, "test", n_points=200)[:3]      # 3 sizes: padding
+        batch = R.make_batch(shapes, dtype="float64")
+        z = rng.normal(size=(len(shapes), config.noise_dim)).astype("float32")        # as the release draws it
+        ours = R.model_of(config).network(params, batch, config, z.astype("float64"))
+        with monkeypatch.context() as m:
+            m.setattr(torch.Tensor, "float", lambda self, *args, **kwargs: self)
+            torch.set_default_dtype(torch.float64)
+            theirs64 = release_poses(torch, mod, net.double(), batch, z, torch.float64)
+            torch.set_default_dtype(torch.float32)
+        theirs32 = release_poses(torch, mod, net.float(), batch, z, torch.float32)
+        valid = batch["part_valids"] > 0
+        worst[category] = [max(float(onp.abs(a - b)[valid].max()) for a, b in zip(ours, theirs))
+                           for theirs in (theirs64, theirs32)]
+    with capsys.disabled():
+        print("\nmodel_Ours.py (torch) vs rgl_min's import, max |pose difference| over 3 iterations, float64 / "
+              "the release in float32:", {k: f"{a:.1e} / {b:.1e}" for k, (a, b) in worst.items()})
+    assert all(a <= 1e-12 and b <= 1e-6 for a, b in worst.values())
+    state = net.state_dict()                          # this file's writers: torch.save's bytes
+    arrays = {k: v.numpy() for k, v in state.items()}
+    metadata = [(k, v["version"]) for k, v in state._metadata.items()]
+    torch.save(state, tmp_path / "torch.pth")
+    with zipfile.ZipFile(tmp_path / "torch.pth") as z:
+        assert z.read("torch/data.pkl") == torch_pickle(contiguous(arrays), metadata=metadata)
+    torch.save(state, tmp_path / "legacy.pth", _use_new_zipfile_serialization=False)
+    keys = {k: str(v.untyped_storage()._cdata) for k, v in state.items()}       # the legacy keys: addresses
+    legacy = {k: (keys[k],) + t[1:] for k, t in contiguous(arrays).items()}
+    assert (tmp_path / "legacy.pth").read_bytes() == torch_legacy(tmp_path / "ours.pth", legacy, "cpu",
+                                                                  metadata).read_bytes()
 
 
 # ---------------------------------------------------------------- experiments

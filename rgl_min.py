@@ -1410,27 +1410,25 @@ class TorchPickler(pickle._Pickler):
     NAMES = {**{onp.dtype(v): TorchName(f"torch\n{k}Storage\n") for k, v in TorchUnpickler.STORAGES.items()},
              "tensor": TorchName("torch._utils\n_rebuild_tensor_v2\n")}
 
-    class Storage(tuple):                                      # a persistent id, as persistent_id returns it
-        pass
-
     def __init__(self, file):
         super().__init__(file, protocol=2)
         self.storages = []
-
-    def persistent_id(self, x):
-        return tuple(x) if type(x) is self.Storage else None
 
     def save_name(self, x):
         self.write(pickle.GLOBAL + x.encode())
         self.memoize(x)
     dispatch[TorchName] = save_name
 
-    def save_tensor(self, x):
+    def save_tensor(self, x):                                  # REDUCE of the global and its arguments' tuple
         self.storages.append(x.astype(x.dtype.newbyteorder("<")).tobytes())          # C order
-        storage = self.Storage(("storage", self.NAMES[x.dtype], str(len(self.storages) - 1), "cpu", x.size))
         stride = tuple(math.prod(x.shape[k + 1:]) for k in range(x.ndim))           # contiguous, in elements
         self.save(self.NAMES["tensor"])
-        self.save((storage, 0, x.shape, stride, False, collections.OrderedDict()))
+        self.write(pickle.MARK)
+        self.save_pers(("storage", self.NAMES[x.dtype], str(len(self.storages) - 1), "cpu", x.size))
+        for arg in (0, x.shape, stride, False, collections.OrderedDict()):
+            self.save(arg)
+        self.write(pickle.TUPLE)
+        self.memoize([])                                       # the tuple's place in the memo, as torch's has it
         self.write(pickle.REDUCE)
         self.memoize(x)
     dispatch[onp.ndarray] = save_tensor
@@ -3608,32 +3606,31 @@ def cmd_make_data(args):
 
 def cmd_import(args):
     """--pth, RGL-NET's network as released and trained (train.py's {"epoch", "state_dict", "acc"}, or a state_dict),
-    as an ordinary rgl_min run in --out: checkpoint.npz (step 0; the file, its sha256 and record in the run record)."""
+    as an ordinary rgl_min run in --out: checkpoint.npz at step 0, its run record naming the file (and sha256)."""
     obj, out = read_torch(args.pth), pathlib.Path(args.out)
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
     expect(isinstance(state, dict) and all(isinstance(v, onp.ndarray) for v in state.values()), args.pth,
            "state_dict", "a state_dict (names -> tensors)", type(state).__name__)
     expect(args.noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", args.noise_dim)
+    expect(args.overwrite or not (out / "checkpoint.npz").exists(), out, "checkpoint.npz",
+           "no run there (--overwrite replaces it)", "a run")
     config = Config(release=tuple(RELEASE_SWITCHES), noise_dim=args.noise_dim)
     flat, _ = flatten(from_authors(state, config, args.pth))
     run = {"seed": 0, "order": "stored", "category": args.category, "imported": {
         "file": str(args.pth), "sha256": hashlib.sha256(pathlib.Path(args.pth).read_bytes()).hexdigest(),
         "skipped": sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
         **({k: str(v)[:80] for k, v in obj.items() if k != "state_dict"} if state is not obj else {})}}
-    expect(args.overwrite or not (out / "checkpoint.npz").exists(), out, "checkpoint.npz",
-           "no run there (--overwrite replaces it)", "a run")
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", {**dataclasses.asdict(config), "run": run})
-    save_checkpoint(out / "checkpoint.npz", flat, adam_init(flat), run, config, {"train": [], "val": []})
-    print(f"wrote {out}/checkpoint.npz: RGL-NET as released (--recipe release) from {args.pth}, each BatchNorm folded;"
-          f" eval --ckpt {out}/checkpoint.npz --protocol release scores it as the authors' test code")
+    ckpt, _, _, opt, history = start_run(out, config, run, resume=False)       # writes config.json
+    save_checkpoint(ckpt, flat, opt, run, config, history)
+    print(f"wrote {ckpt}: RGL-NET as released (--recipe release), each BatchNorm folded; eval --ckpt {ckpt} "
+          "--protocol release scores it as the authors' test code")
 
 
 def cmd_export(args):
     """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
     or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it);
-    or, --torch, --ckpt's network as the authors' state_dict (to_authors), a .pth their Network.load_state_dict takes."""
-    if args.torch:                                             # the network, for the authors' code
+    or, --torch, --ckpt's network as model_Ours.py's state_dict (to_authors), a .pth its Network takes."""
+    if args.torch:
         expect(args.ckpt, "--torch", "--ckpt", "the checkpoint to write for model_Ours.py", "none")
         params, _, config = checkpoint(args)
         sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
@@ -3643,7 +3640,7 @@ def cmd_export(args):
                f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
         out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
         write_torch(out, to_authors(params, config))
-        return print(f"wrote {out}: model_Ours.py's state_dict (load_state_dict(..., strict=False))")
+        return print(f"wrote {out}: model_Ours.py's state_dict (Network.load_state_dict(..., strict=False))")
     if args.shape is None:
         raise DataError("export: --shape is needed (or --torch with --ckpt)")
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape

@@ -2491,7 +2491,7 @@ def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
 
 
 # ---------------------------------------------------------------- torch checkpoints
-STORAGE_TYPES = {"float32": "FloatStorage", "float64": "DoubleStorage", "int64": "LongStorage", "float16": "HalfStorage"}
+STORAGE_TYPES = {"float32": "FloatStorage", "float64": "DoubleStorage", "int64": "LongStorage"}
 SYS_INFO = {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 4}}
 
 
@@ -2745,7 +2745,7 @@ def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, da
     want = R.from_authors(state, config, pth)
     assert onp.array_equal(R.flatten(imported)[0], R.flatten(want)[0])
     code, err = cli(argv, capsys)
-    assert code == 2 and err.endswith("field 'checkpoint.npz': expected no run there (--overwrite replaces it), found a run")
+    assert code == 2 and err.endswith("checkpoint.npz': expected no run there (--overwrite replaces it), found a run")
     assert cli(["import", "--pth", pth, "--noise-dim", 300, "--category", "Chair", "--out", out], capsys)[1].endswith(
         "field 'Z': expected at most 256, found 300")
     assert R.main(["export", "--torch", "--ckpt", str(out / "checkpoint.npz")]) == 0

@@ -2495,57 +2495,66 @@ STORAGE_TYPES = {"float32": "FloatStorage", "float64": "DoubleStorage", "int64":
 SYS_INFO = {"protocol_version": 1001, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 4}}
 
 
-def torch_pickle(tensors, location="cpu", legacy=False, metadata=()):
-    """The pickle torch.save writes for a state_dict, opcode by opcode (protocol 2), built here without torch's code:
-    every object but ints, False, None and () is memoised where it is first written (BINPUT) and met again by
-    BINGET: the globals, 'storage', the location 'cpu' and a storage's key. tensors: {name: (storage key, storage
-    [n], offset, size, stride)}; a tensor is _rebuild_tensor_v2((persistent id), offset, size, stride, False,
-    OrderedDict()); the legacy format's persistent id ends in None (no view). metadata: two or more (module,
-    version) pairs, the _metadata torch's state_dict carries (BUILD). torch 2.13's torch.save writes the same bytes
-    (test_the_release_network_in_torch_computes_what_rgl_min_imports checks it)."""
-    out, memo = [b"\x80\x02"], {}
-    index = lambda op, n: op[0:1] + bytes([n]) if n < 256 else op[1:2] + n.to_bytes(4, "little")
+class Opcodes:
+    """A pickle written opcode by opcode (protocol 2), each method returning the writer: memo indices are kept as
+    Python's pickler (and torch.save's) keeps them, BINPUT n where an object is first written, BINGET n where the
+    same object is met again."""
+    def __init__(self):
+        self.out, self.memo = [b"\x80\x02"], {}
 
-    def put(key=None):                                  # BINPUT (LONG_BINPUT past 255)
-        memo[object() if key is None else key] = len(memo)
-        out.append(index(b"qr", len(memo) - 1))
+    def op(self, *raw):
+        self.out.extend(raw)
+        return self
 
-    def once(key, raw):                                 # raw and BINPUT the first time, BINGET after
-        out.append(index(b"hj", memo[key])) if key in memo else (out.append(raw), put(key))
+    def put(self, key=None):                                  # BINPUT (LONG_BINPUT past 255)
+        n = self.memo[object() if key is None else key] = len(self.memo)
+        return self.op(b"q" + bytes([n]) if n < 256 else b"r" + n.to_bytes(4, "little"))
 
-    def text(s, key=None):
-        once(key or object(), b"X" + len(s.encode()).to_bytes(4, "little") + s.encode())
+    def once(self, key, raw):                                 # raw and BINPUT the first time, BINGET after
+        n = self.memo.get(key)
+        if n is None:
+            return self.op(raw).put(key)
+        return self.op(b"h" + bytes([n]) if n < 256 else b"j" + n.to_bytes(4, "little"))
 
-    def integer(n):
-        out.append(b"K" + bytes([n]) if n < 256 else b"M" + n.to_bytes(2, "little") if n < 1 << 16
-                   else b"J" + n.to_bytes(4, "little", signed=True))
+    def text(self, s, key=None):                              # BINUNICODE; key: the same string object again
+        return self.once(key or object(), b"X" + len(s.encode()).to_bytes(4, "little") + s.encode())
 
-    def ints(ns):
-        out.append(b"(" * (len(ns) > 3))
+    def int(self, n):                                         # BININT1, BININT2 or BININT
+        return self.op(b"K" + bytes([n]) if n < 256 else b"M" + n.to_bytes(2, "little") if n < 1 << 16
+                       else b"J" + n.to_bytes(4, "little", signed=True))
+
+    def ints(self, ns):                                       # a tuple of ints: () is not memoised
+        self.op(b"(" * (len(ns) > 3))
         for n in ns:
-            integer(n)
-        out.append(b"t" if len(ns) > 3 else b")\x85\x86\x87"[len(ns):len(ns) + 1])
-        put() if ns else None
-    glob = lambda module, name: once((module, name), f"c{module}\n{name}\n".encode())
-    glob("collections", "OrderedDict"), out.append(b")R"), put(), out.append(b"(")
+            self.int(n)
+        self.op(b"t" if len(ns) > 3 else b")\x85\x86\x87"[len(ns):len(ns) + 1])
+        return self.put() if ns else self
+
+    def glob(self, module, name):                             # GLOBAL
+        return self.once((module, name), f"c{module}\n{name}\n".encode())
+
+
+def torch_pickle(tensors, location="cpu", legacy=False, metadata=()):
+    """The pickle torch.save writes for a state_dict, built here without torch's code. tensors: {name: (storage
+    key, storage [n], offset, size, stride)}; a tensor is _rebuild_tensor_v2((persistent id), offset, size, stride,
+    False, OrderedDict()), the legacy format's persistent id ending in None (no view); 'storage', a storage type
+    and the location 'cpu' are one object each, met again (a CUDA location is a new string each time). metadata:
+    two or more (module, version) pairs, the _metadata torch's state_dict carries (BUILD). torch 2.13's torch.save
+    writes the same bytes (test_the_release_network_in_torch_computes_what_rgl_min_imports checks it)."""
+    p = Opcodes().glob("collections", "OrderedDict").op(b")R").put().op(b"(")
     for name, (key, storage, offset, size, stride) in tensors.items():
-        text(name)
-        glob("torch._utils", "_rebuild_tensor_v2")
-        out.append(b"((")
-        text("storage", "storage"), glob("torch", STORAGE_TYPES[storage.dtype.name]), text(key, ("key", key))
-        text(location, "location" if location == "cpu" else None), integer(storage.size)
-        out.append(b"Nt" if legacy else b"t"), put(), out.append(b"Q")
-        integer(offset), ints(size), ints(stride), out.append(b"\x89")
-        glob("collections", "OrderedDict"), out.append(b")R"), put(), out.append(b"t"), put(), out.append(b"R"), put()
-    out.append(b"u")
+        p.text(name).glob("torch._utils", "_rebuild_tensor_v2").op(b"((").text("storage", "storage")
+        p.glob("torch", STORAGE_TYPES[storage.dtype.name]).text(key, ("key", key))
+        p.text(location, "location" if location == "cpu" else None).int(storage.size)
+        p.op(b"Nt" if legacy else b"t").put().op(b"Q").int(offset).ints(size).ints(stride).op(b"\x89")
+        p.glob("collections", "OrderedDict").op(b")R").put().op(b"t").put().op(b"R").put()
+    p.op(b"u")
     if metadata:
-        out.append(b"}"), put(), text("_metadata"), glob("collections", "OrderedDict"), out.append(b")R"), put()
-        out.append(b"(")
+        p.op(b"}").put().text("_metadata").glob("collections", "OrderedDict").op(b")R").put().op(b"(")
         for module, version in metadata:
-            text(module), out.append(b"}"), put(), text("version", "version"), integer(version), out.append(b"s")
-        out.append(b"us")
-        out.append(b"b")
-    return b"".join(out) + b"."
+            p.text(module).op(b"}").put().text("version", "version").int(version).op(b"s")
+        p.op(b"usb")
+    return b"".join(p.out) + b"."
 
 
 def contiguous(state):
@@ -2565,10 +2574,10 @@ def zip_with(path, pkl, records=()):
 
 def torch_zip(path, tensors, metadata=()):
     """A zip-format torch.save file: data.pkl, the records torch 2.13 adds, data/<key> for each storage, version."""
-    storages = {key: storage.tobytes() for key, storage, *_ in tensors.values()}
-    return zip_with(path, torch_pickle(tensors, metadata=metadata), [(".format_version", "1"), (
-        ".storage_alignment", "64"), ("byteorder", "little")] + [(f"data/{k}", v) for k, v in storages.items()] + [
-        ("version", "3\n")])
+    storages = {key: storage for key, storage, *_ in tensors.values()}
+    records = [(".format_version", "1"), (".storage_alignment", "64"), ("byteorder", "little")]
+    records += [(f"data/{key}", storage.tobytes()) for key, storage in storages.items()] + [("version", "3\n")]
+    return zip_with(path, torch_pickle(tensors, metadata=metadata), records)
 
 
 def torch_legacy(path, tensors, location="cuda:0", metadata=()):
@@ -2589,8 +2598,8 @@ def sample_tensors(rng):
     tensors = contiguous({"conv.weight": rng.normal(size=(4, 3, 1)).astype("float32"),
                           "bias": rng.normal(size=5), "bn.num_batches_tracked": onp.array(7)})
     tensors.update({"gru.weight": ("9", flat, 0, (2, 3), (3, 1)), "gru.weight_t": ("9", flat, 6, (3, 2), (1, 3))})
-    want = {k: onp.lib.stride_tricks.as_strided(s[o:], size, [k * s.itemsize for k in stride])
-            for k, (_, s, o, size, stride) in tensors.items()}
+    want = {name: onp.lib.stride_tricks.as_strided(s[offset:], size, [n * s.itemsize for n in stride])
+            for name, (_, s, offset, size, stride) in tensors.items()}
     return tensors, want
 
 
@@ -2602,7 +2611,8 @@ def test_torch_checkpoints_of_both_formats_are_read_without_torch(tmp_path):
         assert list(got) == list(want) and isinstance(got, dict)
         for k in want:
             assert got[k].dtype == want[k].dtype and onp.array_equal(got[k], want[k]), (path, k)
-    assert got["gru.weight_t"][2, 1] == tensors["gru.weight"][1][6 + 2 * 1 + 1 * 3] and not got["bias"].flags.writeable
+    assert got["gru.weight_t"][2, 1] == tensors["gru.weight"][1][6 + 2 * 1 + 1 * 3]         # offset + i s_0 + j s_1
+    assert not got["bias"].flags.writeable
     assert not re.search(r"^\s*(import|from)\s+torch\b", (ROOT / "rgl_min.py").read_text(), re.M)
     run = python(f"import sys, rgl_min as R; R.read_torch({str(path)!r}); print('torch' in sys.modules)")
     assert run.stdout.split() == ["False"], run.stderr[-2000:]              # torch is never imported
@@ -2731,8 +2741,8 @@ def test_torch_file_refusals_name_the_file_and_the_key(tmp_path, release_state):
             R.from_authors(bad, RELEASE_PAPER, "x.pth")
 
 
-def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, data_dir, capsys):
-    params, state = release_state
+def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, capsys):
+    _, state = release_state
     pth, out = tmp_path / "best_acc.pth", tmp_path / "authors"
     R.write_torch(pth, {"epoch": 812, "state_dict": state, "acc": 0.49})   # train.py's best_acc.pth
     argv = [str(a) for a in ["import", "--pth", pth, "--noise-dim", 32, "--category", "Chair", "--out", out]]
@@ -2740,14 +2750,14 @@ def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, da
     imported, opt, run, config, _ = R.load_checkpoint(out / "checkpoint.npz")
     assert config == dataclasses.replace(RELEASE_PAPER, dtype="float32") and opt["step"] == 0
     assert run["category"] == "Chair" and run["imported"]["epoch"] == "812" and run["imported"]["acc"] == "0.49"
-    assert run["imported"]["sha256"] == R.hashlib.sha256(pth.read_bytes()).hexdigest() and run["imported"][
-        "skipped"] == ["mlp4_2", "seq2seqae_5"]
+    assert run["imported"]["sha256"] == R.hashlib.sha256(pth.read_bytes()).hexdigest()
+    assert run["imported"]["skipped"] == ["mlp4_2", "seq2seqae_5"]                 # named, not read
     want = R.from_authors(state, config, pth)
     assert onp.array_equal(R.flatten(imported)[0], R.flatten(want)[0])
     code, err = cli(argv, capsys)
     assert code == 2 and err.endswith("checkpoint.npz': expected no run there (--overwrite replaces it), found a run")
-    assert cli(["import", "--pth", pth, "--noise-dim", 300, "--category", "Chair", "--out", out], capsys)[1].endswith(
-        "field 'Z': expected at most 256, found 300")
+    code, err = cli(["import", "--pth", pth, "--noise-dim", 300, "--category", "Chair", "--out", out], capsys)
+    assert code == 2 and err == "error: --noise-dim: field 'Z': expected at most 256, found 300"
     assert R.main(["export", "--torch", "--ckpt", str(out / "checkpoint.npz")]) == 0
     again = R.read_torch(out / "network.pth")
     assert onp.array_equal(R.flatten(R.from_authors(again, config, "n"))[0], R.flatten(imported)[0])

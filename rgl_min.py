@@ -17,7 +17,7 @@ Contents (search for the banner text; Parts 1-3 are the whole paper method):
                                     PointNet v(0) | Eq. 1 | Eqs. 2-3 | Eqs. 4-8 | Eqs. 9-10 | forward
     PART 2  TRAINING (§4.2)         losses (Eqs. 11-15) | matching | train_step | training loop
     PART 3  EVALUATION (§4.3)       Eq. 16 | Eq. 17 | SCD | best of E | Eq. 18
-    APPENDIX A  parameters (init_params, adam_init), data files and checkpoints (not in the paper)
+    APPENDIX A  parameters (init_params, adam_init), data files, checkpoints, torch checkpoints (not in the paper)
     APPENDIX B  the synthetic data generator (not in the paper)
     APPENDIX C  Table 1 baselines, the Table 2 variants, the release's reading; the Config users see (tiny)
     APPENDIX D  experiments (Tables 1-4 and §4.4-4.6 in miniature)

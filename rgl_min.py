@@ -47,6 +47,7 @@ Commands:
 import signal
 import sys
 STOPPED = []                                # SIGINT or SIGTERM while the modules below load: main() then exits 130
+MISSING = "error: the package {} is not installed; pip install -r requirements.txt installs what rgl_min needs"
 if __name__ == "__main__":                  # (an exception raised here could be lost inside the import machinery)
     for stop in (signal.SIGINT, signal.SIGTERM):
         signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
@@ -74,17 +75,23 @@ import zipfile
 if "numpy" not in sys.modules:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))
 
-import autograd.numpy as np
-import numpy as onp
-from autograd import grad, value_and_grad
-from autograd.extend import SparseObject, defvjp, defvjp_argnums, primitive, vspace
-from autograd.scipy.special import expit
-from autograd.tracer import getval
-import scipy.sparse
-import scipy.stats
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import ConvexHull, cKDTree
-from scipy.spatial.transform import Rotation
+try:
+    import autograd.numpy as np
+    import numpy as onp
+    from autograd import grad, value_and_grad
+    from autograd.extend import SparseObject, defvjp, defvjp_argnums, primitive, vspace
+    from autograd.scipy.special import expit
+    from autograd.tracer import getval
+    import scipy.sparse
+    import scipy.stats
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial import ConvexHull, cKDTree
+    from scipy.spatial.transform import Rotation
+except ModuleNotFoundError as err:           # run as a script without its packages: one line, how to install them
+    if __name__ != "__main__":
+        raise
+    print(MISSING.format(err.name), file=sys.stderr)
+    sys.exit(2)
 
 
 # ======================================================================================
@@ -975,7 +982,8 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
     """One split of the prepared PartNet data -> list of shape records (load_shape). Shapes over
     max_parts are skipped and counted, as the release does; n_points subsamples each part's points
     (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out.
-    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches."""
+    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches;
+    its "split", the split's name."""
     path = index_path(data_dir, category, split)
     ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
@@ -984,7 +992,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
     for k, sid in enumerate(ids):
         try:
             rec, fixed = load_shape(data_dir, sid, level)
-            rec["index"] = (k, len(ids), too_big)              # too_big: filled by the end of the loop
+            rec["index"], rec["split"] = (k, len(ids), too_big), split     # too_big: filled by the end of the loop
             if len(rec["part_pcs"]) > max_parts:
                 too_big.append(k)
                 continue
@@ -1014,8 +1022,10 @@ def load_shape(data_dir, shape_id, level=3):
     for k in SHAPE_FIELDS:
         expect(k in raw, path, k, "the field to be present", f"keys {sorted(raw)}")
     rec = {k: as_array(raw[k], path, k, t) for k, t in SHAPE_FIELDS.items()}
-    big, far = onp.sqrt(onp.finfo(onp.float32).max / 12), onp.abs(rec["part_pcs"]).max()   # 3 (2 |x|)^2 fits
-    expect(far <= big, path, "part_pcs", f"|coordinates| <= {big:.2g} (squared distances within float32)", f"{far:.3g}")
+    big = onp.finfo(onp.float32).max ** 0.25 / 1000     # training's gradient grows as x^2, clipping squares it:
+    for k, x in (("part_pcs", rec["part_pcs"]), ("part_poses", rec["part_poses"][:, :3])):   # 1e9 overflowed
+        expect(abs(x).max() <= big, path, k, f"|coordinates| <= {big:.2g} (training within float32)",
+               f"{abs(x).max():.3g}")
     P = len(rec["part_pcs"])
     expect(P >= 2, path, "part_pcs", "at least 2 parts", f"{P}")
     for k in SHAPE_FIELDS:
@@ -1108,7 +1118,7 @@ def in_order(shapes, order, seed):
 
 def select_parts(shape, keep):
     """The shape record restricted (and reordered) to the part indices `keep` (shape_id and index kept)."""
-    per_part = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "index", "contact_points")}
+    per_part = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "index", "split", "contact_points")}
     return {**shape, **per_part, "contact_points": shape["contact_points"][keep][:, keep]}
 
 
@@ -1165,7 +1175,7 @@ def save_checkpoint(path, flat, opt, run, config, history):
 def load_checkpoint(path):
     """-> (params, opt, run, config, history). A config field the code does not know, or a
     parameter count that differs from init_params(config)'s, is an error naming it."""
-    with reading(path, "checkpoint") as path, onp.load(path, allow_pickle=False) as z:
+    with reading(path, "checkpoint") as path, onp.load(npz_file(path), allow_pickle=False) as z:
         fields, known = json_field(z, "config", path), {f.name for f in dataclasses.fields(Config)}
         for k in fields:
             expect(k in known, path, k, f"a Config field ({', '.join(sorted(known))})", "an unknown field")
@@ -1176,6 +1186,22 @@ def load_checkpoint(path):
         expect(onp.isfinite(z["params"]).all(), path, "params", "finite numbers", "NaN or inf")
         opt = {"m": z["adam_m"], "v": z["adam_v"], "step": int(z["step"])}
         return unflatten(z["params"]), opt, json_field(z, "run", path), config, json_field(z, "history", path)
+
+
+def npz_file(path):
+    """path if it starts as a zip archive other than PyTorch's; else a DataError saying what its first bytes show."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if head.startswith(b"PK\x03\x04"):
+        with zipfile.ZipFile(path) as z:                       # a broken one: BadZipFile (numpy's load leaks the file)
+            if not any(name.endswith("/data.pkl") for name in z.namelist()):          # torch.save's zip has one
+                return path
+    legacy = pickle.dumps(0x1950A86A20F9469CFC6C, protocol=2)[:-1]          # torch.save's legacy magic number
+    kinds = {b"PK": "a PyTorch checkpoint (a zip archive holding data.pkl)", b"\x89PNG": "a PNG image",
+             b"\x93NUMPY": "a .npy array", legacy: "a PyTorch checkpoint (its legacy format)", b"\x80": "a pickle"}
+    text = head and not head.translate(None, bytes(range(32, 256)) + b"\t\n\r")            # no control bytes
+    what = "text" if text else next((kind for start, kind in kinds.items() if head.startswith(start)), None)
+    raise DataError(f"{path}: not an rgl_min checkpoint (.npz, a zip archive)" + (f", but {what}" if what else ""))
 
 
 def json_field(z, name, path):
@@ -1202,6 +1228,10 @@ def start_run(out_dir, config, run, resume):
         params, opt, saved_run, saved, history = load_checkpoint(ckpt)
         diff = config_diff(dataclasses.replace(saved, steps=config.steps), config)
         expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
+        if saved.steps != config.steps:                       # --resume --steps N: the run goes on to N steps
+            expect(config.steps >= opt["step"], ckpt, "step", f"at most this run's steps = {config.steps} (--steps)",
+                   opt["step"])
+            print(f"{ckpt}: at step {opt['step']}; the run's total goes from {saved.steps} to {config.steps} steps")
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
         saved_run["category"] = saved_run.get("category") or run.get("category")   # written before it was stored
         expect(saved_run == run, ckpt, "run", json.dumps(run), json.dumps(saved_run))
@@ -2858,8 +2888,8 @@ def pyplot():
     return plt
 
 
-def save_figure(fig, path):
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90, bbox_inches="tight"))
+def save_figure(fig, path):                                    # in the format its suffix names (cmd_plot checks it)
+    atomic_write(path, lambda f: fig.savefig(f, format=pathlib.Path(path).suffix[1:], dpi=90, bbox_inches="tight"))
     pyplot().close(fig)
 
 
@@ -2898,8 +2928,9 @@ def plot_grid(path, rows, category=None, title=None):
 
 
 def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
-    """Panels per shape: input parts in their canonical frames on a grid (with steps: T(0)), prediction
-    (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all their points."""
+    """Panels per shape: input parts in their canonical frames on a grid (with steps: T(0)), one noise sample's
+    prediction and its PA (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all
+    their points; each row labelled by the shape's place in its split and its id (shape_label)."""
     batch, model = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype), model_of(config)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch, model)[0]
     poses = model.network(params, batch, config, z)
@@ -2907,7 +2938,7 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
     right = part_correct(poses[-1], target, batch["part_pcs"], batch["part_valids"]).sum(1)
     pa = part_accuracy(right, batch["part_valids"].sum(1))                             # Eq. 16 of what is drawn
     start = [("T(0) = identity", identity_pose(poses[0].shape[:2]))] if steps else []
-    shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("prediction", poses[-1])])
+    shown = start + ([(f"T({t + 1})", p) for t, p in enumerate(poses)] if steps else [("one sample", poses[-1])])
     rows = []
     for b, s in enumerate(drawn or shapes):
         P, pcs, ids = len(s["part_pcs"]), s["part_pcs"], s["part_ids"]
@@ -2918,8 +2949,15 @@ def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
                   + [(t, transform(p[b, :P], pcs), ids, truth) for t, p in shown[:-1]]
                   + [(f"{shown[-1][0]}: PA {pa[b]:.0%}", transform(shown[-1][1][b, :P], pcs), ids, truth)]
                   + [("ground truth", truth, ids)])
-        rows.append([(f"shape {s['shape_id']}: " * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
+        rows.append([(f"{shape_label(shapes[b])}\n" * (k == 0) + p[0],) + p[1:] for k, p in enumerate(panels)])
     return rows
+
+
+def shape_label(shape):
+    """A shape's place in its split's index and its id: "test shape 3 of 13 (id 28)" (load_split's; else "id 28")."""
+    if "index" not in shape:
+        return f"id {shape['shape_id']}"
+    return f"{shape['split']} shape {shape['index'][0] + 1} of {shape['index'][1]} (id {shape['shape_id']})"
 
 
 def plot_losses(path, history, config, title):
@@ -2927,8 +2965,8 @@ def plot_losses(path, history, config, title):
     fig, ax = pyplot().subplots(figsize=(6, 3.5))
     tr = onp.array(history["train"])
     ax.plot(tr[:, 0], tr[:, 1], lw=0.5, alpha=0.4, label="train (per step)")
-    k = max(1, len(tr) // 20)
-    ax.plot(tr[k - 1:, 0], onp.convolve(tr[:, 1], onp.ones(k) / k, "valid"), label=f"train (mean of {k})")
+    if (k := len(tr) // 20) > 1:
+        ax.plot(tr[k - 1:, 0], onp.convolve(tr[:, 1], onp.ones(k) / k, "valid"), label=f"train (mean of {k} steps)")
     if history["val"]:
         va = onp.array(history["val"])
         ax.plot(va[:, 0], va[:, 1], "o-", label="validation")
@@ -3082,8 +3120,9 @@ def plot_weights(path, params, shape, config, category, seed=0):
         ax.set_yticks(range(len(labels)), labels, fontsize=8)
         ax.set(xlabel="part j", ylabel="part i")
         flat = "\nflat: f_rel gives every pair the same weight" * bool(w.max() - w.min() < 1e-3)
-        ax.set_title(f"shape {shape['shape_id']}: w_ij at t = {t} (w(0) = 1)\n{w.min():.3f} to {w.max():.3f}{flat}")
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="n w_ij / sum_j w_ij (Eqs. 2-3; 1: uniform)")
+        ax.set_title(f"{shape_label(shape)}, t = {t} (at t = 0 every w_ij = 1)\n"
+                     f"relation weights w_ij (Eq. 3) from {w.min():.3f} to {w.max():.3f}{flat}")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="share of part i's attention, relative to uniform (1)")
     save_figure(fig, path)
 
 
@@ -3175,18 +3214,17 @@ def attention_line(name, att):
 
 def cmd_explain(args):
     if args.ckpt:
-        params, _, config = checkpoint(args)
-        expect_plain_model(config, args.ckpt, "explain walks its equations")
+        params, _, config = checkpoint(args, "explain walks its equations")
         who = f"trained weights from {args.ckpt}"
     else:
         config = Config.tiny()
         params = init_params(config, args.seed)
         who = f"UNTRAINED weights init_params(Config.tiny(), seed {args.seed}), pass --ckpt for trained ones"
-    shape, split, _ = chosen_shape(args, config)
-    sid, n, c = shape["shape_id"], len(shape["part_ids"]), config
+    shape, _ = chosen_shape(args, config)
+    n, c = len(shape["part_ids"]), config
     batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
     zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
-    print("\n".join([f"explain: {args.category} shape {sid} ({split} split), {n} parts; {who}",
+    print("\n".join([f"explain: {args.category} {shape_label(shape)}, {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
                      f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), "
                      "as the paper's t"]
@@ -3195,7 +3233,8 @@ def cmd_explain(args):
 
 def run_config(args, saved=None):
     """Config.tiny(), or the checkpoint's config `saved` (--resume), or the paper's Config, with the command line's
-    overrides (the parser stores the Table 3 switches under their Config fields' names, Table 2's as variants)."""
+    overrides (the parser stores SWITCHES under their Config fields' names, Table 2's as variants); a config it
+    refuses is an error naming the flags that set the fields its message names."""
     base = Config.tiny() if args.tiny else saved or Config()
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
     changes = {k: v for k, v in given.items() if v is not None}
@@ -3209,7 +3248,8 @@ def run_config(args, saved=None):
         check_config(config)
         return config
     except ValueError as err:                                  # e.g. --noise-dim wider than hidden_dim
-        raise DataError(f"command line: {err}") from None
+        flags = [FLAG_OF.get(k, "--" + k.replace("_", "-")) for k in changes if k in str(err)] or ["command line"]
+        raise DataError(f"{', '.join(flags)}: {err}") from None
 
 
 def load_splits(args, config, splits):
@@ -3223,21 +3263,18 @@ def load_splits(args, config, splits):
 
 def compare(params, train_shapes, test_shapes, config, seed, samples=10):
     """The trained network beside the untrained one and the mean-pose predictor."""
-    mean_pose = lambda batch: mean_pose_baseline(train_shapes, batch)
     name, model = model_name(config), model_of(config)
-    return [(f"{name} (trained)", evaluate(params, test_shapes, config, samples, seed=seed, model=model)),
-            (f"{name} (untrained)", evaluate(init_params(config, seed), test_shapes, config, samples, seed=seed,
-                                             model=model)),
-            ("mean pose per position", evaluate(None, test_shapes, config, predict=mean_pose))]
+    score = lambda params, **kw: evaluate(params, test_shapes, config, samples, seed=seed, model=model, **kw)
+    return [(f"{name} (trained)", score(params)), (f"{name} (untrained)", score(init_params(config, seed))),
+            ("mean pose per position", score(None, predict=lambda batch: mean_pose_baseline(train_shapes, batch)))]
 
 
 def size_and_time(config, shapes, seed):
     """Print the config's size and how long its training will take here: one forward + backward of the
     largest shape with one noise sample, timed, x B x N samples estimates a step. -> seconds per step."""
-    params, B = init_params(config, seed), min(config.batch_size, len(shapes))
+    params, B, model = init_params(config, seed), min(config.batch_size, len(shapes)), model_of(config)
     batch = make_batch([max(shapes, key=lambda s: len(s["part_pcs"]))], max_parts=config.max_parts, dtype=config.dtype)
     t0 = time.perf_counter()
-    model = model_of(config)
     value_and_grad(mon_loss)(params, batch, config, sample_noise(onp.random.default_rng(seed), config, 1, batch, model),
                              model=model)
     step = (time.perf_counter() - t0) * B * config.mon
@@ -3249,20 +3286,39 @@ def size_and_time(config, shapes, seed):
     return step
 
 
-def resumed(args, out):
-    """--resume: the config in out/checkpoint.npz, and its run's seed, order and category where no flag gives
-    them; a flag given that disagrees with the checkpoint is then refused by start_run, by name."""
-    _, _, run, config, _ = load_checkpoint(out / "checkpoint.npz")
-    vars(args).update({k: run.get(k) or v for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})  # or: older
-    return config
+def run_folder(args):
+    """train's default --out: runs/<category>[_tiny], then each setting given but --steps (which --resume may
+    extend) by its flag and value, so that two commands that train differently write two runs:
+    runs/chair_tiny_recipe-release, runs/chair_tiny_no-graph_seed-1."""
+    words = [(args.category or RUN_DEFAULTS["category"]).lower()] + ["tiny"] * args.tiny
+    for k, v in vars(args).items():
+        if v is not None and k not in NOT_NAMED and v != RUN_DEFAULTS.get(k):
+            words += ([x.replace("_", "-") for x in v] if k == "variants" else [FLAG_OF[k][2:]] if k in FLAG_OF
+                      else [k.replace("_", "-") + f"-{v}" * (v is not True)])
+    return pathlib.Path("runs", "_".join(words))
 
 
 def cmd_train(args):
-    out = pathlib.Path(args.out or f"runs/{(args.category or RUN_DEFAULTS['category']).lower()}{'_tiny' * args.tiny}")
-    config, t0 = run_config(args, resumed(args, out) if args.resume else None), time.time()
+    out = pathlib.Path(args.out or run_folder(args))
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out}: a file, expected a folder")
+    if not (args.tiny or args.resume or args.paper_size_on_sample) and pathlib.Path(args.data_dir).resolve() == (
+            DATA_SAMPLE):
+        raise DataError(f"--data-dir {args.data_dir}: data_sample/ is for --tiny; the paper-size network trains on "
+                        "the prepared PartNet data (--data-dir /path/to/partnet_prepared, README) or, insisting, here "
+                        "with --paper-size-on-sample")
+    saved = None
+    if args.resume:                                            # its config, and its seed, order and category where
+        _, _, run, saved, _ = load_checkpoint(out / "checkpoint.npz")            # no flag gives them (start_run
+        vars(args).update({k: run.get(k) or v for k, v in RUN_DEFAULTS.items() if getattr(args, k) is None})  # checks)
+    config, t0 = run_config(args, saved), time.time()
     if (out / "checkpoint.npz").exists() and not (args.resume or args.overwrite):
-        raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
+        raise DataError(f"--out {out}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it, "
+                        "--out another folder keeps it")
+    pyplot()                                                   # a missing matplotlib said now, not after training
     train_s, val_s, test_s = load_splits(args, config, ("train", "val", "test"))
+    if config.batch_size > len(train_s):
+        print(f"note: --batch-size {config.batch_size}, {len(train_s)} training shapes: each step takes all of them")
     seconds = 0.0 if args.tiny else size_and_time(config, train_s, args.seed)
     params, history = run_training(config, train_s, val_s, out, args.seed, args.order, args.resume,
                                    log_every=max(1, min(10, int(10 / max(seconds, 1e-3)))),
@@ -3276,8 +3332,8 @@ def cmd_train(args):
     r = evaluate(params, test_s, config, 10, RELEASE_PROTOCOL, seed=args.seed, batch_size=min(4, len(test_s)),
                  model=model_of(config))
     release = r["best"]
-    print(f"\nThe trained network under the release's test protocol (pooled PA, mirrored contact "
-          f"points; {scored(r)}): SCD {release['SCD']:.4f}  PA {release['PA']:.1f}%  CA {release['CA']:.1f}%")
+    print(f"\nThe trained network under the release's test protocol (mirrored contact points; {scored(r)}): "
+          f"SCD {release['SCD']:.4f}  PA pooled {release['PA']:.1f}%  CA pooled {release['CA']:.1f}%")
     weights = {n: relation_attention(p, test_s, config, args.category, args.seed) for n, p in   # Eq. 3's w_ij
                (("trained", params), ("untrained", init_params(config, args.seed))) if is_paper_model(config)}
     for n, att in weights.items():
@@ -3288,7 +3344,8 @@ def cmd_train(args):
     plot_losses(out / "loss.png", history, config, title)
     drawn = [load_shape(args.data_dir, s["shape_id"])[0] for s in test_s[:4]]
     plot_grid(out / "assembly.png", assembly_rows(params, test_s[:4], config, args.seed, drawn=drawn), args.category,
-              f"{title}: test PA {rows[0][1]['best']['PA']:.1f}% (Eq. 16, best of 10 samples); drawn: one sample")
+              f"{title}: test PA {rows[0][1]['best']['PA']:.1f}% over {len(test_s)} shapes (Eq. 16, each shape's "
+              f"best of 10 samples)\nbelow: {len(drawn)} of them, one sample each, with its own PA")
     print(f"wrote {out}/: config.json checkpoint.npz metrics.json loss.png assembly.png")
     if warning := divergence(history, rows[0][1]["best"]["PA"]):
         print(warning, file=sys.stderr)
@@ -3321,9 +3378,10 @@ def scored(r):
         " (drop_last, as the release)" if r["protocol"] == "release" else "")
 
 
-def checkpoint(args):
+def checkpoint(args, plain=""):
     """--ckpt's (params, Adam state, config). --category, if not given, is the one it was trained on; given, it must
-    be that one unless --category-mismatch-ok. A checkpoint that does not record it (older) is not checked."""
+    be that one unless --category-mismatch-ok. A checkpoint that does not record it (older) is not checked. With
+    `plain` (why), its model must be RGL-NET as in the paper: no baseline, variant or recipe."""
     params, opt, run, config, _ = load_checkpoint(args.ckpt)
     trained = run.get("category")
     args.category = args.category or trained or RUN_DEFAULTS["category"]
@@ -3331,42 +3389,42 @@ def checkpoint(args):
         print(f"note: {args.ckpt} records no category; --category {args.category} is not checked", file=sys.stderr)
     expect(trained in (None, args.category) or args.category_mismatch_ok, args.ckpt, "run",
            f"a model of --category {args.category} (--category-mismatch-ok: use it anyway)", f"one of {trained}")
-    return params, opt, config
-
-
-def expect_plain_model(config, ckpt, why):
-    """A DataError unless the checkpoint's model is RGL-NET as in the paper (no baseline, variant or recipe)."""
-    expect(is_paper_model(config), ckpt, "config", f"RGL-NET as in the paper ({why})",
+    expect(not plain or is_paper_model(config), args.ckpt, "config", f"RGL-NET as in the paper ({plain})",
            f"model {config.model}, a variant")
+    return params, opt, config
 
 
 def chosen_shape(args, config):
     """--shape (default: the first test shape) of --category in --data-dir, checked against config; ->
-    (shape with config.n_points points per part, subsampled as in training, its split, shape with all points)."""
-    ids = {s: read_npy(index_path(args.data_dir, args.category, s)) for s in ("train", "val", "test")}
+    (shape with config.n_points points per part, subsampled as in training, shape with all points); their "index"
+    and "split" as load_split's (shape_label)."""
+    ids = {s: list(read_npy(index_path(args.data_dir, args.category, s))) for s in ("train", "val", "test")}
     sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
     split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
     expect(split, "--shape", "shape id", f"one of the {len(every)} {args.category} shape ids in {args.data_dir} "
            f"({every.min()} to {every.max()})", sid)
-    shape, _ = load_shape(args.data_dir, sid)
+    shape = dict(load_shape(args.data_dir, sid)[0], index=(ids[split[0]].index(sid), len(ids[split[0]]), []),
+                 split=split[0])
     n = len(shape["part_ids"])
     expect(n <= config.max_parts, f"--shape {sid}", "part_pcs", f"at most max_parts = {config.max_parts} parts", n)
     pcs = subsample_points(shape["part_pcs"], config.n_points, args.seed + sid, f"--shape {sid}")   # as in training
-    return dict(shape, part_pcs=pcs), split[0], shape
+    return dict(shape, part_pcs=pcs), shape
 
 
 def cmd_plot(args):
-    params, opt, config = checkpoint(args)
-    if args.weights:
-        expect_plain_model(config, args.ckpt, "--weights walks its equations")
-    shape, split, drawn = chosen_shape(args, config)
-    out = args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_{args.shape}.png")
+    params, opt, config = checkpoint(args, "--weights walks its equations" * args.weights)
+    out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name(f"{'weights' if args.weights else 'progress'}_"
+                                                                     f"{args.shape}.png"))
+    formats = set(pyplot().matplotlib.backend_bases.FigureCanvasBase.get_supported_filetypes()) - {"pgf"}  # LaTeX
+    if out.suffix[1:].lower() not in formats:                 # savefig writes the format the suffix names
+        raise DataError(f"--out {out}: expected a suffix among .{', .'.join(sorted(formats))}, found {out.suffix!r}")
+    shape, drawn = chosen_shape(args, config)
     if args.weights:
         plot_weights(out, params, shape, config, args.category, args.seed)
     else:
         plot_grid(out, assembly_rows(params, [shape], config, args.seed, True, [drawn]), args.category,
-                  f"{model_name(config)} after {opt['step']} training steps, {args.category} ({split} split)")
-    print(f"wrote {out}")
+                  f"{model_name(config)} after {opt['step']} training steps, {args.category}: one noise sample")
+    print(f"wrote {out}: {args.category} {shape_label(shape)}")
 
 
 def cmd_make_data(args):
@@ -3389,20 +3447,21 @@ def cmd_export(args):
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
     if args.ckpt:
         params, _, config = checkpoint(args)
-    shape, _, drawn = chosen_shape(args, config)
+    shape, drawn = chosen_shape(args, config)
     panels = assembly_rows(params, [shape], config, args.seed, drawn=[drawn])[0] if args.ckpt else None
     parts = panels[1][1] if args.ckpt else transform(drawn["part_poses"], drawn["part_pcs"])   # [P, N, 3]
-    tab10 = "1f77b4 ff7f0e 2ca02c d62728 9467bd 8c564b e377c2 7f7f7f bcbd22 17becf"    # matplotlib's C0-C9
-    colours = [bytes.fromhex(c) for c in tab10.split()]
+    colours = [[round(255 * c) for c in pyplot().matplotlib.colors.to_rgb(f"C{k}")] for k in range(10)]
     rows = [f"{x:.6f} {y:.6f} {z:.6f} {r} {g} {b}" for k, pts in enumerate(parts)
             for r, g, b in [colours[k % 10]] for x, y, z in pts]
     header = (["ply", "format ascii 1.0", f"element vertex {len(rows)}"] + [f"property float {a}" for a in "xyz"]
               + [f"property uchar {c}" for c in ("red", "green", "blue")] + ["end_header"])
     out = pathlib.Path(args.out or (pathlib.Path(args.ckpt).with_name(f"prediction_{args.shape}.ply") if args.ckpt
                                     else f"runs/shape_{args.shape}.ply"))
-    out.parent.mkdir(parents=True, exist_ok=True)
+    if not args.out:
+        out.parent.mkdir(exist_ok=True)                        # runs/ (or the checkpoint's folder); an --out's: refused
     atomic_write(out, lambda f: f.write("\n".join(header + rows + [""]).encode()))
-    print(f"wrote {out}: {len(parts)} parts placed by {'the prediction of ' + args.ckpt if args.ckpt else 'the truth'}")
+    print(f"wrote {out}: {args.category} {shape_label(shape)}, {len(parts)} parts placed by "
+          f"{'the prediction of ' + args.ckpt if args.ckpt else 'the truth'}")
 
 
 def cmd_bench(args):
@@ -3421,13 +3480,16 @@ def cmd_experiments(args):
     print(f"wrote {path}")
 
 
-def at_least(low):
-    """An argparse type: an integer >= low (else argparse's one-line error naming the flag)."""
-    def integer(text):
-        if not (text.lstrip("-").isdigit() and int(text) >= low):
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, found {text!r}")
-        return int(text)
-    return integer
+def at_least(low, kind=int, above=False):
+    """An argparse type: an integer (kind float: a finite number) >= low (above: > low); else argparse's one-line
+    error naming the flag."""
+    def number(text):
+        with contextlib.suppress(ValueError):
+            if math.isfinite(value := kind(text)) and (value > low if above else value >= low):
+                return value
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} "
+                                         f"{'>' if above else '>='} {low}, found {text!r}")
+    return number
 
 
 def category_counts(text):
@@ -3437,6 +3499,18 @@ def category_counts(text):
         raise argparse.ArgumentTypeError(f"expected Category=count,... (categories {', '.join(MAKERS)}, "
                                          f"counts >= 3 for a train, val and test shape), found {text!r}")
     return {k: int(n) for k, _, n in pairs}
+
+
+SWITCHES = {  # train's flags that set a Config field to a value: flag -> (field, value, help)
+    "--decoupled-decay": ("decoupled_decay", True, "weight decay as AdamW's, outside Adam (default: L2)"),
+    "--no-trans-loss": ("w_trans", 0.0, "Table 3: without the translation loss L_t"),
+    "--no-rot-loss": ("w_rot", 0.0, "Table 3: without the rotation loss L_r"),
+    "--no-shape-loss": ("w_shape", 0.0, "Table 3: without the shape loss L_s")}
+FLAG_OF = {"release": "--recipe", "variant": "--directions or a Table 2 flag",  # Config field -> the train flag,
+           **{field: flag for flag, (field, _, _) in SWITCHES.items() if field.startswith("w_")}}  # not --<field>
+NOT_NAMED = ("command", "data_dir", "category", "skip_bad", "tiny", "steps", "out", "resume", "overwrite",
+             "save_every", "paper_size_on_sample")          # train's flags that run_folder leaves out
+RENAMED = {"--no-lt": "--no-trans-loss", "--no-lr": "--no-rot-loss", "--no-ls": "--no-shape-loss"}   # old -> new
 
 
 def parser():
@@ -3452,7 +3526,11 @@ def parser():
     t.add_argument("--steps", type=at_least(1), help="training steps (tiny default %d)" % Config.tiny().steps)
     t.add_argument("--batch-size", type=at_least(1), help="shapes per step")
     t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
-    t.add_argument("--weight-decay", type=float, help="weight decay (default 1e-5, as released; 0 = none)")
+    t.add_argument("--weight-decay", type=at_least(0, float), help="weight decay (default 1e-5, as released; 0 = none)")
+    t.add_argument("--lr", type=at_least(0, float, True), help="learning rate (default 1e-3, as released; tiny 6e-3)")
+    t.add_argument("--lr-decay", type=at_least(0, float, True), help="the learning rate's factor every --decay-every "
+                   "steps (the release's lr_decay_by; default 0.9, tiny 0.5)")
+    t.add_argument("--decay-every", type=at_least(1), help="release: lr_decay_every (default 5000, tiny 200)")
     t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")
     t.add_argument("--order", choices=ORDERS, help="part order the GRU walks (default stored)")
     t.add_argument("--model", choices=("rgl", "dgl", "global", "lstm"), help="RGL-NET or a Table 1 baseline")
@@ -3461,15 +3539,14 @@ def parser():
     for switch in ("hidden_from_previous", "noise_in_decoder", "no_graph", "sequential_first", "no_attention"):
         t.add_argument("--" + switch.replace("_", "-"), dest="variants", action="append_const", const=switch,
                        help=("Table 2: " if switch != "no_attention" else "") + VARIANTS[switch])
-    for flag, field, value, text in [
-            ("--decoupled-decay", "decoupled_decay", True, "weight decay as AdamW's, outside Adam (default: L2)"),
-            ("--no-lt", "w_trans", 0.0, "Table 3: without the translation loss L_t"),
-            ("--no-lr", "w_rot", 0.0, "Table 3: without the rotation loss L_r"),
-            ("--no-ls", "w_shape", 0.0, "Table 3: without the shape loss L_s")]:
+    for flag, (field, value, text) in SWITCHES.items():
         t.add_argument(flag, dest=field, action="store_const", const=value, help=text)   # a Config field's value
     t.add_argument("--recipe", choices=("paper", "release"),
                    help="paper: the paper's reading; release: the RGL-NET release's, switch by switch (README)")
-    t.add_argument("--out", help="run directory (default runs/<category>[_tiny])")
+    t.add_argument("--out", help="run folder (default runs/<category>[_tiny], then the other flags given but "
+                   "--steps: runs/chair_tiny_recipe-release)")
+    t.add_argument("--paper-size-on-sample", action="store_true", help="train the paper-size network (no --tiny) "
+                   "on data_sample/ anyway (else refused: data_sample/ is for --tiny)")
     again = t.add_mutually_exclusive_group()
     again.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.npz, with its settings")
     again.add_argument("--overwrite", action="store_true", help="replace the run in <out> (else refused)")
@@ -3525,11 +3602,13 @@ RUN_DEFAULTS = {"seed": 0, "order": "stored", "category": "Chair"}   # or the ch
 
 
 def main(argv=None):
-    args = parser().parse_args(argv)
+    p, argv = parser(), sys.argv[1:] if argv is None else argv
+    if old := next((a for a in argv if a in RENAMED), None):
+        p.error(f"{old} is now {RENAMED[old]} ({SWITCHES[RENAMED[old]][2]})")
+    args = p.parse_args(argv)
     later = RUN_DEFAULTS if getattr(args, "resume", False) else ["category"] * bool(getattr(args, "ckpt", None))
     vars(args).update({k: v for k, v in RUN_DEFAULTS.items() if getattr(args, k, v) is None and k not in later})
-    run = {"train": cmd_train, "eval": cmd_eval, "plot": cmd_plot, "explain": cmd_explain, "make-data": cmd_make_data,
-           "export": cmd_export, "experiments": cmd_experiments, "bench": cmd_bench}[args.command]
+    run = globals()["cmd_" + args.command.replace("-", "_")]     # cmd_train, cmd_eval ...
     try:
         with on_stop_signals(signal.default_int_handler):      # SIGTERM is Ctrl-C
             if STOPPED:                                        # one came while the modules loaded
@@ -3541,6 +3620,9 @@ def main(argv=None):
         return 2
     except OSError as err:                                     # a folder that cannot be made ...
         print(f"error: {err.filename}: {err.strerror}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as err:                         # matplotlib: imported when a figure is made
+        print(MISSING.format(err.name), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: no file is left half-written; train --resume continues a run", file=sys.stderr)

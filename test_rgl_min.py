@@ -20,6 +20,7 @@ import io
 import pathlib
 import pickle
 import re
+import shlex
 
 import rgl_min as R      # first: it sets one BLAS thread before numpy loads (unless the environment sets one)
 
@@ -1442,7 +1443,9 @@ def test_command_line_train_eval_plot_export(data_dir, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| best of 2 |" in printed and "2 of 2 shapes scored in batches of 2 (drop_last" in printed
     assert json.loads((out / "eval_Chair_test_release.json").read_text())["protocol"] == "release"
-    assert R.main(["plot", "--ckpt", ckpt, "--shape", "0", "--out", str(tmp_path / "p.png")] + common) == 0
+    for image, start in (("p.png", b"\x89PNG"), ("p.jpg", b"\xff\xd8\xff")):        # the format the suffix names
+        assert R.main(["plot", "--ckpt", ckpt, "--shape", "0", "--out", str(tmp_path / image)] + common) == 0
+        assert (tmp_path / image).read_bytes().startswith(start)
     assert R.main(["export", "--shape", "0", "--out", str(tmp_path / "s.ply")] + common) == 0
     assert (tmp_path / "s.ply").read_text().startswith("ply\nformat ascii 1.0")
     assert R.main(["eval", "--ckpt", ckpt, "--split", "nope"] + common) == 2
@@ -1459,15 +1462,25 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
     printed = capsys.readouterr().out
     pa = json.loads((out / "metrics.json").read_text())["results"]["B-DGL (trained)"]["best"]["PA"]
     assert "| model | SCD (shape Chamfer distance) |" in printed and "| B-DGL (untrained) |" in printed
-    assert figs["assembly.png"]._suptitle.get_text() == (f"B-DGL after 3 training steps, Chair: test PA {pa:.1f}% "
-                                                         "(Eq. 16, best of 10 samples); drawn: one sample")
-    assert re.fullmatch(r"prediction: PA \d+%", figs["assembly.png"].axes[1].get_title())
+    test = R.load_split(data_dir, "Chair", "test")
+    assert figs["assembly.png"]._suptitle.get_text() == (
+        f"B-DGL after 3 training steps, Chair: test PA {pa:.1f}% over {len(test)} shapes (Eq. 16, each shape's best "
+        f"of 10 samples)\nbelow: {len(test)} of them, one sample each, with its own PA")        # what is drawn, scored
+    first = [ax.get_title() for ax in figs["assembly.png"].axes[::3]]         # each row: input, one sample, truth
+    assert first == [f"test shape {k + 1} of {len(test)} (id {s['shape_id']})\ninput parts" for k, s in enumerate(test)]
+    assert re.fullmatch(r"one sample: PA \d+%", figs["assembly.png"].axes[1].get_title())
     assert figs["loss.png"].axes[0].get_ylabel() == "loss of one noise sample (N = 1)"
-    R.plot_losses(tmp_path / "l.png", {"train": [[1, 2.0], [2, 1.0]], "val": []}, MICRO_TRAIN, "t")
+    assert figs["loss.png"].axes[0].get_legend_handles_labels()[1] == ["train (per step)", "validation"]   # no mean of 1
+    losses = {"train": [[k, 1.0 / k] for k in range(1, 41)], "val": []}
+    R.plot_losses(tmp_path / "l.png", losses, MICRO_TRAIN, "t")
     assert figs["l.png"].axes[0].get_ylabel() == "min-of-N loss (Eq. 11), N = 2"
-    sid = micro_data[0]["shape_id"]
+    assert figs["l.png"].axes[0].get_legend_handles_labels()[1] == ["train (per step)", "train (mean of 2 steps)"]
+    train_ids, sid = list(onp.load(data_dir / "Chair.train.npy")), micro_data[1]["shape_id"]
     assert R.main(["plot", "--ckpt", str(out / "checkpoint.npz"), "--shape", str(sid)] + common) == 0
-    assert figs[f"progress_{sid}.png"]._suptitle.get_text() == "B-DGL after 3 training steps, Chair (train split)"
+    label = f"train shape {train_ids.index(sid) + 1} of {len(train_ids)} (id {sid})"
+    assert capsys.readouterr().out.endswith(f"progress_{sid}.png: Chair {label}\n")
+    assert figs[f"progress_{sid}.png"]._suptitle.get_text() == "B-DGL after 3 training steps, Chair: one noise sample"
+    assert figs[f"progress_{sid}.png"].axes[0].get_title() == f"{label}\nT(0) = identity"
     assert re.fullmatch(r"T\(5\): PA \d+%", figs[f"progress_{sid}.png"].axes[5].get_title())
     params = R.init_params(MICRO_TRAIN)
     for flat, scale in ((False, 10.0), (True, 0.0)):          # 0: f_rel's output layer gives sigmoid(b) to all
@@ -1476,7 +1489,9 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
         R.plot_weights(tmp_path / "w.png", params, micro_data[0], MICRO_TRAIN, "Chair")
         titles = [ax.get_title() for ax in figs["w.png"].axes[:2]]
         assert all(t.endswith("\nflat: f_rel gives every pair the same weight") == flat for t in titles), titles
-        assert figs["w.png"].axes[-1].get_ylabel() == "n w_ij / sum_j w_ij (Eqs. 2-3; 1: uniform)"   # colour bar
+        assert titles[0].startswith(f"train shape 1 of 7 (id {micro_data[0]['shape_id']}), t = 1 (at t = 0 every "
+                                    "w_ij = 1)\nrelation weights w_ij (Eq. 3) from ")
+        assert figs["w.png"].axes[-1].get_ylabel() == "share of part i's attention, relative to uniform (1)"  # colour bar
         shown = [onp.asarray(ax.get_images()[0].get_array()) for ax in figs["w.png"].axes[:2]]
         n = len(micro_data[0]["part_ids"])
         assert all(a.shape == (n, n) and onp.allclose(a.mean(-1), 1) for a in shown)      # each row as Eq. 2 weighs it
@@ -1498,6 +1513,64 @@ def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys
     assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
                    "--out", str(tmp_path / "v.png")]) == 0                   # a variant's progress is drawn
     assert (tmp_path / "v.png").read_bytes()[:4] == b"\x89PNG"
+
+
+README_SKIPS = {"pip install": "installs the packages, which this interpreter has", "python -m pytest": "these tests",
+                "/path/to/": "needs the prepared PartNet data"}
+SHORTER = {"train": ["--steps", "2"], "make-data": ["--counts", "Chair=3"],   # appended to the README's flags, and
+           "experiments": ["--seeds", "1", "--steps", "1", "--workers", "1"]}   # --data-dir: one train shape each
+
+
+def test_the_readme_commands_run_in_order(tmp_path, monkeypatch, capsys):
+    """Every command of the README's bash blocks, in the README's order, in a fresh folder (runs/ made there),
+    shortened where a flag allows (SHORTER); those README_SKIPS names are skipped, for the reason it gives."""
+    data_dir = tmp_path / "data"
+    R.write_dataset(data_dir, seed=0, counts={"Chair": 3, "Table": 3, "Lamp": 3})    # 1 train, val, test shape each
+    monkeypatch.chdir(tmp_path)
+    blocks = re.findall(r"^```bash\n(.*?)^```", (HERE / "README.md").read_text(), re.M | re.S)
+    lines = [line.split("#")[0].strip() for block in blocks for line in block.splitlines() if line.split("#")[0].strip()]
+    ran = []
+    for line in lines:
+        if any(k in line for k in README_SKIPS):
+            continue
+        assert line.startswith("python rgl_min.py "), line
+        argv = shlex.split(line)[2:]
+        argv += SHORTER.get(argv[0], []) + ["--data-dir", str(data_dir)] * (argv[0] in ("train", "experiments"))
+        try:
+            code = R.main(argv)
+        except SystemExit as stop:                            # --help
+            code = stop.code
+        err = capsys.readouterr().err
+        assert code == 0 and "Traceback" not in err, (line, err)
+        ran.append(argv[0])
+    assert {"train", "explain", "eval", "plot", "make-data", "export", "experiments"} <= set(ran) and len(ran) >= 12
+    assert all((tmp_path / "runs" / run / "checkpoint.npz").is_file() for run in ("chair_tiny", "chair_tiny_recipe-release"))
+
+
+def test_each_run_has_its_own_default_folder(tmp_path, monkeypatch):
+    folder = lambda argv: R.run_folder(R.parser().parse_args(["train"] + argv))
+    assert folder(["--tiny"]) == pathlib.Path("runs/chair_tiny") and folder([]) == pathlib.Path("runs/chair")
+    assert folder(["--tiny", "--recipe", "release", "--steps", "5", "--out", "x"]) == pathlib.Path(
+        "runs/chair_tiny_recipe-release")                   # --out given: not used; --steps: never named
+    assert folder(["--tiny", "--category", "Lamp", "--no-graph", "--lr", "0.01", "--no-rot-loss", "--seed", "0",
+                   "--lr-decay", "0.5", "--decoupled-decay", "--directions", "forward", "--seed", "2"]) == pathlib.Path(
+        "runs/lamp_tiny_seed-2_lr-0.01_lr-decay-0.5_directions-forward_no-graph_decoupled-decay_no-rot-loss")
+
+
+def test_the_paper_size_network_on_the_sample_data_is_refused_unless_insisted(tmp_path, monkeypatch, capsys):
+    code, err = cli(["train", "--out", tmp_path / "run"], capsys)
+    assert code == 2 and err == (f"error: --data-dir {R.DATA_SAMPLE}: data_sample/ is for --tiny; the paper-size network "
+                                 "trains on the prepared PartNet data (--data-dir /path/to/partnet_prepared, README) "
+                                 "or, insisting, here with --paper-size-on-sample")
+    assert not (tmp_path / "run").exists()
+    fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))   # Config() is MICRO_TRAIN
+              for f in dataclasses.fields(R.Config)]
+    monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
+    def load_splits(args, config, splits):                   # past the refusal: the data would load now
+        raise R.DataError(f"loading {args.data_dir}")
+    monkeypatch.setattr(R, "load_splits", load_splits)
+    assert cli(["train", "--paper-size-on-sample", "--out", tmp_path / "run"], capsys) == (
+        2, f"error: loading {R.DATA_SAMPLE}")
 
 
 def test_part_sym_flags_mirror_planes_of_the_canonical_frame():
@@ -1587,10 +1660,24 @@ def cli(argv, capsys):
 def test_a_folder_holding_a_run_is_refused_and_a_refused_resume_writes_nothing(micro_run, data_dir, capsys):
     before = {f.name: f.read_bytes() for f in micro_run.iterdir()}
     assert cli(["train", "--tiny", "--out", micro_run, "--data-dir", data_dir], capsys) == (
-        2, f"error: --out {micro_run}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it")
+        2, f"error: --out {micro_run}: holds a run (checkpoint.npz); --resume continues it, --overwrite replaces it, "
+           "--out another folder keeps it")
     code, err = cli(["train", "--tiny", "--resume", "--out", micro_run, "--data-dir", data_dir], capsys)
     assert code == 2 and "checkpoint.npz: field 'config': expected the same config as this run" in err
     assert {f.name: f.read_bytes() for f in micro_run.iterdir()} == before
+
+
+def test_a_missing_package_is_one_line_naming_the_install_command(tmp_path):
+    """Run as a script without numpy (autograd, scipy: the same imports), or without matplotlib (imported for the
+    figures, before training starts): one line naming the package and `pip install -r requirements.txt`, exit 2;
+    `import rgl_min` still raises ModuleNotFoundError, for a program to handle."""
+    for package, argv in (("numpy", ["train", "--tiny"]), ("matplotlib", ["train", "--tiny", "--out", str(tmp_path)])):
+        run = python(f"import sys, runpy; sys.modules[{package!r}] = None; sys.argv = ['rgl_min.py'] + {argv!r}; "
+                     "runpy.run_path('rgl_min.py', run_name='__main__')")
+        assert (run.returncode, run.stdout, run.stderr) == (2, "", R.MISSING.format(package) + "\n")
+        assert "pip install -r requirements.txt" in R.MISSING and not list(tmp_path.iterdir())
+    run = python("import sys; sys.modules['scipy'] = None; import rgl_min")
+    assert run.returncode == 1 and run.stderr.splitlines()[-1].startswith("ModuleNotFoundError")
 
 
 def test_a_signal_while_a_checkpoint_is_written_waits_for_the_write(data_dir, tmp_path):
@@ -1768,11 +1855,21 @@ def bad_checkpoints(good, tmp_path):
     write = lambda name, **change: onp.savez(tmp_path / name, **{**arrays, **change}) or tmp_path / name
     (tmp_path / "random.npz").write_bytes(onp.random.default_rng(0).bytes(5000))
     (tmp_path / "truncated.npz").write_bytes(good.read_bytes()[:3000])
+    (tmp_path / "README.md").write_text("# rgl_min\n\nA minimal ...\n")
+    (tmp_path / "a.png").write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(100))
+    onp.save(tmp_path / "a.npy", arrays["params"])
+    (tmp_path / "legacy.pt").write_bytes(pickle.dumps(0x1950a86a20f9469cfc6c, protocol=2) + bytes(50))  # torch's magic
+    with R.zipfile.ZipFile(tmp_path / "model.pt", "w") as z:                  # torch.save's zip: <name>/data.pkl first
+        z.writestr("model/data.pkl", pickle.dumps({}))
+    not_npz = lambda name, what: (tmp_path / name, f"{name}: not an rgl_min checkpoint (.npz, a zip archive){what}")
     return {"missing": (tmp_path / "none.npz", "none.npz: file not found"),
             "folder": (tmp_path, f"{tmp_path}: expected a file, found a directory"),
             "truncated": (tmp_path / "truncated.npz", "truncated.npz: not a readable checkpoint (BadZipFile"),
-            "random": (tmp_path / "random.npz",
-                       "random.npz: not a readable checkpoint (ValueError: This file contains pickled (object) data)"),
+            "random": not_npz("random.npz", ""), "text": not_npz("README.md", ", but text"),
+            "PNG": not_npz("a.png", ", but a PNG image"),
+            "npy": not_npz("a.npy", ", but a .npy array"),
+            "torch zip": not_npz("model.pt", ", but a PyTorch checkpoint (a zip archive holding data.pkl)"),
+            "torch legacy": not_npz("legacy.pt", ", but a PyTorch checkpoint (its legacy format)"),
             "object array": (write("object.npz", params=onp.array([{}], dtype=object)),
                              "object.npz: not a readable checkpoint (ValueError: Object arrays cannot be loaded"),
             "not JSON": (write("json.npz", config=onp.array("{nope")),
@@ -1788,8 +1885,9 @@ def bad_checkpoints(good, tmp_path):
                                "unknown.npz: field 'colour': expected a Config field")}
 
 
-@pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "object array", "not JSON",
-                                  "history not JSON", "NaN", "inf", "unknown config"])
+@pytest.mark.parametrize("case", ["missing", "folder", "truncated", "random", "text", "PNG", "npy", "torch zip",
+                                  "torch legacy", "object array", "not JSON", "history not JSON", "NaN", "inf",
+                                  "unknown config"])
 def test_bad_checkpoints_are_one_line_errors(micro_run, tmp_path, capsys, case):
     path, message = bad_checkpoints(micro_run / "checkpoint.npz", tmp_path)[case]
     code, err = cli(["eval", "--ckpt", path], capsys)
@@ -1822,10 +1920,16 @@ def test_resume_takes_the_runs_settings_from_its_checkpoint(data_dir, tmp_path, 
               for f in dataclasses.fields(R.Config)]
     monkeypatch.setattr(R, "Config", dataclasses.make_dataclass("Config", fields, bases=(R.Config,), frozen=True))
     common = ["--data-dir", str(data_dir), "--out", str(tmp_path)]
-    assert R.main(["train", "--steps", "2", "--mon", "1", "--seed", "3", "--order", "random"] + common) == 0
+    assert R.main(["train", "--steps", "2", "--mon", "1", "--seed", "3", "--order", "random", "--batch-size", "50"]
+                  + common) == 0
+    assert "note: --batch-size 50, 7 training shapes: each step takes all of them\n" in capsys.readouterr().out
     assert R.main(["train", "--resume", "--steps", "3"] + common) == 0
-    _, opt, run, config, _ = R.load_checkpoint(tmp_path / "checkpoint.npz")
+    ckpt = tmp_path / "checkpoint.npz"
+    assert f"{ckpt}: at step 2; the run's total goes from 2 to 3 steps\n" in capsys.readouterr().out   # said, once
+    _, opt, run, config, _ = R.load_checkpoint(ckpt)
     assert opt["step"] == 3 and config.mon == 1 and config.steps == 3
+    assert cli(["train", "--resume", "--steps", "2"] + common, capsys) == (
+        2, f"error: {ckpt}: field 'step': expected at most this run's steps = 2 (--steps), found 3")
     assert {k: run[k] for k in ("seed", "order", "category")} == {"seed": 3, "order": "random", "category": "Chair"}
     code, err = cli(["train", "--resume", "--steps", "4", "--mon", "2"] + common, capsys)
     assert code == 2 and "field 'config': expected the same config as this run, found mon: 1 (this run: 2)" in err
@@ -1839,6 +1943,10 @@ def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_run
     sid, ckpt = micro_data[0]["shape_id"], micro_run / "checkpoint.npz"
     common = ["--shape", str(sid), "--data-dir", str(data_dir)]
     assert R.main(["export"] + common) == 0 and R.main(["export", "--ckpt", str(ckpt), "--out", "p.ply"] + common) == 0
+    k, n = list(onp.load(data_dir / "Chair.train.npy")).index(sid) + 1, len(onp.load(data_dir / "Chair.train.npy"))
+    assert capsys.readouterr().out.splitlines()[-1] == (f"wrote p.ply: Chair train shape {k} of {n} (id {sid}), "
+                                                        f"{len(micro_data[0]['part_ids'])} parts placed by the "
+                                                        f"prediction of {ckpt}")      # which split, which place in it
     points = lambda path: onp.loadtxt(path, skiprows=10)[:, :3]
     shape = R.load_shape(data_dir, sid)[0]
     onp.testing.assert_allclose(points(tmp_path / "runs" / f"shape_{sid}.ply"), R.transform(
@@ -1858,8 +1966,18 @@ def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_run
     (["train", "--batch-size", "0"], "argument --batch-size: expected an integer >= 1, found '0'"),
     (["train", "--mon", "0"], "argument --mon: expected an integer >= 1, found '0'"),
     (["train", "--noise-dim", "-1"], "argument --noise-dim: expected an integer >= 0, found '-1'"),
-    (["train", "--tiny", "--noise-dim", "65"],
-     "command line: Config: noise_dim 65 must be between 0 and hidden_dim 64"),
+    (["train", "--tiny", "--noise-dim", "65"], "error: --noise-dim: Config: noise_dim 65 must be between 0 and hidden_dim"),
+    (["train", "--tiny", "--model", "dgl", "--no-graph"], "error: --model, --directions or a Table 2 flag: Config: "
+                                                           "the Table 2 switches are variants of RGL-NET"),
+    (["train", "--weight-decay", "-1"], "argument --weight-decay: expected a number >= 0, found '-1'"),
+    (["train", "--weight-decay", "nan"], "argument --weight-decay: expected a number >= 0, found 'nan'"),
+    (["train", "--lr", "0"], "argument --lr: expected a number > 0, found '0'"),
+    (["train", "--lr", "fast"], "argument --lr: expected a number > 0, found 'fast'"),
+    (["train", "--lr-decay", "-0.5"], "argument --lr-decay: expected a number > 0, found '-0.5'"),
+    (["train", "--decay-every", "1.5"], "argument --decay-every: expected an integer >= 1, found '1.5'"),
+    (["train", "--tiny", "--no-lr"], "error: --no-lr is now --no-rot-loss (Table 3: without the rotation loss L_r)"),
+    (["train", "--no-lt"], "error: --no-lt is now --no-trans-loss (Table 3: without the translation loss L_t)"),
+    (["train", "--no-ls"], "error: --no-ls is now --no-shape-loss (Table 3: without the shape loss L_s)"),
     (["train", "--seed", "-1"], "argument --seed: expected an integer >= 0, found '-1'"),
     (["train", "--save-every", "0"], "argument --save-every: expected an integer >= 1, found '0'"),
     (["eval", "--ckpt", "c.npz", "--samples", "0"], "argument --samples: expected an integer >= 1, found '0'"),
@@ -1872,9 +1990,9 @@ def test_bad_flags_are_one_line_errors(argv, message, capsys):
 
 
 def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
-    (tmp_path / "file").write_text("")
-    code, err = cli(["train", "--tiny", "--steps", "1", "--data-dir", data_dir, "--out", tmp_path / "file"], capsys)
-    assert code == 2 and err == f"error: {tmp_path / 'file'}: File exists"
+    (tmp_path / "file").write_text("")                       # refused before the data load (it has none here)
+    code, err = cli(["train", "--tiny", "--steps", "1", "--data-dir", tmp_path / "no", "--out", tmp_path / "file"], capsys)
+    assert code == 2 and err == f"error: --out {tmp_path / 'file'}: a file, expected a folder"
     code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
     assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"
     assert not (tmp_path / "new").exists()
@@ -1884,6 +2002,14 @@ def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
     code, err = cli(["eval", "--ckpt", micro_run / "checkpoint.npz", "--samples", "1", "--data-dir", data_dir,
                      "--json", json_path], capsys)
     assert code == 2 and err == f"error: {json_path}: cannot write it (No such file or directory)"
+    plot = ["plot", "--ckpt", micro_run / "checkpoint.npz", "--shape", "0", "--data-dir", data_dir, "--out"]
+    for argv, out in ((["export", "--shape", "0", "--data-dir", data_dir, "--out"], "x.ply"), (plot, "x.png")):
+        out = tmp_path / "missing" / out                          # refused as eval's --json is
+        assert cli(argv + [out], capsys) == (2, f"error: {out}: cannot write it (No such file or directory)")
+    assert not (tmp_path / "missing").exists()
+    for suffix in ("xyz", ""):                                # an image's format is its suffix's: one it cannot write
+        code, err = cli(plot + [tmp_path / f"x.{suffix}".rstrip(".")], capsys)
+        assert code == 2 and err.startswith(f"error: --out {tmp_path / 'x'}") and ".jpg, .pdf, .png, " in err, err
 
 
 @pytest.mark.parametrize("errno, text", [(28, "No space left on device"), (30, "Read-only file system")])
@@ -1903,11 +2029,16 @@ def test_bad_data_are_one_line_errors(data_dir, tmp_path, capsys, micro_run):
     with pytest.raises(R.DataError, match=r"huge.npy: field '<header>': expected an array of at most the "
                                           r"file's 64 bytes, found shape \(1099511627776,\) of float64"):
         R.read_npy(tmp_path / "huge.npy")
+    far = "expected |coordinates| <= 4.3e+06 (training within float32), found "      # 1e9 overflowed a step's gradient
     cases = [(setter("part_pcs", lambda a: a[:, :10]), "n_points = 16 points per part", 16),
              (setter("part_pcs", lambda a: a.astype("float64") * 1e300),
               "'part_pcs': expected finite values (in float32 too), found NaN or inf (as float32)", None),
              (setter("part_pcs", lambda a: onp.where(onp.arange(a.size).reshape(a.shape) == 7, 1e19, a)),
-              "'part_pcs': expected |coordinates| <= 5.3e+18 (squared distances within float32), found 1e+19", None)]
+              f"'part_pcs': {far}1e+19", None),
+             (setter("part_pcs", lambda a: onp.where(onp.arange(a.size).reshape(a.shape) == 7, -1e8, a)),
+              f"'part_pcs': {far}1e+08", None),
+             (setter("part_poses", lambda a: onp.where(onp.arange(a.size).reshape(a.shape) == 7, 5e6, a)),
+              f"'part_poses': {far}5e+06", None)]
     for k, (change, message, n_points) in enumerate(cases):
         (tmp_path / str(k)).mkdir()
         bad = broken_copy(data_dir, tmp_path / str(k), change)
@@ -2767,7 +2898,7 @@ def check_explained(out, data_dir, config):
     for eq, functions in blocks:
         for name in functions.split(", "):      # each block names the function whose docstring has its number
             assert eq in getattr(R, name).__doc__.split("\n")[0], (eq, name)
-    shape, _ = R.load_shape(data_dir, int(re.search(r"shape (\d+)", lines[0]).group(1)))
+    shape, _ = R.load_shape(data_dir, int(re.search(r"\(id (\d+)\)", lines[0]).group(1)))
     want = {"B": 1, "P": len(shape["part_ids"]), "N": config.n_points, "F": config.feat_dim,
             "H": config.hidden_dim, "Z": config.noise_dim, "C": config.feat_widths[-1], "S": config.mon}
     assert {k: int(v) for k, v in re.findall(r"\b([A-Z])=(\d+)", lines[1])} == want
@@ -2789,7 +2920,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert R.main(["explain", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir),
                    "--shape", str(micro_data[0]["shape_id"])]) == 0
     out = capsys.readouterr().out
-    assert "trained weights from" in out and "(train split)" in out
+    assert "trained weights from" in out and f"Chair train shape 1 of 7 (id {micro_data[0]['shape_id']})" in out
     check_explained(out, data_dir, config)
     for flags in ([], ["--weights"]):
         assert R.main(["plot", "--ckpt", str(tmp_path / "checkpoint.npz"), "--data-dir", str(data_dir), "--shape",
@@ -2798,7 +2929,7 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     shape = R.load_shape(data_dir, micro_data[0]["shape_id"])[0]
     rows = R.assembly_rows(R.init_params(config), micro_data[:1], config, steps=True, drawn=[shape])
     assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
-        f"shape {shape['shape_id']}: T(0) = identity", "T(1)", "T(2)", "ground truth"]
+        f"train shape 1 of 7 (id {shape['shape_id']})\nT(0) = identity", "T(1)", "T(2)", "ground truth"]
     assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
     capsys.readouterr()
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2

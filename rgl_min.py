@@ -982,8 +982,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
     """One split of the prepared PartNet data -> list of shape records (load_shape). Shapes over
     max_parts are skipped and counted, as the release does; n_points subsamples each part's points
     (seeded). A bad shape stops the load with a DataError, or with skip_bad is reported and left out.
-    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches;
-    its "split", the split's name."""
+    Each record's "index" = (its position in the index, the index length, the skipped positions): release_batches."""
     path = index_path(data_dir, category, split)
     ids = onp.asarray(read_npy(path))
     expect(ids.ndim == 1 and ids.dtype.kind in "iu", path, "<index>", "a 1-D array of shape ids",
@@ -992,7 +991,7 @@ def load_split(data_dir, category, split, level=3, max_parts=20, n_points=None, 
     for k, sid in enumerate(ids):
         try:
             rec, fixed = load_shape(data_dir, sid, level)
-            rec["index"], rec["split"] = (k, len(ids), too_big), split     # too_big: filled by the end of the loop
+            rec["index"], rec["split"] = (k, len(ids), too_big), split     # too_big: filled by the loop's end
             if len(rec["part_pcs"]) > max_parts:
                 too_big.append(k)
                 continue
@@ -1229,8 +1228,7 @@ def start_run(out_dir, config, run, resume):
         diff = config_diff(dataclasses.replace(saved, steps=config.steps), config)
         expect(not diff, ckpt, "config", "the same config as this run", "; ".join(diff))
         if saved.steps != config.steps:                       # --resume --steps N: the run goes on to N steps
-            expect(config.steps >= opt["step"], ckpt, "step", f"at most this run's steps = {config.steps} (--steps)",
-                   opt["step"])
+            expect(config.steps >= opt["step"], ckpt, "step", f"at most --steps = {config.steps}", opt["step"])
             print(f"{ckpt}: at step {opt['step']}; the run's total goes from {saved.steps} to {config.steps} steps")
         threads, now = saved_run.pop("blas_threads", None), blas_threads()
         saved_run["category"] = saved_run.get("category") or run.get("category")   # written before it was stored
@@ -2928,9 +2926,8 @@ def plot_grid(path, rows, category=None, title=None):
 
 
 def assembly_rows(params, shapes, config, seed=0, steps=False, drawn=None):
-    """Panels per shape: input parts in their canonical frames on a grid (with steps: T(0)), one noise sample's
-    prediction and its PA (with steps: T(t) after each iteration t), ground truth; drawn: the same shapes with all
-    their points; each row labelled by the shape's place in its split and its id (shape_label)."""
+    """Panels per shape, labelled by shape_label: input parts in their canonical frames on a grid (with steps: T(0)),
+    one sample's prediction (with steps: T(t) after each iteration t), ground truth; drawn: the shapes' all points."""
     batch, model = make_batch(shapes, max_parts=config.max_parts, dtype=config.dtype), model_of(config)
     z = sample_noise(onp.random.default_rng(seed), config, 1, batch, model)[0]
     poses = model.network(params, batch, config, z)
@@ -3233,8 +3230,7 @@ def cmd_explain(args):
 
 def run_config(args, saved=None):
     """Config.tiny(), or the checkpoint's config `saved` (--resume), or the paper's Config, with the command line's
-    overrides (the parser stores SWITCHES under their Config fields' names, Table 2's as variants); a config it
-    refuses is an error naming the flags that set the fields its message names."""
+    overrides (the parser stores SWITCHES under their Config fields' names, Table 2's as variants), named if refused."""
     base = Config.tiny() if args.tiny else saved or Config()
     given = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(Config)}
     changes = {k: v for k, v in given.items() if v is not None}
@@ -3287,14 +3283,16 @@ def size_and_time(config, shapes, seed):
 
 
 def run_folder(args):
-    """train's default --out: runs/<category>[_tiny], then each setting given but --steps (which --resume may
-    extend) by its flag and value, so that two commands that train differently write two runs:
-    runs/chair_tiny_recipe-release, runs/chair_tiny_no-graph_seed-1."""
+    """train's default --out: runs/<category>[_tiny], then each setting given but --steps (which --resume may extend),
+    by its flag and value, so that two runs differ: runs/chair_tiny_recipe-release, runs/chair_tiny_no-graph_seed-1."""
     words = [(args.category or RUN_DEFAULTS["category"]).lower()] + ["tiny"] * args.tiny
+    named = {f.name for f in dataclasses.fields(Config) if f.name != "steps"} | {"variants", "directions", "recipe",
+                                                                                 "order", "seed"}     # the settings
     for k, v in vars(args).items():
-        if v is not None and k not in NOT_NAMED and v != RUN_DEFAULTS.get(k):
-            words += ([x.replace("_", "-") for x in v] if k == "variants" else [FLAG_OF[k][2:]] if k in FLAG_OF
-                      else [k.replace("_", "-") + f"-{v}" * (v is not True)])
+        if v is not None and k in named and v != RUN_DEFAULTS.get(k):             # a switch by its flag alone
+            flag = FLAG_OF.get(k, "--" + k.replace("_", "-"))[2:]
+            words += [x.replace("_", "-") for x in v] if k == "variants" else [
+                flag if v is True or k in FLAG_OF else f"{flag}-{v}"]
     return pathlib.Path("runs", "_".join(words))
 
 
@@ -3396,8 +3394,7 @@ def checkpoint(args, plain=""):
 
 def chosen_shape(args, config):
     """--shape (default: the first test shape) of --category in --data-dir, checked against config; ->
-    (shape with config.n_points points per part, subsampled as in training, shape with all points); their "index"
-    and "split" as load_split's (shape_label)."""
+    (shape with config.n_points points per part, subsampled as in training, shape with all points), as load_split's."""
     ids = {s: list(read_npy(index_path(args.data_dir, args.category, s))) for s in ("train", "val", "test")}
     sid = int(ids["test"][0]) if args.shape is None else args.shape          # default: the first test shape
     split, every = [s for s, v in ids.items() if sid in v], onp.concatenate(list(ids.values()))
@@ -3480,15 +3477,14 @@ def cmd_experiments(args):
     print(f"wrote {path}")
 
 
-def at_least(low, kind=int, above=False):
-    """An argparse type: an integer (kind float: a finite number) >= low (above: > low); else argparse's one-line
-    error naming the flag."""
+def at_least(low, kind=int):
+    """An argparse type: an integer (kind float: a finite number) >= low, else argparse's error naming the flag."""
     def number(text):
         with contextlib.suppress(ValueError):
-            if math.isfinite(value := kind(text)) and (value > low if above else value >= low):
+            if math.isfinite(value := kind(text)) and value >= low:
                 return value
-        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} "
-                                         f"{'>' if above else '>='} {low}, found {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'} >= {low}, "
+                                         f"found {text!r}")
     return number
 
 
@@ -3508,8 +3504,6 @@ SWITCHES = {  # train's flags that set a Config field to a value: flag -> (field
     "--no-shape-loss": ("w_shape", 0.0, "Table 3: without the shape loss L_s")}
 FLAG_OF = {"release": "--recipe", "variant": "--directions or a Table 2 flag",  # Config field -> the train flag,
            **{field: flag for flag, (field, _, _) in SWITCHES.items() if field.startswith("w_")}}  # not --<field>
-NOT_NAMED = ("command", "data_dir", "category", "skip_bad", "tiny", "steps", "out", "resume", "overwrite",
-             "save_every", "paper_size_on_sample")          # train's flags that run_folder leaves out
 RENAMED = {"--no-lt": "--no-trans-loss", "--no-lr": "--no-rot-loss", "--no-ls": "--no-shape-loss"}   # old -> new
 
 
@@ -3527,8 +3521,8 @@ def parser():
     t.add_argument("--batch-size", type=at_least(1), help="shapes per step")
     t.add_argument("--noise-dim", type=at_least(0), help="width Z of the noise in h_1 = [z; 0] (Eq. 4); 0 = no noise")
     t.add_argument("--weight-decay", type=at_least(0, float), help="weight decay (default 1e-5, as released; 0 = none)")
-    t.add_argument("--lr", type=at_least(0, float, True), help="learning rate (default 1e-3, as released; tiny 6e-3)")
-    t.add_argument("--lr-decay", type=at_least(0, float, True), help="the learning rate's factor every --decay-every "
+    t.add_argument("--lr", type=at_least(0, float), help="learning rate (default 1e-3, as released; tiny 6e-3)")
+    t.add_argument("--lr-decay", type=at_least(0, float), help="the learning rate's factor every --decay-every "
                    "steps (the release's lr_decay_by; default 0.9, tiny 0.5)")
     t.add_argument("--decay-every", type=at_least(1), help="release: lr_decay_every (default 5000, tiny 200)")
     t.add_argument("--mon", type=at_least(1), help="N noise samples of the min-of-N loss (Eq. 11); 1 = no MoN")

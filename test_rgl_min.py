@@ -1929,7 +1929,7 @@ def test_resume_takes_the_runs_settings_from_its_checkpoint(data_dir, tmp_path, 
     _, opt, run, config, _ = R.load_checkpoint(ckpt)
     assert opt["step"] == 3 and config.mon == 1 and config.steps == 3
     assert cli(["train", "--resume", "--steps", "2"] + common, capsys) == (
-        2, f"error: {ckpt}: field 'step': expected at most this run's steps = 2 (--steps), found 3")
+        2, f"error: {ckpt}: field 'step': expected at most --steps = 2, found 3")
     assert {k: run[k] for k in ("seed", "order", "category")} == {"seed": 3, "order": "random", "category": "Chair"}
     code, err = cli(["train", "--resume", "--steps", "4", "--mon", "2"] + common, capsys)
     assert code == 2 and "field 'config': expected the same config as this run, found mon: 1 (this run: 2)" in err
@@ -1971,9 +1971,9 @@ def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_run
                                                            "the Table 2 switches are variants of RGL-NET"),
     (["train", "--weight-decay", "-1"], "argument --weight-decay: expected a number >= 0, found '-1'"),
     (["train", "--weight-decay", "nan"], "argument --weight-decay: expected a number >= 0, found 'nan'"),
-    (["train", "--lr", "0"], "argument --lr: expected a number > 0, found '0'"),
-    (["train", "--lr", "fast"], "argument --lr: expected a number > 0, found 'fast'"),
-    (["train", "--lr-decay", "-0.5"], "argument --lr-decay: expected a number > 0, found '-0.5'"),
+    (["train", "--lr", "-0.001"], "argument --lr: expected a number >= 0, found '-0.001'"),
+    (["train", "--lr", "fast"], "argument --lr: expected a number >= 0, found 'fast'"),
+    (["train", "--lr-decay", "-0.5"], "argument --lr-decay: expected a number >= 0, found '-0.5'"),
     (["train", "--decay-every", "1.5"], "argument --decay-every: expected an integer >= 1, found '1.5'"),
     (["train", "--tiny", "--no-lr"], "error: --no-lr is now --no-rot-loss (Table 3: without the rotation loss L_r)"),
     (["train", "--no-lt"], "error: --no-lt is now --no-trans-loss (Table 3: without the translation loss L_t)"),

@@ -1116,7 +1116,7 @@ def in_order(shapes, order, seed):
 
 
 def select_parts(shape, keep):
-    """The shape record restricted (and reordered) to the part indices `keep` (shape_id and index kept)."""
+    """The shape record restricted (and reordered) to the part indices `keep` (shape_id, index and split kept)."""
     per_part = {k: v[keep] for k, v in shape.items() if k not in ("shape_id", "index", "split", "contact_points")}
     return {**shape, **per_part, "contact_points": shape["contact_points"][keep][:, keep]}
 
@@ -2911,12 +2911,13 @@ def plot_grid(path, rows, category=None, title=None):
     """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
     a category, a legend of its class names; title above all."""
     plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
-    inches = 3.2 * len(rows) + 0.4 * bool(category) + 0.5 * bool(title)
+    head = 0.5 * bool(title) + 0.25 * (title or "").count("\n") + 0.2 * ("\n" in rows[0][0][0])   # inches: titles' lines
+    inches = 3.2 * len(rows) + 0.4 * bool(category) + head
     fig = plt.figure(figsize=(3.2 * len(rows[0]), inches))
     for r, row in enumerate(rows):
         for c, panel in enumerate(row):
             scatter_parts(fig.add_subplot(len(rows), len(row), r * len(row) + c + 1, projection="3d"), *panel)
-    fig.subplots_adjust(0, 0.35 * bool(category) / inches, 1, 1 - (0.2 + 0.5 * bool(title)) / inches, 0, 0.12)
+    fig.subplots_adjust(0, 0.35 * bool(category) / inches, 1, 1 - (0.2 + head) / inches, 0, 0.12)
     if title:
         fig.suptitle(title, fontsize=12)
     if category and ids:
@@ -3119,7 +3120,7 @@ def plot_weights(path, params, shape, config, category, seed=0):
         flat = "\nflat: f_rel gives every pair the same weight" * bool(w.max() - w.min() < 1e-3)
         ax.set_title(f"{shape_label(shape)}, t = {t} (at t = 0 every w_ij = 1)\n"
                      f"relation weights w_ij (Eq. 3) from {w.min():.3f} to {w.max():.3f}{flat}")
-    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="share of part i's attention, relative to uniform (1)")
+    fig.colorbar(im, ax=list(axes[0]), shrink=0.8, label="share of part i's attention, relative to uniform")
     save_figure(fig, path)
 
 

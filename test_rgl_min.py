@@ -1491,7 +1491,7 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
         assert all(t.endswith("\nflat: f_rel gives every pair the same weight") == flat for t in titles), titles
         assert titles[0].startswith(f"train shape 1 of 7 (id {micro_data[0]['shape_id']}), t = 1 (at t = 0 every "
                                     "w_ij = 1)\nrelation weights w_ij (Eq. 3) from ")
-        assert figs["w.png"].axes[-1].get_ylabel() == "share of part i's attention, relative to uniform (1)"  # colour bar
+        assert figs["w.png"].axes[-1].get_ylabel() == "share of part i's attention, relative to uniform"  # colour bar
         shown = [onp.asarray(ax.get_images()[0].get_array()) for ax in figs["w.png"].axes[:2]]
         n = len(micro_data[0]["part_ids"])
         assert all(a.shape == (n, n) and onp.allclose(a.mean(-1), 1) for a in shown)      # each row as Eq. 2 weighs it

@@ -2911,7 +2911,7 @@ def plot_grid(path, rows, category=None, title=None):
     """One row per shape, one panel per (title, parts [P, N, 3][, class ids [P]]) in it; with
     a category, a legend of its class names; title above all."""
     plt, ids = pyplot(), sorted({int(k) for row in rows for panel in row[:1] if len(panel) > 2 for k in panel[2]})
-    head = 0.5 * bool(title) + 0.25 * (title or "").count("\n") + 0.2 * ("\n" in rows[0][0][0])   # inches: titles' lines
+    head = 0.5 * bool(title) + 0.25 * (title or "").count("\n") + 0.2 * ("\n" in rows[0][0][0])   # titles' lines
     inches = 3.2 * len(rows) + 0.4 * bool(category) + head
     fig = plt.figure(figsize=(3.2 * len(rows[0]), inches))
     for r, row in enumerate(rows):

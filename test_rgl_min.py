@@ -1470,7 +1470,7 @@ def test_figures_and_tables_say_what_they_show(data_dir, micro_data, tmp_path, m
     assert first == [f"test shape {k + 1} of {len(test)} (id {s['shape_id']})\ninput parts" for k, s in enumerate(test)]
     assert re.fullmatch(r"one sample: PA \d+%", figs["assembly.png"].axes[1].get_title())
     assert figs["loss.png"].axes[0].get_ylabel() == "loss of one noise sample (N = 1)"
-    assert figs["loss.png"].axes[0].get_legend_handles_labels()[1] == ["train (per step)", "validation"]   # no mean of 1
+    assert figs["loss.png"].axes[0].get_legend_handles_labels()[1] == ["train (per step)", "validation"]  # no mean of 1
     losses = {"train": [[k, 1.0 / k] for k in range(1, 41)], "val": []}
     R.plot_losses(tmp_path / "l.png", losses, MICRO_TRAIN, "t")
     assert figs["l.png"].axes[0].get_ylabel() == "min-of-N loss (Eq. 11), N = 2"
@@ -1528,9 +1528,9 @@ def test_the_readme_commands_run_in_order(tmp_path, monkeypatch, capsys):
     R.write_dataset(data_dir, seed=0, counts={"Chair": 3, "Table": 3, "Lamp": 3})    # 1 train, val, test shape each
     monkeypatch.chdir(tmp_path)
     blocks = re.findall(r"^```bash\n(.*?)^```", (HERE / "README.md").read_text(), re.M | re.S)
-    lines = [line.split("#")[0].strip() for block in blocks for line in block.splitlines() if line.split("#")[0].strip()]
+    lines = [line.split("#")[0].strip() for block in blocks for line in block.splitlines()]
     ran = []
-    for line in lines:
+    for line in filter(None, lines):
         if any(k in line for k in README_SKIPS):
             continue
         assert line.startswith("python rgl_min.py "), line
@@ -1544,7 +1544,8 @@ def test_the_readme_commands_run_in_order(tmp_path, monkeypatch, capsys):
         assert code == 0 and "Traceback" not in err, (line, err)
         ran.append(argv[0])
     assert {"train", "explain", "eval", "plot", "make-data", "export", "experiments"} <= set(ran) and len(ran) >= 12
-    assert all((tmp_path / "runs" / run / "checkpoint.npz").is_file() for run in ("chair_tiny", "chair_tiny_recipe-release"))
+    assert all((tmp_path / "runs" / run / "checkpoint.npz").is_file() for run in ("chair_tiny",
+                                                                                  "chair_tiny_recipe-release"))
 
 
 def test_each_run_has_its_own_default_folder(tmp_path, monkeypatch):
@@ -1559,9 +1560,9 @@ def test_each_run_has_its_own_default_folder(tmp_path, monkeypatch):
 
 def test_the_paper_size_network_on_the_sample_data_is_refused_unless_insisted(tmp_path, monkeypatch, capsys):
     code, err = cli(["train", "--out", tmp_path / "run"], capsys)
-    assert code == 2 and err == (f"error: --data-dir {R.DATA_SAMPLE}: data_sample/ is for --tiny; the paper-size network "
-                                 "trains on the prepared PartNet data (--data-dir /path/to/partnet_prepared, README) "
-                                 "or, insisting, here with --paper-size-on-sample")
+    assert code == 2 and err == (f"error: --data-dir {R.DATA_SAMPLE}: data_sample/ is for --tiny; the paper-size "
+                                 "network trains on the prepared PartNet data (--data-dir /path/to/partnet_prepared, "
+                                 "README) or, insisting, here with --paper-size-on-sample")
     assert not (tmp_path / "run").exists()
     fields = [(f.name, object, dataclasses.field(default=getattr(MICRO_TRAIN, f.name)))   # Config() is MICRO_TRAIN
               for f in dataclasses.fields(R.Config)]
@@ -1966,7 +1967,7 @@ def test_export_writes_the_prediction_or_the_truth_and_outputs_default_under_run
     (["train", "--batch-size", "0"], "argument --batch-size: expected an integer >= 1, found '0'"),
     (["train", "--mon", "0"], "argument --mon: expected an integer >= 1, found '0'"),
     (["train", "--noise-dim", "-1"], "argument --noise-dim: expected an integer >= 0, found '-1'"),
-    (["train", "--tiny", "--noise-dim", "65"], "error: --noise-dim: Config: noise_dim 65 must be between 0 and hidden_dim"),
+    (["train", "--tiny", "--noise-dim", "65"], "--noise-dim: Config: noise_dim 65 must be between 0 and hidden_dim"),
     (["train", "--tiny", "--model", "dgl", "--no-graph"], "error: --model, --directions or a Table 2 flag: Config: "
                                                            "the Table 2 switches are variants of RGL-NET"),
     (["train", "--weight-decay", "-1"], "argument --weight-decay: expected a number >= 0, found '-1'"),
@@ -1991,7 +1992,7 @@ def test_bad_flags_are_one_line_errors(argv, message, capsys):
 
 def test_bad_paths_are_one_line_errors(micro_run, data_dir, tmp_path, capsys):
     (tmp_path / "file").write_text("")                       # refused before the data load (it has none here)
-    code, err = cli(["train", "--tiny", "--steps", "1", "--data-dir", tmp_path / "no", "--out", tmp_path / "file"], capsys)
+    code, err = cli(["train", "--tiny", "--data-dir", tmp_path / "no", "--out", tmp_path / "file"], capsys)
     assert code == 2 and err == f"error: --out {tmp_path / 'file'}: a file, expected a folder"
     code, err = cli(["train", "--tiny", "--resume", "--data-dir", data_dir, "--out", tmp_path / "new"], capsys)
     assert code == 2 and err == f"error: {tmp_path / 'new' / 'checkpoint.npz'}: file not found"

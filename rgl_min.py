@@ -1859,7 +1859,7 @@ def write_dataset(out_dir, seed=0, counts=None):
 # ======================================================================================
 RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
-    "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
+    "shared": "one f_feat for iterations 2-3, one f_concat for all, at the params' top (init_network)",
     "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
@@ -1896,14 +1896,9 @@ def check_config(config):
         raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {config.model!r}")
 
 
-def is_variant(config):
-    """Whether a Table 2 switch or a release switch is set (the network is then table2_iterations)."""
-    return bool(config.variant or config.release)
-
-
 def is_paper_model(config):
     """RGL-NET as in the paper: no baseline, no Table 2 or release switch (PAPER_MODEL: forward runs Eqs. 1-10)."""
-    return config.model == "rgl" and not is_variant(config)
+    return config.model == "rgl" and not (config.variant or config.release)
 
 
 def model_of(config):
@@ -1933,8 +1928,11 @@ def init_network(config, rng):
     if config.model != "rgl":
         return BASELINES[config.model][0](rng, config)
     extra = config.noise_dim * ("noise_in_decoder" in config.variant)            # f_pose's input widened by z
-    its = {"iters": [init_iteration(rng, config, t, extra) for t in range(config.n_iters)]}
-    return share_release_modules(its) if "shared" in config.release else its
+    its = [init_iteration(rng, config, t, extra) for t in range(config.n_iters)]
+    if "shared" not in config.release:
+        return {"iters": its}
+    top = {"f_feat": its[1]["f_feat"], "f_concat": its[0]["f_concat"]}   # the release's: iteration 2's, 1's, for all
+    return {"iters": [{k: v for k, v in it.items() if k not in top} for it in its], **top}
 
 
 def release_losses(poses, batch, config, S):
@@ -2015,12 +2013,6 @@ def release_best(m, batch_size):
     kept = [m["kept"][onp.argmax(m["kept"][:, ids == g].sum(1)), ids == g] for g in onp.unique(ids)]
     return {**{k: v[0] for k, v in m.items()}, "scd": m["scd"].min(0), "right": m["right"].max(0),
             "kept": onp.concatenate(kept)}
-
-
-def share_release_modules(params):
-    """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
-    top = {"f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
-    return {**params, **top, "iters": [{k: v for k, v in it.items() if k not in top} for it in params["iters"]]}
 
 
 def release_dropout(rng, config, batch):
@@ -3199,7 +3191,7 @@ def plot_losses(path, history, config, title):
 def model_name(config):
     """The model as the paper's Table 1 names it ("... variant" with a Table 2 or release switch)."""
     names = {"rgl": "RGL-NET", "dgl": "B-DGL", "global": "B-Global", "lstm": "B-LSTM"}
-    return names[config.model] + " variant" * is_variant(config)
+    return names[config.model] + " variant" * bool(config.variant or config.release)
 
 
 def results_table(rows):
@@ -3407,14 +3399,12 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights, pooled over
     `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
     weights would give; for chairs leg_share and what uniform weights give; and the range of w_ij.
-    -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}."""
-    pooled = lambda f, s, u, n: float(f(s, u)) if n in s and s[n].sum() else onp.nan       # nan: none counted
-    out = {t: {"share": pooled(own_class_share, s, False, "parts"),
-               "uniform": pooled(own_class_share, s, True, "parts"),
-               "leg share": pooled(leg_share, s, False, "legs_pairs"),
-               "leg share uniform": pooled(leg_share, s, True, "legs_pairs"), "range": [float(x) for x in s["range"]]}
-           for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
-    return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
+    -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}, a figure that counts nothing left out."""
+    figures = {"share": (own_class_share, False, "parts"), "uniform": (own_class_share, True, "parts"),
+               "leg share": (leg_share, False, "legs_pairs"), "leg share uniform": (leg_share, True, "legs_pairs")}
+    return {t: {**{k: float(f(s, u)) for k, (f, u, n) in figures.items() if n in s and s[n].sum()},
+                "range": [float(x) for x in s["range"]]}
+            for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
 
 
 def attention_line(name, att):

@@ -46,10 +46,11 @@ Commands:
 """
 import signal
 import sys
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 STOPPED = []                                # SIGINT or SIGTERM while the modules below load: main() then exits 130
 MISSING = "error: the package {} is not installed; pip install -r requirements.txt installs what rgl_min needs"
 if __name__ == "__main__":                  # (an exception raised here could be lost inside the import machinery)
-    for stop in (signal.SIGINT, signal.SIGTERM):
+    for stop in STOP_SIGNALS:
         signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
 
 import argparse
@@ -1306,9 +1307,6 @@ def blas_threads():
     return [int(os.environ[name]), name] if name else [os.cpu_count(), "os.cpu_count()"]
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
 @contextlib.contextmanager
 def on_stop_signals(handler):
     """Inside the block SIGINT and SIGTERM call handler(signum, frame); then the old handlers."""
@@ -2089,8 +2087,7 @@ def table2_iterations(params, batch, config, z):
     pcs, valid, rel, var = batch["part_pcs"], batch["part_valids"], config.release, config.variant
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = [z] if "noise_in_decoder" in var else []           # to f_pose: z [B, P, Z], "part-wise randomness"
-    h1 = initial_hidden(0 * z[:, 0] if noise else z, config.hidden_dim)   # [B, H]
-    g1 = h1
+    h1 = g1 = initial_hidden(0 * z[:, 0] if noise else z, config.hidden_dim)   # [B, H]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
     head = release_pose_head if "quat_eps" in rel else pose_head
     shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
@@ -3271,8 +3268,7 @@ def explain_lines(params, batch, config, zs, names):
          [sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1"]),
         ("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights",
          [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["T"][..., :1] * onp.ones(
-             config.feat_widths[-1])) + " -> "
-          + sym("w_ij", "B, P, P", last["w"])]
+             config.feat_widths[-1])) + " -> " + sym("w_ij", "B, P, P", last["w"])]
          + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j)),
         ("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden",
          [sym("z", "B, Z", zs[0]) + " -> " + sym("h_1", "B, H", h1) + ": entries "
@@ -3682,7 +3678,8 @@ def cmd_export(args):
         sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
                              "pose_width", "n_iters", "max_parts") if getattr(config, k) != getattr(Config(), k)]
         ours = config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES) and not config.variant
-        expect(ours and not sizes, args.ckpt, "config", "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
+        expect(ours and not sizes, args.ckpt, "config",
+               "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
                f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
         out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
         write_torch(out, to_authors(params, config))

@@ -46,10 +46,11 @@ Commands:
 """
 import signal
 import sys
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 STOPPED = []                                # SIGINT or SIGTERM while the modules below load: main() then exits 130
 MISSING = "error: the package {} is not installed; pip install -r requirements.txt installs what rgl_min needs"
 if __name__ == "__main__":                  # (an exception raised here could be lost inside the import machinery)
-    for stop in (signal.SIGINT, signal.SIGTERM):
+    for stop in STOP_SIGNALS:
         signal.signal(stop, lambda signum, frame: STOPPED.append(signum))
 
 import argparse
@@ -1306,9 +1307,6 @@ def blas_threads():
     return [int(os.environ[name]), name] if name else [os.cpu_count(), "os.cpu_count()"]
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
 @contextlib.contextmanager
 def on_stop_signals(handler):
     """Inside the block SIGINT and SIGTERM call handler(signum, frame); then the old handlers."""
@@ -1859,7 +1857,7 @@ def write_dataset(out_dir, seed=0, counts=None):
 # ======================================================================================
 RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switch per difference that changes
     # the computation (the README's table has the paper's side). The model's switches act in table2_iterations.
-    "shared": "one f_feat for iterations 2-3, one f_concat for all (share_release_modules)",
+    "shared": "one f_feat for iterations 2-3, one f_concat for all, at the params' top (init_network)",
     "T0_zero": "T(0) = 0, the quaternion too",
     "dropout": "LockedDropout(0.2) on the GRU input in training, one mask for the batch's shapes (release_dropout)",
     "pooling": "equivalent parts' features max-pooled at odd iterations in Eqs. 1-3 (pooled_graph_message)",
@@ -1896,14 +1894,9 @@ def check_config(config):
         raise ValueError(f"Config: the Table 2 switches are variants of RGL-NET, not of model {config.model!r}")
 
 
-def is_variant(config):
-    """Whether a Table 2 switch or a release switch is set (the network is then table2_iterations)."""
-    return bool(config.variant or config.release)
-
-
 def is_paper_model(config):
     """RGL-NET as in the paper: no baseline, no Table 2 or release switch (PAPER_MODEL: forward runs Eqs. 1-10)."""
-    return config.model == "rgl" and not is_variant(config)
+    return config.model == "rgl" and not (config.variant or config.release)
 
 
 def model_of(config):
@@ -1933,8 +1926,11 @@ def init_network(config, rng):
     if config.model != "rgl":
         return BASELINES[config.model][0](rng, config)
     extra = config.noise_dim * ("noise_in_decoder" in config.variant)            # f_pose's input widened by z
-    its = {"iters": [init_iteration(rng, config, t, extra) for t in range(config.n_iters)]}
-    return share_release_modules(its) if "shared" in config.release else its
+    its = [init_iteration(rng, config, t, extra) for t in range(config.n_iters)]
+    if "shared" not in config.release:
+        return {"iters": its}
+    top = {"f_feat": its[1]["f_feat"], "f_concat": its[0]["f_concat"]}   # the release's: iteration 2's, 1's, for all
+    return {"iters": [{k: v for k, v in it.items() if k not in top} for it in its], **top}
 
 
 def release_losses(poses, batch, config, S):
@@ -2017,12 +2013,6 @@ def release_best(m, batch_size):
             "kept": onp.concatenate(kept)}
 
 
-def share_release_modules(params):
-    """The release's sharing: iteration 2's f_feat and iteration 1's f_concat, at the top, for all."""
-    top = {"f_feat": params["iters"][1]["f_feat"], "f_concat": params["iters"][0]["f_concat"]}
-    return {**params, **top, "iters": [{k: v for k, v in it.items() if k not in top} for it in params["iters"]]}
-
-
 def release_dropout(rng, config, batch):
     """A training step's batch with the release's LockedDropout(0.2) masks on the GRU input, "gru_dropout": [S, T, P,
     2F] (0 or 1 / 0.8), one per sample and iteration. Made for [seq, batch, feature] and given [batch, seq, feature]
@@ -2097,8 +2087,7 @@ def table2_iterations(params, batch, config, z):
     pcs, valid, rel, var = batch["part_pcs"], batch["part_valids"], config.release, config.variant
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
     noise = [z] if "noise_in_decoder" in var else []           # to f_pose: z [B, P, Z], "part-wise randomness"
-    h1 = initial_hidden(0 * z[:, 0] if noise else z, config.hidden_dim)   # [B, H]
-    g1 = h1
+    h1 = g1 = initial_hidden(0 * z[:, 0] if noise else z, config.hidden_dim)   # [B, H]
     onehot = batch["instance_onehot"] * ((batch["geo_part_ids"] != 0)[..., None] if "matching" in rel else 1)
     head = release_pose_head if "quat_eps" in rel else pose_head
     shared = {k: params[k] for k in ("f_feat", "f_concat") if k in params}
@@ -3199,7 +3188,7 @@ def plot_losses(path, history, config, title):
 def model_name(config):
     """The model as the paper's Table 1 names it ("... variant" with a Table 2 or release switch)."""
     names = {"rgl": "RGL-NET", "dgl": "B-DGL", "global": "B-Global", "lstm": "B-LSTM"}
-    return names[config.model] + " variant" * is_variant(config)
+    return names[config.model] + " variant" * bool(config.variant or config.release)
 
 
 def results_table(rows):
@@ -3279,8 +3268,7 @@ def explain_lines(params, batch, config, zs, names):
          [sym("w_ij", "B, P, P", first["w"]) + " -> " + sym("m_i", "B, P, F", first["m"]) + "; w(0) = 1"]),
         ("Eq. 3", "w_ij = sigmoid(f_rel([f_i; f_j])), f_i = f_feat(T_i(t))", "relation_weights",
          [sym("T_i(t)", "B, P, 7", last["T"]) + " -> " + sym("f_i", "B, P, C", last["T"][..., :1] * onp.ones(
-             config.feat_widths[-1])) + " -> "
-          + sym("w_ij", "B, P, P", last["w"])]
+             config.feat_widths[-1])) + " -> " + sym("w_ij", "B, P, P", last["w"])]
          + listing(f"w_1j at t = {'/'.join(str(t) for t in range(1, len(its)))}, part 1 to part j: ", w1j)),
         ("Eq. 4", "h_1 = g_N = [z; 0]", "initial_hidden",
          [sym("z", "B, Z", zs[0]) + " -> " + sym("h_1", "B, H", h1) + ": entries "
@@ -3407,14 +3395,12 @@ def relation_attention(params, shapes, config, category, seed=0, batch_size=16):
     and less influenced by the position of the chair back"), measured as Eq. 2 uses the weights, pooled over
     `shapes` (shape_attention) at each t = 1, 2: the own-class share of a part's weight and the share uniform
     weights would give; for chairs leg_share and what uniform weights give; and the range of w_ij.
-    -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}."""
-    pooled = lambda f, s, u, n: float(f(s, u)) if n in s and s[n].sum() else onp.nan       # nan: none counted
-    out = {t: {"share": pooled(own_class_share, s, False, "parts"),
-               "uniform": pooled(own_class_share, s, True, "parts"),
-               "leg share": pooled(leg_share, s, False, "legs_pairs"),
-               "leg share uniform": pooled(leg_share, s, True, "legs_pairs"), "range": [float(x) for x in s["range"]]}
-           for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
-    return {t: {k: v for k, v in a.items() if k == "range" or onp.isfinite(v)} for t, a in out.items()}
+    -> {t: {"share", "uniform", "leg share", "leg share uniform", "range"}}, a figure that counts nothing left out."""
+    figures = {"share": (own_class_share, False, "parts"), "uniform": (own_class_share, True, "parts"),
+               "leg share": (leg_share, False, "legs_pairs"), "leg share uniform": (leg_share, True, "legs_pairs")}
+    return {t: {**{k: float(f(s, u)) for k, (f, u, n) in figures.items() if n in s and s[n].sum()},
+                "range": [float(x) for x in s["range"]]}
+            for t, s in shape_attention(params, shapes, config, category, seed, batch_size).items()}
 
 
 def attention_line(name, att):
@@ -3692,7 +3678,8 @@ def cmd_export(args):
         sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
                              "pose_width", "n_iters", "max_parts") if getattr(config, k) != getattr(Config(), k)]
         ours = config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES) and not config.variant
-        expect(ours and not sizes, args.ckpt, "config", "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
+        expect(ours and not sizes, args.ckpt, "config",
+               "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
                f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
         out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
         write_torch(out, to_authors(params, config))

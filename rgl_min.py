@@ -148,11 +148,12 @@ class Config:
     @classmethod
     def tiny(cls, **changes):
         """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
-        lr 6e-3 halved every 200 steps: of the recipes tried, the fewest seconds to val PA >= 85 % (README).
-        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on)."""
+        lr 3e-3 halved every 200 steps, no weight decay: of the recipes tried, the smallest spread over seeds (README).
+        NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on).
+        NOTE: paper: weight decay not stated; release: L2 1e-5 inside Adam; here (tiny): none (seed SD 3.3, not 9.7)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
-                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128,
-                     match_points=32, batch_size=8, mon=1, steps=120, lr=6e-3, lr_decay=0.5, decay_every=200)
+                     edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128, match_points=32,
+                     batch_size=8, mon=1, steps=120, lr=3e-3, lr_decay=0.5, decay_every=200, weight_decay=0.0)
         return cls(**{**small, **changes})
 
 
@@ -1868,6 +1869,7 @@ RELEASE_SWITCHES = {  # Config.release: the RGL-NET release's reading, one switc
     "mon_batch": "MoN: the minimum over samples of the batch-mean loss", "no_clip": "no gradient-norm clipping",
     "quat_eps": "the quaternion normalised as q / sqrt(1e-12 + |q|^2) (MLP5 :278; release_pose_head)",
 }
+RELEASE_RECIPE = dict(release=tuple(RELEASE_SWITCHES), weight_decay=1e-5, decoupled_decay=False)  # train.py's Adam
 VARIANTS = {  # Config.variant: Table 2's architecture variants, and the attention switched off; () = the paper's
     "forward": "top-to-bottom: the forward GRU only (b_i = 0)", "backward": "bottom-to-top: the backward GRU only",
     "hidden_from_previous": "h_1 of iteration t > 0 = the last GRU states of t - 1",
@@ -2065,12 +2067,12 @@ def class_max(x, batch):
 
 def pooled_graph_message(p, v, pose, batch, t, f_rel="f_rel"):
     """Eqs. 1-3 as B-DGL (and the RGL-NET release) compute them: at odd iterations the pose features
-    and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F]."""
+    and (without gradient) the edge messages' part features are max-pooled per class. -> m [B, P, F], e, w."""
     if t % 2 == 0:                                             # even iterations: graph_message itself
-        return graph_message(p, v, pose, batch["part_valids"], t)[0]
+        return graph_message(p, v, pose, batch["part_valids"], t)
     e = edge_messages(p["f_edge"], class_max(getval(v), batch))                          # Eq. 1 on the pooled v_i
     w = relation_weights(p[f_rel], class_max(mlp(p["f_feat"], pose), batch))           # Eq. 3 on the pooled f_i
-    return aggregate_messages(e, w, batch["part_valids"])                                # Eq. 2
+    return aggregate_messages(e, w, batch["part_valids"]), e, w                          # Eq. 2
 
 
 def aliased_pool(v, batch, t):
@@ -2080,9 +2082,10 @@ def aliased_pool(v, batch, t):
     return v + (class_max(getval(v), batch) - getval(v)) if t % 2 else v
 
 
-def table2_iterations(params, batch, config, z):
+def table2_iterations(params, batch, config, z, trace=None):
     """forward with the config's Table 2 switches (VARIANTS) and release switches (RELEASE_SWITCHES);
-    all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]).
+    all off, forward itself (tested). -> (poses after each iteration, the last GRU states [2, B, H]); `trace` as
+    forward's (e and w None without the graph).
     NOTE: paper: "sequential before graph", one line of Table 2; here: the GRU first, the graph over its outputs."""
     pcs, valid, rel, var = batch["part_pcs"], batch["part_valids"], config.release, config.variant
     v0 = pointnet(params["pointnet"], pcs)                     # [B, P, F]
@@ -2099,11 +2102,11 @@ def table2_iterations(params, batch, config, z):
         seen = getval(pose) if "detach_pose" in rel else pose           # release switches "detach_pose", "pooled_v"
         tw = 0 if "no_attention" in var else t                            # without attention: w = 1, as at t = 0
         if not graph_first:
-            m = 0 * v
-        elif "pooling" in rel:
-            m = pooled_graph_message(p, v, seen, batch, t)
+            m, e, w = 0 * v, None, None
         else:
-            m = graph_message(p, v, seen, valid, tw)[0]
+            m, e, w = (pooled_graph_message(p, v, seen, batch, t) if "pooling" in rel else
+                       graph_message(p, v, seen, valid, tw))
+        made, start = {"e": e, "w": w, "m": m}, {"v": v, "T": pose}
         vr = aliased_pool(v, batch, t) if "pooled_v" in rel else v
         r = np.concatenate([vr, m], axis=-1)                                        # [B, P, 2F]
         r = r * dropout[:, t] if "gru_dropout" in batch else r                      # training only
@@ -2117,6 +2120,8 @@ def table2_iterations(params, batch, config, z):
         h_last = last_hidden(a, b, valid)
         h1, g1 = (h_last[0], h_last[1]) if "hidden_from_previous" in var else (h1, g1)
         poses.append(pose)
+        if trace is not None:
+            trace.append({**start, **made, "r": r, "a": a, "b": b, "v_new": v, "T_new": pose})
     return poses, h_last
 
 
@@ -2163,7 +2168,7 @@ def forward_dgl(params, batch, config, z):
     v, pose, poses = v0, onp.zeros(v0.shape[:2] + (7,), config.dtype), []
     for t, it in enumerate(params["iters"]):
         p = {**it, **{k: params[k] for k in ("f_feat", "f_rel", "f_rel2")}}    # the shared modules
-        m = pooled_graph_message(p, v, getval(pose), batch, t, "f_rel2")        # odd t pooled, with f_rel2
+        m = pooled_graph_message(p, v, getval(pose), batch, t, "f_rel2")[0]     # odd t pooled, with f_rel2
         v = mlp(it["node"], np.concatenate([m, aliased_pool(v, batch, t)], axis=-1))  # [B, P, 2F] -> [B, P, F]
         pose = pose_head(it["f_pose"], np.concatenate([v, v0, pose, onehot, z], axis=-1))   # Eq. 10 + z
         poses.append(pose)
@@ -3211,9 +3216,10 @@ def class_names(category, part_ids):
 
 
 def traced(params, batch, config, z):
-    """forward's iterations with what each made (forward's trace), and h_1 (Eq. 4)."""
+    """forward's iterations with what each made (forward's trace; the release's reading: table2_iterations'), and
+    h_1 (Eq. 4)."""
     its = []
-    forward(params, batch, config, z, its)
+    (forward if is_paper_model(config) else table2_iterations)(params, batch, config, z, its)
     return initial_hidden(z, config.hidden_dim), its
 
 
@@ -3248,7 +3254,8 @@ def explain_lines(params, batch, config, zs, names):
     noise = onp.flatnonzero(h1[0])
     w1j = [f"{j + 1} {names[j]} " + "/".join(f"{s['w'][0, 0, j]:.2f}"[1:] for s in its[1:]) for j in range(n)]
     c = lambda pose: "(" + ",".join(f"{x:.2f}" for x in pose[0, 0, :3]) + ")"
-    each = onp.array([[float(x[0]) for x in assembly_losses([T], batch, config)] for T in poses])  # [iters, 3]
+    model = model_of(config)
+    each = onp.array([[float(x[0]) for x in model.losses([T], batch, config, 1)] for T in poses])  # [iters, 3]
     weights = (config.w_trans, config.w_rot, config.w_shape)
     loss = lambda k: f"after iterations 1..{len(poses)}: " + " ".join(f"{x:.4f}" for x in each[:, k]) \
         + f"; summed {each[:, k].sum():.4f}, weight {weights[k]:g}"
@@ -3257,8 +3264,8 @@ def explain_lines(params, batch, config, zs, names):
     ok = part_correct(poses[-1], target, pcs, valid)[0]
     parts, turn = [f"{i + 1} {names[i]} {d[i]:.3f}" for i in range(n)], rotation_error(poses[-1], target)[0, :n]
     pairs, kept = contact_pairs(poses[-1], batch)
-    samples = [float(mon_loss(params, batch, config, z[None])) for z in
-               sample_noise(onp.random.default_rng(1), config, 10, batch)]
+    samples = [float(mon_loss(params, batch, config, z[None], model=model)) for z in
+               sample_noise(onp.random.default_rng(1), config, 10, batch, model)]
     blocks = [
         ("§3.1", "v_i(0) = PointNet(P_i)", "pointnet",
          [sym("P_i", "B, P, N, 3", pcs) + " -> " + sym("v_i(0)", "B, P, F", v0)]),
@@ -3285,7 +3292,7 @@ def explain_lines(params, batch, config, zs, names):
           + f"; |q_i| = 1 to {onp.abs(onp.linalg.norm(last['T_new'][0, :n, 3:], axis=-1) - 1).max():.0e}",
           f"part 1 ({names[0]}): c_1 " + " -> ".join(c(T) for T in poses) + f"; truth c*_1 {c(batch['part_poses'])}"]),
         ("Eq. 11", "L_mon = min over the paper's N (our S) noise samples of the sum below", "mon_loss",
-         [sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs)):.4f}"
+         [sym("z", "S, B, Z", zs) + f"; L_mon = {float(mon_loss(params, batch, config, zs, model=model)):.4f}"
           f"; this sample: {each.sum(0) @ weights:.4f}"]),
         ("Eq. 12", "L_t = mean_i |c_i - c*_i|^2 (equivalent parts matched first)", "translation_loss", [loss(0)]),
         ("Eq. 13", "L_r = mean_i d_c(q_i(P_i), q*_i(P_i))", "rotation_loss", [loss(1)]),
@@ -3420,7 +3427,7 @@ def attention_line(name, att):
 def cmd_explain(args):
     if args.ckpt:
         params, _, config = checkpoint(args, "explain walks its equations")
-        who = f"trained weights from {args.ckpt}"
+        who = f"trained weights from {args.ckpt}" + ", the release's reading (--recipe release)" * bool(config.release)
     else:
         config = Config.tiny()
         params = init_params(config, args.seed)
@@ -3428,7 +3435,7 @@ def cmd_explain(args):
     shape, _ = chosen_shape(args, config)
     n, c = len(shape["part_ids"]), config
     batch = make_batch([shape], max_parts=c.max_parts, dtype=c.dtype)
-    zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch)
+    zs = sample_noise(onp.random.default_rng(args.seed), c, c.mon, batch, model_of(c))
     print("\n".join([f"explain: {args.category} {shape_label(shape)}, {n} parts; {who}",
                      f"sizes: B=1 P={n} N={c.n_points} F={c.feat_dim} H={c.hidden_dim} Z={c.noise_dim} "
                      f"C={c.feat_widths[-1]} S={c.mon}; iteration t = 0..{c.n_iters - 1} takes T(t) to T(t+1), "
@@ -3445,8 +3452,8 @@ def run_config(args, saved=None):
     variant = set(args.variants or ()) | ({args.directions} - {None, "both"})
     if variant:
         changes["variant"] = tuple(sorted(variant))
-    if args.recipe:
-        changes["release"] = tuple(RELEASE_SWITCHES) if args.recipe == "release" else ()
+    if args.recipe:                                            # the release's: its switches and its L2 (a flag wins)
+        changes = {**(RELEASE_RECIPE if args.recipe == "release" else {"release": ()}), **changes}
     try:
         config = dataclasses.replace(base, **changes)
         check_config(config)
@@ -3587,7 +3594,7 @@ def scored(r):
 def checkpoint(args, plain=""):
     """--ckpt's (params, Adam state, config). --category, if not given, is the one it was trained on; given, it must
     be that one unless --category-mismatch-ok. A checkpoint that does not record it (older) is not checked. With
-    `plain` (why), its model must be RGL-NET as in the paper: no baseline, variant or recipe."""
+    `plain` (why), its model must be RGL-NET, the paper's or the release's reading: no baseline or Table 2 variant."""
     params, opt, run, config, _ = load_checkpoint(args.ckpt)
     trained = run.get("category")
     args.category = args.category or trained or RUN_DEFAULTS["category"]
@@ -3595,8 +3602,8 @@ def checkpoint(args, plain=""):
         print(f"note: {args.ckpt} records no category; --category {args.category} is not checked", file=sys.stderr)
     expect(trained in (None, args.category) or args.category_mismatch_ok, args.ckpt, "run",
            f"a model of --category {args.category} (--category-mismatch-ok: use it anyway)", f"one of {trained}")
-    expect(not plain or is_paper_model(config), args.ckpt, "config", f"RGL-NET as in the paper ({plain})",
-           f"model {config.model}, a variant")
+    expect(not plain or config.model == "rgl" and not config.variant, args.ckpt, "config",
+           f"RGL-NET, the paper's or the release's reading ({plain})", f"model {config.model}, a variant")
     return params, opt, config
 
 

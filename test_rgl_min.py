@@ -1639,7 +1639,8 @@ def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys
         R.save_checkpoint(ckpt, flat, R.adam_init(flat), {"seed": 0}, config, {"train": [], "val": []})
         common = ["plot", "--ckpt", ckpt, "--data-dir", data_dir, "--shape", sid, "--out", tmp_path / "p.png"]
         code, err = cli(common + (["--weights"] if name == "variant" else []), capsys)     # points: any plot
-        want = "RGL-NET as in the paper" if name == "variant" else "at least n_points = 5000 points per part"
+        want = ("RGL-NET, the paper's or the release's" if name == "variant"
+                else "at least n_points = 5000 points per part")
         assert code == 2 and want in err and "found" in err, err
     ckpt = tmp_path / "variant.npz"
     assert R.main(["plot", "--ckpt", str(ckpt), "--data-dir", str(data_dir), "--shape", str(sid),
@@ -2746,6 +2747,9 @@ def test_release_adam_does_not_clip():
 def test_release_recipe_trains_and_has_gradients(micro_data, tmp_path):
     config = dataclasses.replace(MICRO_TRAIN, steps=20, lr=1e-2, release=tuple(R.RELEASE_SWITCHES))
     assert R.run_config(R.parser().parse_args(["train", "--recipe", "release"])).release == tuple(R.RELEASE_SWITCHES)
+    for flags, decay in (([], 1e-5), (["--weight-decay", "0"], 0.0)):    # the release's L2 (a flag given wins)
+        tiny = R.run_config(R.parser().parse_args(["train", "--tiny", "--recipe", "release"] + flags))
+        assert (tiny.weight_decay, tiny.decoupled_decay) == (decay, False) and R.Config.tiny().weight_decay == 0
     _, history = R.run_training(config, micro_data, [], tmp_path, seed=0, log_every=100)
     losses = onp.array(history["train"])[:, 1]
     assert losses[-5:].mean() < 0.85 * losses[:5].mean()
@@ -3424,7 +3428,15 @@ def test_explain_walks_the_equations_untrained_and_trained(data_dir, micro_data,
     assert [panel[0] for panel in rows[0]][:3] + [panel[0] for panel in rows[0]][4:] == [
         f"train shape 1 of 7 (id {shape['shape_id']})\nT(0) = identity", "T(1)", "T(2)", "ground truth"]
     assert re.fullmatch(r"T\(3\): PA \d+%", rows[0][3][0]) and rows[0][-1][1].shape == shape["part_pcs"].shape
+    release = dataclasses.replace(config, release=tuple(R.RELEASE_SWITCHES))       # the authors' network, imported
+    flat = R.flatten(R.init_params(release))[0]
+    R.save_checkpoint(tmp_path / "release.npz", flat, R.adam_init(flat), {"seed": 0, "category": "Chair"}, release,
+                      {"train": [], "val": []})
     capsys.readouterr()
+    assert R.main(["explain", "--ckpt", str(tmp_path / "release.npz"), "--data-dir", str(data_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "the release's reading" in out.splitlines()[0]
+    check_explained(out, data_dir, release)
     assert R.main(["explain", "--shape", "999", "--data-dir", str(data_dir)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: --shape")

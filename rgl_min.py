@@ -54,7 +54,6 @@ if __name__ == "__main__":                  # (an exception raised here could be
 
 import argparse
 import collections
-import concurrent.futures
 import contextlib
 import dataclasses
 import functools
@@ -62,12 +61,13 @@ import hashlib
 import io
 import json
 import math
-import multiprocessing
+import multiprocessing.connection
 import os
 import pathlib
 import pickle
 import typing
 import resource
+import shutil
 import time
 import timeit
 import zipfile
@@ -2346,15 +2346,22 @@ def cached_split(data_dir, category, split, n_points, seed):
     return tuple(load_split(data_dir, category, split, n_points=n_points, seed=seed))
 
 
-def experiment_data(root, counts):
-    """make-data's generator (seed 0), once per run folder: -> (its folder, {"seconds", "MB"} it took)."""
+def experiment_data(root, counts, make=True):
+    """make-data's generator (seed 0), once per run folder: -> (its folder, {"seconds", "MB"} it took, or None if not
+    made). Written in a folder of this process's, then renamed into place: processes sharing root (--shard) never
+    write one file together, and an interrupt leaves no partial data."""
     data = root / ("data_" + "_".join(f"{c}{n}" for c, n in counts.items()))
-    if not (data / "made.json").is_file():
-        t0 = time.time()
-        write_dataset(data, 0, counts)
-        size = sum(f.stat().st_size for f in data.rglob("*") if f.is_file())
-        write_json(data / "made.json", {"seconds": time.time() - t0, "MB": size / 2 ** 20})
-    return data, json.loads((data / "made.json").read_text())
+    if make and not (data / "made.json").is_file():
+        t0, mine = time.time(), root / f".{data.name}.{os.uname().nodename}.{os.getpid()}"
+        try:
+            write_dataset(mine, 0, counts)
+            size = sum(f.stat().st_size for f in mine.rglob("*") if f.is_file())
+            write_json(mine / "made.json", {"seconds": time.time() - t0, "MB": size / 2 ** 20})
+            with contextlib.suppress(OSError):                # another process's came first: the same bytes
+                os.rename(mine, data)
+        finally:
+            shutil.rmtree(mine, ignore_errors=True)
+    return data, json.loads((data / "made.json").read_text()) if (data / "made.json").is_file() else None
 
 
 def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=False, samples=10, batch_size=16):
@@ -2376,16 +2383,67 @@ def sample_results(params, shapes, config, seed, order="stored", drop=0.0, loss=
     return {k: {m: onp.concatenate([o[k][m] for o in out], axis=1) for m in out[0][k]} for k in out[0]}
 
 
+def cell_result(job):
+    """A finished cell's result.json, or None. Cells are named by their changes from Config.tiny(), so one whose
+    checkpoint's config is not this run's (the preset changed) is refused."""
+    out = cell_dir(*job)
+    if not (out / "result.json").is_file():
+        return None
+    diff = config_diff(load_checkpoint(out / "checkpoint.npz")[3], cell_config(*job[:2]))
+    expect(not diff, out / "checkpoint.npz", "config", "this cell's config (has Config.tiny() changed? use another "
+           "--out)", "; ".join(diff))
+    return json.loads((out / "result.json").read_text())
+
+
+def pid_alive(pid):
+    """Whether a process of this id runs on this host (signal 0 sends nothing; another user's process refuses it)."""
+    try:
+        os.kill(pid, 0)
+    except OSError as err:
+        return isinstance(err, PermissionError)
+    return True
+
+
 def run_cell(job):
-    """Train one cell (or reuse its result), evaluate it once on every test shape: the best of 10 samples
-    under both protocols, and where the noise / missing sections read it, each sample's loss / parts removed."""
+    """Train one cell under its claim, claim.json (host, pid, start time; its mtime the heartbeat, touched every step),
+    made whole and atomically by os.link, which fails where one exists: two processes never train one cell. A claim of
+    a process gone from this host, or one silent for CLAIM_TIMEOUT s, is taken over, saying so. -> the cell's result
+    (or that of a process that finished it meanwhile), or None while another live process holds the claim."""
+    out, me = cell_dir(*job), {"host": os.uname().nodename, "pid": os.getpid(), "start": time.time()}
+    claim, mine = out / "claim.json", out / f".claim.{me['host']}.{me['pid']}"
+    taken = mine.with_name(mine.name + ".taken")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(mine, me)
+    try:
+        while True:
+            with contextlib.suppress(FileExistsError):
+                os.link(mine, claim)
+                break
+            with contextlib.suppress(FileNotFoundError):           # (released meanwhile: claim it again)
+                held, age = json.loads(claim.read_text()), time.time() - claim.stat().st_mtime
+                gone = held["host"] == me["host"] and not pid_alive(held["pid"])
+                if not gone and age < CLAIM_TIMEOUT:
+                    return None
+                os.rename(claim, taken)                            # of two takers at once, one moves it
+                if json.loads(taken.read_text()) != held:          # a fresh claim came between: it stays
+                    os.link(taken, claim)
+                    return None
+                print(f"{out.name}: taking over the claim of {held['host']} pid {held['pid']} (from "
+                      f"{time.ctime(held['start'])}): " + ("that process is gone" if gone else f"silent {age:.0f} s"))
+        try:
+            return cell_result(job) or train_cell(job, claim)
+        finally:
+            claim.unlink()
+    finally:
+        mine.unlink()
+        taken.unlink(missing_ok=True)
+
+
+def train_cell(job, claim):
+    """Train one cell, evaluate it once on every test shape: the best of 10 samples under both protocols, and
+    where the noise / missing sections read it, each sample's loss / parts removed."""
     ex, name, category, seed = job
     out, config, order = cell_dir(ex, name, category, seed), cell_config(ex, name), SETTINGS[name][1]
-    if (out / "result.json").is_file():                       # cells are named by their changes from Config.tiny()
-        diff = config_diff(load_checkpoint(out / "checkpoint.npz")[3], config)
-        expect(not diff, out / "checkpoint.npz", "config", "this cell's config (has Config.tiny() changed? use another "
-               "--out)", "; ".join(diff))
-        return {**json.loads((out / "result.json").read_text()), "reused": True}
     t0, test = time.time(), list(cached_split(ex.data_dir, category, "test", config.n_points, seed))
     size, kept = TEST_BATCHES.get(name, RELEASE_BATCH), out / "curve.json"       # the curve survives an interrupt
     best = lambda r: {p: {k: v.tolist() for k, v in protocol.best(r[p], size).items()} for p, protocol in
@@ -2393,6 +2451,7 @@ def run_cell(job):
     curve = json.loads(kept.read_text()) if (out / "checkpoint.npz").is_file() and kept.is_file() else {}
 
     def score(step, state):                                    # (the last step is scored below, once)
+        os.utime(claim)                                        # the claim's heartbeat
         if step in CURVE_STEPS and step < config.steps:
             curve[str(step)] = best(sample_results(state["unflatten"](state["flat"]), test, config, seed, order))
             write_json(kept, curve)
@@ -2414,42 +2473,86 @@ def run_cell(job):
     return result
 
 
-def progress(jobs, workers):
-    """A line now, and one as each cell ends (a default run takes hours): -> done(job, result) -> result."""
-    t0, ended = time.time(), []
-    print(f"experiments: {len(jobs)} training runs, {max(workers, 1)} at a time (a run finished before is reused); "
-          "a line as each ends", flush=True)
+def cell_seconds(ex, name, category):
+    """A cell's wall time, estimated from one timed training step and one scored test shape."""
+    config = cell_config(ex, name)
+    with contextlib.redirect_stdout(io.StringIO()):            # (the splits' load lines are the cells' to print)
+        train_s, test = (list(cached_split(ex.data_dir, category, s, config.n_points, 0)) for s in ("train", "test"))
+    flat, unflatten = flatten(init_params(config, 0))
+    state, t0 = {"flat": flat, "unflatten": unflatten, "opt": adam_init(flat), "history": {"train": []}}, time.time()
+    train(dataclasses.replace(config, steps=1), train_s, state, optimiser_of(config), model=model_of(config))
+    t1 = time.time()
+    sample_results(unflatten(flat), test[:1], config, 0, SETTINGS[name][1])
+    scored = 1 + sum(step < config.steps for step in CURVE_STEPS)      # the curve's steps and the last
+    return config.steps * (t1 - t0) + scored * len(test) * (time.time() - t1)
+
+
+def progress(jobs, workers, note):
+    """The first line: the runs and their wall time, estimated per setting (cell_seconds); then a line as each cell
+    ends, with the cells and the time left: -> done(job, result) -> result."""
+    timed = {k: cell_seconds(jobs[0][0], *k) for k in dict.fromkeys(j[1:3] for j in jobs)}
+    t0, ended, cost = time.time(), [], lambda js: sum(timed[j[1:3]] for j in js)
+    clock = lambda s: f"{s // 3600:.0f} h {s % 3600 // 60:02.0f} min"
+    print(f"experiments: {len(jobs)} training runs to go ({note}), {workers} at a time: about "
+          f"{clock(cost(jobs) / workers)} (a training step and a scored test shape timed per setting)", flush=True)
 
     def done(job, result):
-        ended.append(bool(result.get("reused")))
-        minutes = (len(jobs) - len(ended)) * (time.time() - t0) / max(ended.count(False), 1) / 60
-        what, pa = f"cell {len(ended)} of {len(jobs)} ({', '.join(map(str, job[1:]))})", figure(result["release"], "PA")
-        print(f"{what}: reused" if ended[-1] else f"{what}: {result['seconds']:.0f} s, test PA {pa:.1f} % (release "
-              f"protocol); about {minutes:.0f} min to go", flush=True)
+        ended.append(job)
+        rest = [j for j in jobs if j not in ended]
+        said = (f"{result['seconds']:.0f} s, test PA {figure(result['release'], 'PA'):.1f} % (release protocol)"
+                if result else "left to the process that holds its claim.json")
+        print(f"cell {len(ended)} of {len(jobs)} ({', '.join(map(str, job[1:]))}): {said}; {len(rest)} left, about "
+              f"{clock((time.time() - t0) * cost(rest) / cost(ended))}", flush=True)
         return result
     return done
 
 
-def run_cells(jobs, workers):
-    """Run the cells, `workers` processes at a time, each with one BLAS thread (two processes of two
-    threads on this 2-core machine ran a training step at half the speed); -> results in order."""
-    done = progress(jobs, workers)
+def cell_process(job):
+    """A worker's cell. Ctrl-C is the parent's: the worker starts with SIGINT ignored (run_cells), then blocks it, so
+    that run_training's handler never sees it either. SIGTERM, the parent's stop, stops it once as Ctrl-C does
+    (stop_training): a cell being trained leaves its checkpoint."""
+    try:
+        signal.signal(signal.SIGTERM, stop_training)
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT])
+        run_cell(job)
+    except (DataError, FloatingPointError) as err:
+        sys.exit(f"error: {err}")                              # (exit code 1)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+def run_cells(jobs, workers, note):
+    """Train the cells, `workers` processes at a time, each with one BLAS thread (two processes of two threads on
+    this 2-core machine ran a training step at half the speed), a line as each ends (progress). On Ctrl-C or SIGTERM
+    the workers are stopped with SIGTERM (a cell being trained keeps its checkpoint), killed after STOP_WAIT s."""
+    done, todo, running, saved = progress(jobs, workers, note), list(jobs), {}, dict(os.environ)
     if workers <= 1:
         return [done(j, run_cell(j)) for j in jobs]
-    saved = dict(os.environ)
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     try:
-        with concurrent.futures.ProcessPoolExecutor(workers, multiprocessing.get_context("spawn")) as pool:
-            futures = []
-            for job in jobs:                                   # `workers` cells at a time: after Ctrl-C none is queued
-                if len(busy := [f for f in futures if not f.done()]) >= workers:
-                    concurrent.futures.wait(busy, return_when=concurrent.futures.FIRST_COMPLETED)
-                futures.append(pool.submit(run_cell, job))
-                futures[-1].add_done_callback(lambda f, j=job: f.cancelled() or f.exception() or done(j, f.result()))
-            return [f.result() for f in futures]
+        while todo or running:
+            while todo and len(running) < workers:
+                worker = multiprocessing.get_context("spawn").Process(target=cell_process, args=todo[:1], daemon=True)
+                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)    # (this process's: after the start)
+                keep = signal.signal(signal.SIGINT, signal.SIG_IGN)         # the worker's, from its start
+                worker.start()
+                running[worker] = todo.pop(0)
+                signal.signal(signal.SIGINT, keep)
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+            multiprocessing.connection.wait([w.sentinel for w in running])
+            for worker in [w for w in running if w.exitcode is not None]:
+                if (job := running.pop(worker)) and worker.exitcode:           # (its error line is above)
+                    raise DataError(f"{cell_dir(*job)}: its worker process ended with exit code {worker.exitcode}")
+                done(job, cell_result(job))
     finally:
         os.environ.clear()
         os.environ.update(saved)
+        with stop_signals_held():                              # (a second Ctrl-C waits for the workers' end)
+            for worker in running:
+                worker.terminate()
+            for worker in running:
+                worker.join(STOP_WAIT)
+                worker.kill()
 
 
 def mean_std(values, digits=1):
@@ -2506,10 +2609,10 @@ def claim_row(what, category, metric, paper, a, b, stat, words=VERDICTS):
 def claims_table(claims, title="The paper's claims, tested", first="claim (paper: first ahead)", words=VERDICTS,
                  lead="the paper's better setting is ahead here (positive: as in the paper", early=None):
     """A table of paired comparisons, with the count of each verdict (the report's first table: the claims);
-    early: {(claim, category, metric): verdict} of the same runs at EARLY steps, a column beside the verdict."""
+    early: {(claim, category, metric): (lead, verdict)} of the same runs at EARLY steps, a column beside the verdict."""
     count = ", ".join(f"{sum(c[0] == v for c in claims)} {v}" for v in words)
     if early:
-        then = [early.get(tuple(c[1][:3]), "-") for c in claims]
+        then = [early.get(tuple(c[1][:3]), (None, "-"))[1] for c in claims]
         claims = [(v, row + [e]) for (v, row, _), e in zip(claims, then)]
         count += (f"; at {EARLY} steps of the same runs: " + ", ".join(f"{then.count(v)} {v}" for v in words) +
                   f"; {sum(e not in (v, '-') for (v, _), e in zip(claims, then))} verdicts changed with training "
@@ -2617,8 +2720,11 @@ def whole_shape(batch, points, rng):
 
 
 def exp_tables(key, ex, res, words=VERDICTS):
-    """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims."""
+    """One of the paper's tables: our figures (mean ± std over seeds) beside the paper's, and its claims; of its rows
+    and categories those the run trained (the default run trains a part)."""
     (names, cats), (pairs, metrics), ours = TABLES[key], CLAIMS[key], key not in PAPER   # ours: no paper numbers
+    names = [n for n in names if (n, cats[0], ex.seeds[0]) in res]
+    cats, pairs = [c for c in cats if (names[0], c, ex.seeds[0]) in res], [p for p in pairs if set(p) <= set(names)]
     paper = lambda n, c: PAPER[key].get((n.removesuffix(" (as released)"), c), PAPER[key].get(n))
     said = lambda n, c: "{} / {} / {}".format(*paper(n, c)) if paper(n, c) else "not in the paper"
     cell = lambda n, c, m, p: mean_std(figure(stack(per_seed(ex, res, n, c, p)), m), 4 if m == "SCD" else 1)
@@ -2793,37 +2899,71 @@ SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the setting
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
     "recipes": (exp_recipes, *TABLES["recipes"]), "attention": (exp_attention, *TABLES["weight decay"])}
 EXPERIMENTS = tuple(SECTIONS)
-DEFAULT_EXPERIMENTS = ("table1", "table2", "table3", "attention")   # the claims the paper rests on; the rest: --only
+SEEDS, STEPS = 5, 800   # the default run's seeds per setting and steps per run (README: the plateau of the recipe)
+HEADLINE = {  # the default run (no --only, no --full): the comparisons the paper rests on, -> (settings, categories)
+    "table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair",)),
+    "table2": (["complete", "without attention"], ("Chair",)), "table3": TABLES["table3"]}
+CLAIM_TIMEOUT, STOP_WAIT = 900, 10   # s: a claim without heartbeat is a crashed process's; workers' time to stop
+MARKS = dict(zip(VERDICTS, ("✓", "✗", "?")))
 
 
-def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None, again=()):
-    """Train every cell the chosen experiments need (cached), then write REPORT.md and figures.
-    Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts).
+def grids(sections, early, steps):
+    """GRIDS.md: a grid per experiment, rows its comparisons, columns its metrics; each entry the lead, its 95 %
+    interval and the verdict's mark, at `steps` and (early: {claim: (lead, verdict)}) at EARLY steps."""
+    text = [f"# The verdicts at a glance\n\nEach entry: the lead [95 % interval] and the verdict after {steps} steps "
+            f"({', '.join(f'{m} {v}' for v, m in MARKS.items())}); after the semicolon, the same at {EARLY} steps "
+            "of the same runs. REPORT.md has the long form."]
+    for e, claims in sections:
+        metrics, entries = list(dict.fromkeys(row[2] for _, row, _ in claims)), {}
+        for verdict, row, _ in claims:
+            then = early.get(tuple(row[:3]))
+            entries[tuple(row[:3])] = f"{row[5]} {MARKS[verdict]}" + (f"; {then[0]} {MARKS[then[1]]}" if then else "")
+        pairs = dict.fromkeys(tuple(row[:2]) for _, row, _ in claims)
+        text += [f"## {e}\n\n" + markdown(["comparison"] + metrics, [[f"{w.split(': ', 1)[-1]} ({c})"] + [
+            entries.get((w, c, m), "") for m in metrics] for w, c in pairs])] if claims else []
+    return "\n\n".join(text) + "\n"
+
+
+def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None, again=(), rows=None,
+                    shard=(0, 1), train=True):
+    """Train the cells the chosen experiments need (rows: {experiment: (settings, categories)} where not SECTIONS';
+    of shard (K, N) the K-th of N fixed slices; none if not train), then write REPORT.md, GRIDS.md and the figures
+    of the experiments whose cells are all finished, naming the cells missing. Without data_dir, the data are
+    generated once under root (EXPERIMENT_COUNTS, or counts).
     again: a second, independent set of seeds, whose claims are compared with seeds' (replication)."""
+    flag = "" if rows else " --full" if tuple(only) == EXPERIMENTS else f" --only {','.join(only)}"
+    needs = {e: {(n, c, s) for n in names for c in cats for s in seeds + again}
+             for e, (names, cats) in ((e, (rows or {}).get(e, SECTIONS[e][1:])) for e in only)}
     root, t0, counts = pathlib.Path(root), time.time(), counts or EXPERIMENT_COUNTS
     root.mkdir(parents=True, exist_ok=True)
-    data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts)
+    data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts, make=train)
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
-    jobs = sorted({(ex, n, c, s) for e in only for n in SECTIONS[e][1] for c in SECTIONS[e][2] for s in seeds + again},
-                  key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
-    cells = {cell_dir(*j): j for j in jobs}                    # rows with the same settings share a run
-    done = dict(zip(cells, run_cells(list(cells.values()), workers)))
-    res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs}, [], [], {}
+    jobs = sorted({(ex, *k) for ks in needs.values() for k in ks}, key=lambda j: (cell_config(ex, j[1]).model != "dgl",
+                                                                                  j[1:]))
+    cells = list({cell_dir(*j): j for j in jobs}.values())     # rows with the same settings share a run
+    if train:
+        mine = cells[shard[0]::shard[1]]
+        todo = [j for j in mine if not cell_result(j)]
+        run_cells(todo, workers, f"of {steps} steps; {len(mine) - len(todo)} of its {len(mine)} cells finished "
+                  "before" + (f"; shard {shard[0]}/{shard[1]} of {len(cells)} cells" if shard[1] > 1 else ""))
+    done = {cell_dir(*j): r for j in cells if (r := cell_result(j))}
+    res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs if cell_dir(*j) in done}, [], [], {}
+    ready, missing = [e for e in only if needs[e] <= res.keys()], [j[1:] for j in cells if cell_dir(*j) not in done]
     at_early = {k: {**r, **r["curve"][str(EARLY)]} for k, r in res.items()} if EARLY < steps else None
     # the second seed set's claims; the figures these calls draw, the loop below redraws from `seeds`
-    second = [c for e in only for c in SECTIONS[e][0](ex._replace(seeds=again), res)[1]] if again else []
-    for e in only:
+    second = [c for e in ready for c in SECTIONS[e][0](ex._replace(seeds=again), res)[1]] if again else []
+    for e in ready:
         t = time.time()
-        body, rows = SECTIONS[e][0](ex, res)
-        claims += rows
+        body, found = SECTIONS[e][0](ex, res)
+        claims.append((e, found))
         if at_early and e in TABLES and e not in ("recipes", "weight decay"):      # the claims of the paper's tables
-            early.update({tuple(row[:3]): v for v, row, _ in SECTIONS[e][0](ex, at_early)[1]})
+            early.update({tuple(row[:3]): (row[5], v) for v, row, _ in SECTIONS[e][0](ex, at_early)[1]})
         sections.append(f"## {e}\n\n{body}\n\n(section time {time.time() - t:.0f} s)")
     tests = {c: len(r["release"]["scd"]) for (_, c, _), r in sorted(res.items())}
     data = (f"generated by make-data's write_dataset (seed 0, {dict(counts)} shapes) in {made['seconds']:.0f} s, "
             f"{made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
-    head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny --only "
-            f"{','.join(only)} --seeds {len(seeds)} --steps {steps}{' --replicate' * bool(again)}`; written "
+    head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny{flag} "
+            f"--seeds {len(seeds)} --steps {steps}{' --replicate' * bool(again)}`; written "
             f"{time.strftime('%Y-%m-%d')}. Data: "
             f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
             "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the "
@@ -2834,13 +2974,20 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
             "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "
             "candidates and the best sample per batch of 4. \"CA, Eq. 17\" is the paper's protocol (no mirrors, "
             "best sample per shape). The data differ from PartNet: compare orderings, not values.")
-    train_time, reused = sum(r["seconds"] for r in done.values()), sum(bool(r.get("reused")) for r in done.values())
-    tail = (f"Total wall time {time.time() - t0:.0f} s ({len(done)} training runs for {len(res)} table rows, "
-            f"{reused} runs reused from an earlier call; {train_time:.0f} s of training and evaluation "
-            f"in {workers} processes, {train_time / len(done):.0f} s per run).")
-    replicated = [replication(claims, second, seeds, again)] if again else []
-    text = "\n\n".join([head, claims_table(claims, early=early)] + replicated + sections + [tail])
+    waiting = (f"**Not finished: {len(missing)} of {len(cells)} cells, so "
+               f"{', '.join(e for e in only if e not in ready)} wait** (`--report` writes this file again): " +
+               "; ".join(" / ".join(map(str, k)) for k in missing))
+    train_time = sum(r["seconds"] for r in done.values())
+    tail = (f"{len(done)} training runs for {len(res)} table rows: {train_time:.0f} s of training and evaluation, "
+            f"{train_time / max(len(done), 1):.0f} s per run.")
+    flat = [c for _, found in claims for c in found]
+    replicated = [replication(flat, second, seeds, again)] if again else []
+    text = "\n\n".join([head] + [waiting] * bool(missing) + [claims_table(flat, early=early)] + replicated +
+                       sections + [tail])
     atomic_write(root / "REPORT.md", lambda f: f.write(text.encode()))
+    atomic_write(root / "GRIDS.md", lambda f: f.write(grids(claims, early, steps).encode()))
+    print(f"experiments: {time.time() - t0:.0f} s; {len(done)} of {len(cells)} cells finished" +
+          (f"; missing: {waiting.split(': ', 1)[1]}" if missing else ""))
     return root / "REPORT.md"
 
 
@@ -3727,12 +3874,27 @@ def cmd_bench(args):
 
 
 def cmd_experiments(args):
-    only = args.only.split(",") if args.only else list(DEFAULT_EXPERIMENTS)
+    only = args.only.split(",") if args.only else EXPERIMENTS if args.full else list(HEADLINE)
     if unknown := [e for e in only if e not in EXPERIMENTS]:
         raise DataError(f"--only: unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
-    path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers,
-                           again=tuple(range(args.seeds, 2 * args.seeds)) if args.replicate else ())
-    print(f"wrote {path}")
+    try:
+        path = run_experiments(only, tuple(range(args.seeds)), args.steps, args.out, args.data_dir, args.workers,
+                               again=tuple(range(args.seeds, 2 * args.seeds)) if args.replicate else (),
+                               rows=None if args.only or args.full else HEADLINE, shard=args.shard,
+                               train=not args.report)
+    except KeyboardInterrupt:                                  # (main's line speaks of train)
+        print("interrupted: the finished cells are kept, a cell being trained keeps its checkpoint; run the same "
+              "command again to go on", file=sys.stderr)
+        raise SystemExit(130) from None
+    print(f"wrote {path} and GRIDS.md beside it")
+
+
+def shard_of(text):
+    """The argparse type of --shard: "K/N" -> (K, N), 0 <= K < N."""
+    k, _, n = text.partition("/")
+    if not (k.isdigit() and n.isdigit() and int(k) < int(n)):
+        raise argparse.ArgumentTypeError(f"expected K/N, the K-th of N slices (0 <= K < N), found {text!r}")
+    return int(k), int(n)
 
 
 def at_least(low, kind=int):
@@ -3825,11 +3987,17 @@ def parser():
     m.add_argument("--counts", type=category_counts, help="shapes per category, e.g. Chair=64,Table=20,Lamp=20")
     r = sub.add_parser("experiments", help="the paper's tables and figures in miniature -> REPORT.md")
     r.add_argument("--tiny", action="store_true", help="Config.tiny() runs (the only size offered)")
-    r.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)} "
-                                  f"(default {','.join(DEFAULT_EXPERIMENTS)})")
-    r.add_argument("--seeds", type=at_least(1), default=5, help="seeds per setting (the unit of the intervals)")
-    r.add_argument("--steps", type=at_least(1), default=800, help="training steps per run, equal for every setting "
+    what = r.add_mutually_exclusive_group()
+    what.add_argument("--only", help=f"comma-separated subset of {','.join(EXPERIMENTS)} (default: Table 1 on "
+                      "chairs without the baselines as released, Table 3, and complete against without attention)")
+    what.add_argument("--full", action="store_true", help="every table and section")
+    r.add_argument("--seeds", type=at_least(1), default=SEEDS, help="seeds per setting (the unit of the intervals)")
+    r.add_argument("--steps", type=at_least(1), default=STEPS, help="training steps per run, equal for every setting "
                    "(default: where RGL-NET's smoothed val PA comes within 2 points of its plateau, README)")
+    r.add_argument("--shard", type=shard_of, default=(0, 1), help="K/N: train only the K-th of N fixed slices of the "
+                   "cells (a job array or N machines sharing --out; a cell is trained by one process only)")
+    r.add_argument("--report", action="store_true", help="train nothing: write REPORT.md and the figures from the "
+                   "finished cells, naming the ones missing")
     r.add_argument("--replicate", action="store_true", help="also train seeds N..2N-1 (N = --seeds) and report how "
                    "far their verdicts agree with those of seeds 0..N-1")
     r.add_argument("--workers", type=at_least(1), default=2, help="training processes at once")

@@ -1894,6 +1894,42 @@ def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_pa
     assert f"interrupted at step {opt['step']}" in out
 
 
+SMALL_EXPERIMENTS = """
+import dataclasses, sys
+sys.path.insert(0, {root!r})
+import rgl_min as R         # a smaller Config.tiny() here and, as the workers import this file again, in them
+SMALL = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                      rel_widths=(4,), pose_width=8, batch_size=2, match_points=8)
+R.Config.tiny = classmethod(lambda cls, **kw: dataclasses.replace(SMALL, **kw))
+R.EXPERIMENT_COUNTS = {{"Chair": 10}}
+if __name__ == "__main__":
+    sys.exit(R.main(sys.argv[1:]))
+"""
+
+
+def test_ctrl_c_stops_the_experiments_workers_and_exits_130_keeping_the_finished_cells(tmp_path):
+    """SIGINT to the process group (as Ctrl-C sends it) once the first of two workers' cells has ended."""
+    (tmp_path / "small.py").write_text(SMALL_EXPERIMENTS.format(root=str(ROOT)))
+    p = subprocess.Popen([sys.executable, str(tmp_path / "small.py"), "experiments", "--tiny", "--only", "table3",
+                          "--seeds", "1", "--steps", "1", "--out", str(tmp_path / "run")], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    for line in p.stdout:
+        if line.startswith("cell 1 of 4 ("):
+            break
+    t0 = R.time.time()
+    R.os.killpg(p.pid, R.signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and R.time.time() - t0 < 10 and "Traceback" not in out + err, err
+    assert err.endswith("interrupted: the finished cells are kept, a cell being trained keeps its checkpoint; run the "
+                        "same command again to go on\n")
+    while R.time.time() - t0 < 10 and subprocess.run(["pgrep", "-g", str(p.pid)]).returncode == 0:
+        R.time.sleep(0.1)                                     # (the workers ended before; the resource tracker now)
+    assert subprocess.run(["pgrep", "-g", str(p.pid)]).returncode == 1            # no process of the group is left
+    finished = list((tmp_path / "run" / "cells").glob("*/result.json"))
+    assert finished and all("release" in json.loads(f.read_text()) for f in finished)
+    assert not list((tmp_path / "run").rglob("*claim*")) and not list((tmp_path / "run").rglob("*.tmp"))
+
+
 def test_periodic_checkpoints_survive_a_kill(micro_data, tmp_path):
     def killed(step, state):
         if step == 5:
@@ -3121,7 +3157,8 @@ def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
     assert report.startswith("# rgl_min") and report.index("## The paper's claims, tested") < report.index("## table1")
     for section in R.EXPERIMENTS:
         assert f"## {section}\n" in report
-    assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "Total wall time" in report
+    assert "| RGL-NET | Lamp |" in report and "| random | Chair |" in report and "s of training and evaluation" in \
+        report
     assert "| release, training as the paper | Chair |" in report and "| comparison | category |" in report
     assert "| recipes: paper recipe vs release recipe | Chair | PA | no claim |" in report
     assert "| B-DGL | CA, Eq. 17 |" in report and report.count("## The paper's claims, tested") == 1
@@ -3154,7 +3191,7 @@ def test_baselines_as_released_train_as_their_scripts_and_stay_out_of_the_claims
     assert {"B-LSTM (as released)", "B-Global (as released)"} <= set(names) and not any("released" in b for b in pairs)
 
 
-def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch):
+def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continues(tmp_path, monkeypatch, capsys):
     base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
                          rel_widths=(4,), pose_width=8, batch_size=2)
     calls, real = [], R.run_training
@@ -3177,7 +3214,9 @@ def test_an_interrupted_experiment_keeps_its_finished_cells_and_a_rerun_continue
     stopped = next(c for c in cells if not (c / "result.json").is_file())
     assert R.load_checkpoint(stopped / "checkpoint.npz")[1]["step"] == 1
     done = {c: (c / "result.json").read_bytes() for c in cells if c != stopped}
-    assert "2 runs reused from an earlier call" in run().read_text()
+    capsys.readouterr()
+    assert run().is_file() and "4 training runs to go (of 2 steps; 2 of its 6 cells finished before)" in \
+        capsys.readouterr().out
     assert calls[3] is True and all(resume is False for resume in calls[4:])      # the stopped cell resumed
     assert all((c / "result.json").read_bytes() == b for c, b in done.items())
 
@@ -3225,9 +3264,11 @@ def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path,
     assert sorted(c.name[-5:] for c in (tmp_path / "cells").iterdir()) == ["_s0_2"] * 4 + ["_s1_2"] * 4
     assert "## Replication" in report and "from seeds [1]" in report and "of 6 verdicts agree" in report
     out = capsys.readouterr().out
-    assert "experiments: 8 training runs, 1 at a time (a run finished before is reused); a line as each" in out
+    assert out.startswith("experiments: 8 training runs to go (of 2 steps; 0 of its 8 cells finished before), 1 at "
+                          "a time: about 0 h 00 min (a training step and a scored test shape timed per setting)\n")
     lines = [line for line in out.splitlines() if line.startswith("cell ")]
-    assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "min to go" in lines[-1]
+    assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "; 0 left, about 0 h 00 min" in lines[-1]
+    assert "; 6 left, about 0 h 0" in lines[1]
 
 
 def test_experiments_refuse_a_finished_cell_whose_config_has_changed(tmp_path, monkeypatch):
@@ -3281,9 +3322,82 @@ def test_one_prediction_scored_as_evaluate_scores_it(micro_data):
     assert res["paper"]["loss"].shape == (3, 5) and (res["paper"]["loss"] > 0).all()
 
 
-def test_experiments_refuses_zero_seeds(tmp_path, capsys):
+def test_experiments_refuses_zero_seeds_a_shard_past_the_last_and_full_with_only(tmp_path, capsys):
     code, err = cli(["experiments", "--tiny", "--seeds", "0", "--out", tmp_path], capsys)
     assert code == 2 and "--seeds: expected an integer >= 1, found '0'" in err and not list(tmp_path.iterdir())
+    code, err = cli(["experiments", "--tiny", "--shard", "16/16", "--out", tmp_path], capsys)
+    assert code == 2 and "--shard: expected K/N, the K-th of N slices (0 <= K < N), found '16/16'" in err
+    code, err = cli(["experiments", "--tiny", "--full", "--only", "table3", "--out", tmp_path], capsys)
+    assert code == 2 and "argument --only: not allowed with argument --full" in err and not list(tmp_path.iterdir())
+
+
+MINI = dict(base=R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
+                               rel_widths=(4,), pose_width=8, batch_size=2, match_points=8), counts={"Chair": 10})
+
+
+def test_the_default_experiments_are_the_headline_comparisons_and_report_trains_nothing(tmp_path, capsys):
+    path = R.run_experiments(list(R.HEADLINE), (0, 1), 2, tmp_path, workers=1, rows=R.HEADLINE, train=False, **MINI)
+    report = path.read_text()
+    assert "Command: `python rgl_min.py experiments --tiny --seeds 2 --steps 2`" in report
+    assert "**Not finished: 18 of 18 cells, so table1, table2, table3 wait** (`--report`" in report   # 9 per seed
+    for name in ("B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "complete", "without attention", "without L_t"):
+        assert f"{name} / Chair / 1" in report
+    assert "(as released) /" not in report and "/ Lamp /" not in report and not (tmp_path / "cells").exists()
+    out = capsys.readouterr().out                                 # no data made, no step timed, nothing trained
+    assert not list(tmp_path.glob("data_*")) and "training runs to go" not in out and "0 of 18 cells finished" in out
+
+
+def test_experiment_shards_train_disjoint_cells_and_merge_into_one_report(tmp_path, monkeypatch):
+    monkeypatch.setattr(R, "CURVE_STEPS", (1,))
+    monkeypatch.setattr(R, "EARLY", 1)
+    real = R.train_cell
+
+    def train_cell(job, claim):                               # which process trained which cell
+        with open(tmp_path / "trained.txt", "a") as log:
+            log.write(f"{R.os.getpid()} {claim.parent.name}\n")
+        return real(job, claim)
+    monkeypatch.setattr(R, "train_cell", train_cell)
+    pair = {"table2": (["complete", "without attention"], ("Chair",))}            # two cells
+    run = lambda root, **kw: R.run_experiments(["table2"], (0,), 2, tmp_path / root, workers=1, rows=pair, **MINI,
+                                               **kw)
+    fork, _ = R.multiprocessing.get_context("fork"), R.pyplot()          # (matplotlib loaded once, before the fork)
+    shards = [fork.Process(target=run, args=("shared",), kwargs={"shard": (k, 2)}) for k in (0, 1)]
+    for p in shards:
+        p.start()
+    for p in shards:
+        p.join(120)
+    assert [p.exitcode for p in shards] == [0, 0]
+    trained = [line.split() for line in (tmp_path / "trained.txt").read_text().splitlines()]
+    by = {pid: {cell for p, cell in trained if p == pid} for pid, _ in trained}
+    assert len(trained) == 2 and len({cell for _, cell in trained}) == 2 and [len(c) for c in by.values()] == [1, 1]
+    merged, alone = run("shared", train=False), run("alone")
+    same = lambda path: re.sub(r"\d+ s\b", "N s", path.read_text())                  # times differ, nothing else
+    assert same(merged) == same(alone) and "**Not finished" not in same(merged)
+    assert same(merged.with_name("GRIDS.md")) == same(alone.with_name("GRIDS.md"))
+    grid = merged.with_name("GRIDS.md").read_text()
+    number = r"-?(\d+\.\d|inf)"                                                  # (one seed: no interval)
+    assert re.search(r"## table2\n\n\| comparison \| PA \| CA \|\n\|---\|---\|---\|\n\| complete vs without "
+                     rf"attention \(Chair\) \| {number} \[{number}, {number}\] \?; {number} \[.*\] \? \|", grid)
+
+
+def test_a_cell_claimed_by_a_live_process_is_left_to_it_and_a_crashed_ones_taken_over(tmp_path, monkeypatch, capsys):
+    ex, host = R.Study(tmp_path, 2, (0,), "", MINI["base"]), R.os.uname().nodename
+    dead = subprocess.run(["true"]).args and subprocess.Popen(["true"])
+    dead.wait()
+    for name, (who, pid, age) in {"all losses": (host, R.os.getppid(), 0), "without L_s": (host, dead.pid, 0),
+                                  "without L_r": ("elsewhere", 1, R.CLAIM_TIMEOUT + 5)}.items():
+        out = R.cell_dir(ex, name, "Chair", 0)
+        out.mkdir(parents=True)
+        R.write_json(out / "claim.json", {"host": who, "pid": pid, "start": 0.0})
+        R.os.utime(out / "claim.json", (R.time.time() - age,) * 2)
+    report = R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, **MINI).read_text()
+    out = capsys.readouterr().out
+    assert f"taking over the claim of {host} pid {dead.pid} (from {R.time.ctime(0)}): that process is gone" in out
+    assert re.search(r"taking over the claim of elsewhere pid 1 \(from .*\): silent 90\d s", out)
+    assert "(all losses, Chair, 0): left to the process that holds its claim.json; " in out
+    assert "**Not finished: 1 of 4 cells, so table3 wait** (`--report` writes this file again): all losses / Chair " \
+           "/ 0" in report
+    assert [c.name for c in tmp_path.glob("cells/*/claim.json")] == ["claim.json"]     # the live one, kept
 
 
 # ---------------------------------------------------------------- speed-ups and the bench

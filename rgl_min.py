@@ -62,6 +62,7 @@ import io
 import json
 import math
 import multiprocessing.connection
+import multiprocessing.resource_tracker
 import os
 import pathlib
 import pickle
@@ -2508,12 +2509,12 @@ def progress(jobs, workers, note):
 
 
 def cell_process(job):
-    """A worker's cell. Ctrl-C is the parent's: the worker starts with SIGINT ignored (run_cells), then blocks it, so
-    that run_training's handler never sees it either. SIGTERM, the parent's stop, stops it once as Ctrl-C does
-    (stop_training): a cell being trained leaves its checkpoint."""
+    """A worker's cell. It starts with SIGINT and SIGTERM blocked (run_cells). SIGINT stays so, Ctrl-C being the
+    parent's; SIGTERM, the parent's stop, then stops it once as Ctrl-C does (stop_training): a cell being trained
+    leaves its checkpoint."""
     try:
         signal.signal(signal.SIGTERM, stop_training)
-        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT])
+        signal.pthread_sigmask(signal.SIG_SETMASK, [signal.SIGINT])
         run_cell(job)
     except (DataError, FloatingPointError) as err:
         sys.exit(f"error: {err}")                              # (exit code 1)
@@ -2529,15 +2530,14 @@ def run_cells(jobs, workers, note):
     if workers <= 1:
         return [done(j, run_cell(j)) for j in jobs]
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
+    multiprocessing.resource_tracker.ensure_running()          # (its start unblocks this process's signals)
     try:
         while todo or running:
             while todo and len(running) < workers:
                 worker = multiprocessing.get_context("spawn").Process(target=cell_process, args=todo[:1], daemon=True)
-                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)    # (this process's: after the start)
-                keep = signal.signal(signal.SIGINT, signal.SIG_IGN)         # the worker's, from its start
+                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)    # the worker inherits them blocked
                 worker.start()
                 running[worker] = todo.pop(0)
-                signal.signal(signal.SIGINT, keep)
                 signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
             multiprocessing.connection.wait([w.sentinel for w in running])
             for worker in [w for w in running if w.exitcode is not None]:

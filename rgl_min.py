@@ -2495,7 +2495,8 @@ def progress(jobs, workers, note):
     t0, ended, cost = time.time(), [], lambda js: sum(timed[j[1:3]] for j in js)
     clock = lambda s: f"{s // 3600:.0f} h {s % 3600 // 60:02.0f} min"
     print(f"experiments: {len(jobs)} training runs to go ({note}), {workers} at a time: about "
-          f"{clock(cost(jobs) / workers)} (a training step and a scored test shape timed per setting)", flush=True)
+          f"{clock(cost(jobs) / max(min(workers, len(jobs)), 1))} (a training step and a scored test shape timed per "
+          "setting)", flush=True)
 
     def done(job, result):
         ended.append(job)
@@ -2927,9 +2928,9 @@ def grids(sections, early, steps):
 def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=None, counts=None, again=(), rows=None,
                     shard=(0, 1), train=True):
     """Train the cells the chosen experiments need (rows: {experiment: (settings, categories)} where not SECTIONS';
-    of shard (K, N) the K-th of N fixed slices; none if not train), then write REPORT.md, GRIDS.md and the figures
-    of the experiments whose cells are all finished, naming the cells missing. Without data_dir, the data are
-    generated once under root (EXPERIMENT_COUNTS, or counts).
+    none if not train), then write REPORT.md, GRIDS.md and the figures of the experiments whose cells are all
+    finished, naming the cells missing -> its path; of shard (K, N) only train the K-th of N fixed slices -> None.
+    Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts).
     again: a second, independent set of seeds, whose claims are compared with seeds' (replication)."""
     flag = "" if rows else " --full" if tuple(only) == EXPERIMENTS else f" --only {','.join(only)}"
     needs = {e: {(n, c, s) for n in names for c in cats for s in seeds + again}
@@ -2946,6 +2947,8 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
         todo = [j for j in mine if not cell_result(j)]
         run_cells(todo, workers, f"of {steps} steps; {len(mine) - len(todo)} of its {len(mine)} cells finished "
                   "before" + (f"; shard {shard[0]}/{shard[1]} of {len(cells)} cells" if shard[1] > 1 else ""))
+    if shard[1] > 1:                                           # (--report writes the report, once)
+        return None
     done = {cell_dir(*j): r for j in cells if (r := cell_result(j))}
     res, sections, claims, early = {j[1:]: done[cell_dir(*j)] for j in jobs if cell_dir(*j) in done}, [], [], {}
     ready, missing = [e for e in only if needs[e] <= res.keys()], [j[1:] for j in cells if cell_dir(*j) not in done]
@@ -3886,7 +3889,7 @@ def cmd_experiments(args):
         print("interrupted: the finished cells are kept, a cell being trained keeps its checkpoint; run the same "
               "command again to go on", file=sys.stderr)
         raise SystemExit(130) from None
-    print(f"wrote {path} and GRIDS.md beside it")
+    print(f"wrote {path} and GRIDS.md beside it" if path else "--report writes REPORT.md once every shard has ended")
 
 
 def shard_of(text):

@@ -3360,7 +3360,7 @@ def test_experiment_shards_train_disjoint_cells_and_merge_into_one_report(tmp_pa
     pair = {"table2": (["complete", "without attention"], ("Chair",))}            # two cells
     run = lambda root, **kw: R.run_experiments(["table2"], (0,), 2, tmp_path / root, workers=1, rows=pair, **MINI,
                                                **kw)
-    fork, _ = R.multiprocessing.get_context("fork"), R.pyplot()          # (matplotlib loaded once, before the fork)
+    fork = R.multiprocessing.get_context("fork")
     shards = [fork.Process(target=run, args=("shared",), kwargs={"shard": (k, 2)}) for k in (0, 1)]
     for p in shards:
         p.start()

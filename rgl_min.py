@@ -2920,7 +2920,7 @@ def grids(sections, early, steps):
             then = early.get(tuple(row[:3]))
             entries[tuple(row[:3])] = f"{row[5]} {MARKS[verdict]}" + (f"; {then[0]} {MARKS[then[1]]}" if then else "")
         pairs = dict.fromkeys(tuple(row[:2]) for _, row, _ in claims)
-        text += [f"## {e}\n\n" + markdown(["comparison"] + metrics, [[f"{w.split(': ', 1)[-1]} ({c})"] + [
+        text += [f"## {e}\n\n" + markdown(["comparison"] + metrics, [[f"{w.removeprefix(e + ': ')} ({c})"] + [
             entries.get((w, c, m), "") for m in metrics] for w, c in pairs])] if claims else []
     return "\n\n".join(text) + "\n"
 

@@ -3175,6 +3175,14 @@ def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
     rgl = json.loads((R.cell_dir(study, "RGL-NET", "Chair", 0) / "result.json").read_text())
     assert sorted(rgl["curve"]) == ["1", "2"] and rgl["curve"]["2"]["paper"] == rgl["paper"]
     assert rgl["curve"]["1"]["paper"] != rgl["paper"] and len(rgl["attention"]["1"]["share"]) == 2
+    grid = (tmp_path / "GRIDS.md").read_text()                         # every claim, one line per comparison
+    assert "## table1\n\n| comparison | SCD | PA | CA |\n" in grid and "| RGL-NET vs B-DGL (Lamp) | " in grid
+    assert "| missing 20 %: RGL-NET vs B-DGL (Chair) | " in grid and "| V_E at 64 vs 32 (Chair) | " in grid
+    assert "| attention, no weight decay: legs' share to legs (of legs and backs) vs uniform weights at t = 2 " in grid
+    claims = report.split("## The paper's claims, tested")[1].split("\n## ")[0].count("\n| ") - 1   # (its head)
+    entries = [c for line in grid.splitlines() if line.startswith("| ") and not line.startswith("| comparison")
+               for c in line.split(" | ")[1:] if c.strip(" |")]
+    assert len(entries) == claims and all(re.search(r"\] [✓✗?]$", c.split(";")[0].strip(" |")) for c in entries)
     for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
                 "curves_table1.png", "curves_table4.png", "curves_weight_decay.png"):
         assert (tmp_path / fig).stat().st_size > 0

@@ -2510,9 +2510,9 @@ def progress(jobs, workers, note):
 
 
 def cell_process(job):
-    """A worker's cell. It starts with SIGINT and SIGTERM blocked (run_cells). SIGINT stays so, Ctrl-C being the
-    parent's; SIGTERM, the parent's stop, then stops it once as Ctrl-C does (stop_training): a cell being trained
-    leaves its checkpoint."""
+    """A worker's cell. It starts with SIGINT blocked (run_cells), and it stays so: Ctrl-C is the parent's. SIGTERM,
+    the parent's stop, ends it at once while it starts, then stops it once as Ctrl-C does (stop_training): a cell
+    being trained leaves its checkpoint."""
     try:
         signal.signal(signal.SIGTERM, stop_training)
         signal.pthread_sigmask(signal.SIG_SETMASK, [signal.SIGINT])
@@ -2531,18 +2531,21 @@ def run_cells(jobs, workers, note):
     if workers <= 1:
         return [done(j, run_cell(j)) for j in jobs]
     os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
-    multiprocessing.resource_tracker.ensure_running()          # (its start unblocks this process's signals)
+    multiprocessing.resource_tracker.ensure_running()          # (its start unblocks this process's SIGINT)
     try:
         while todo or running:
             while todo and len(running) < workers:
                 worker = multiprocessing.get_context("spawn").Process(target=cell_process, args=todo[:1], daemon=True)
-                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)    # the worker inherits them blocked
-                worker.start()
-                running[worker] = todo.pop(0)
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+                with stop_signals_held():                              # (this process's stop: after the start)
+                    signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT])      # the worker inherits it blocked
+                    worker.start()
+                    running[worker] = todo.pop(0)
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
             multiprocessing.connection.wait([w.sentinel for w in running])
             for worker in [w for w in running if w.exitcode is not None]:
-                if (job := running.pop(worker)) and worker.exitcode:           # (its error line is above)
+                if (job := running.pop(worker)) and worker.exitcode in (130, -signal.SIGTERM):
+                    raise KeyboardInterrupt                            # a worker stopped as by Ctrl-C: the run too
+                if worker.exitcode:                                    # (its error line is above)
                     raise DataError(f"{cell_dir(*job)}: its worker process ended with exit code {worker.exitcode}")
                 done(job, cell_result(job))
     finally:

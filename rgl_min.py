@@ -2543,8 +2543,9 @@ def run_cells(jobs, workers, note):
                     signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
             multiprocessing.connection.wait([w.sentinel for w in running])
             for worker in [w for w in running if w.exitcode is not None]:
-                if (job := running.pop(worker)) and worker.exitcode in (130, -signal.SIGTERM):
-                    raise KeyboardInterrupt                            # a worker stopped as by Ctrl-C: the run too
+                job = running.pop(worker)
+                if worker.exitcode in (130, -signal.SIGTERM):          # stopped as by Ctrl-C: the run stops too
+                    raise KeyboardInterrupt
                 if worker.exitcode:                                    # (its error line is above)
                     raise DataError(f"{cell_dir(*job)}: its worker process ended with exit code {worker.exitcode}")
                 done(job, cell_result(job))
@@ -2936,14 +2937,14 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
     Without data_dir, the data are generated once under root (EXPERIMENT_COUNTS, or counts).
     again: a second, independent set of seeds, whose claims are compared with seeds' (replication)."""
     flag = "" if rows else " --full" if tuple(only) == EXPERIMENTS else f" --only {','.join(only)}"
-    needs = {e: {(n, c, s) for n in names for c in cats for s in seeds + again}
-             for e, (names, cats) in ((e, (rows or {}).get(e, SECTIONS[e][1:])) for e in only)}
+    rows = {e: (rows or {}).get(e, SECTIONS[e][1:]) for e in only}     # experiment -> (settings, categories)
+    needs = {e: {(n, c, s) for n in names for c in cats for s in seeds + again} for e, (names, cats) in rows.items()}
     root, t0, counts = pathlib.Path(root), time.time(), counts or EXPERIMENT_COUNTS
     root.mkdir(parents=True, exist_ok=True)
     data_dir, made = (data_dir, None) if data_dir else experiment_data(root, counts, make=train)
     ex = Study(root, steps, tuple(seeds), str(data_dir), base or Config.tiny())
-    jobs = sorted({(ex, *k) for ks in needs.values() for k in ks}, key=lambda j: (cell_config(ex, j[1]).model != "dgl",
-                                                                                  j[1:]))
+    jobs = sorted({(ex, *k) for ks in needs.values() for k in ks},
+                  key=lambda j: (cell_config(ex, j[1]).model != "dgl", j[1:]))
     cells = list({cell_dir(*j): j for j in jobs}.values())     # rows with the same settings share a run
     if train:
         mine = cells[shard[0]::shard[1]]

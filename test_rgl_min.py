@@ -3388,9 +3388,9 @@ def test_experiment_shards_train_disjoint_cells_and_merge_into_one_report(tmp_pa
                      rf"attention \(Chair\) \| {number} \[{number}, {number}\] \?; {number} \[.*\] \? \|", grid)
 
 
-def test_a_cell_claimed_by_a_live_process_is_left_to_it_and_a_crashed_ones_taken_over(tmp_path, monkeypatch, capsys):
+def test_a_cell_claimed_by_a_live_process_is_left_to_it_and_a_crashed_ones_taken_over(tmp_path, capsys):
     ex, host = R.Study(tmp_path, 2, (0,), "", MINI["base"]), R.os.uname().nodename
-    dead = subprocess.run(["true"]).args and subprocess.Popen(["true"])
+    dead = subprocess.Popen(["true"])                                  # a process id that has ended
     dead.wait()
     for name, (who, pid, age) in {"all losses": (host, R.os.getppid(), 0), "without L_s": (host, dead.pid, 0),
                                   "without L_r": ("elsewhere", 1, R.CLAIM_TIMEOUT + 5)}.items():
@@ -3406,6 +3406,7 @@ def test_a_cell_claimed_by_a_live_process_is_left_to_it_and_a_crashed_ones_taken
     assert "**Not finished: 1 of 4 cells, so table3 wait** (`--report` writes this file again): all losses / Chair " \
            "/ 0" in report
     assert [c.name for c in tmp_path.glob("cells/*/claim.json")] == ["claim.json"]     # the live one, kept
+    assert all((R.cell_dir(ex, name, "Chair", 0) / "result.json").is_file() for name in ("without L_s", "without L_r"))
 
 
 # ---------------------------------------------------------------- speed-ups and the bench

@@ -2971,16 +2971,15 @@ def run_experiments(only, seeds, steps, root, data_dir=None, workers=2, base=Non
             f"{made['MB']:.0f} MB on disk" if made else f"`{data_dir}`")
     head = (f"# rgl_min experiments in miniature\n\nCommand: `python rgl_min.py experiments --tiny{flag} "
             f"--seeds {len(seeds)} --steps {steps}{' --replicate' * bool(again)}`; written "
-            f"{time.strftime('%Y-%m-%d')}. Data: "
-            f"{data}; test shapes {tests}. Config.tiny() trained {steps} steps per run, seeds {list(seeds)}; "
-            "every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one sample) and the "
-            "baselines \"as released\" (their scripts' MoN 5, widths and matching; the claims read the common-protocol "
-            "rows). Each run is evaluated once, best of 10 samples per test "
-            "shape, and scored under both protocols from the same predictions. The verdicts, and the SCD, PA and CA "
-            "columns, follow the release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made "
-            "the paper's numbers: SCD over the padded point count, PA pooled over parts, CA with the five mirror "
-            "candidates and the best sample per batch of 4. \"CA, Eq. 17\" is the paper's protocol (no mirrors, "
-            "best sample per shape). The data differ from PartNet: compare orderings, not values.")
+            f"{time.strftime('%Y-%m-%d')}. Data: {data}; test shapes {tests}. Config.tiny() trained {steps} steps per "
+            f"run, seeds {list(seeds)}; every row trains with min-of-3 (noise 32 for RGL-NET) but RGL-NET w/o MoN (one "
+            "sample) and the baselines \"as released\" (their scripts' MoN 5, widths and matching; the claims read the "
+            "common-protocol rows). Each run is evaluated once, best of 10 samples per test shape, and scored under "
+            "both protocols from the same predictions. The verdicts, and the SCD, PA and CA columns, follow the "
+            "release's test protocol (B-DGL's test code: RGL-NET ships none), the one that made the paper's numbers: "
+            "SCD over the padded point count, PA pooled over parts, CA with the five mirror candidates and the best "
+            "sample per batch of 4. \"CA, Eq. 17\" is the paper's protocol (no mirrors, best sample per shape). The "
+            "data differ from PartNet: compare orderings, not values.")
     waiting = (f"**Not finished: {len(missing)} of {len(cells)} cells, so "
                f"{', '.join(e for e in only if e not in ready)} wait** (`--report` writes this file again): " +
                "; ".join(" / ".join(map(str, k)) for k in missing))

@@ -3150,6 +3150,7 @@ def test_the_release_network_in_torch_computes_what_rgl_min_imports(tmp_path, mo
 def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
     monkeypatch.setattr(R, "CURVE_STEPS", (1,))
     monkeypatch.setattr(R, "EARLY", 1)                       # the claims again after 1 of the 2 steps
+    monkeypatch.setattr(R, "cell_seconds", lambda ex, name, category: 1.0)       # (44 settings; timed elsewhere)
     base = R.Config.tiny(n_points=16, pointnet_widths=(8,), feat_dim=8, edge_widths=(8,), feat_widths=(8, 4),
                          rel_widths=(4,), pose_width=8, part_noise_dim=2, batch_size=2)
     counts = {"Chair": 10, "Table": 3, "Lamp": 3}

@@ -2475,36 +2475,38 @@ def train_cell(job, claim):
 
 
 def cell_seconds(ex, name, category):
-    """A cell's wall time, estimated from one timed training step and one scored test shape."""
-    config = cell_config(ex, name)
+    """A cell's wall time on an idle core, estimated from one timed training step and 8 scored test shapes."""
+    config, reads = cell_config(ex, name), lambda s: {(n, c) for n in SECTIONS[s][1] for c in SECTIONS[s][2]}
     with contextlib.redirect_stdout(io.StringIO()):            # (the splits' load lines are the cells' to print)
         train_s, test = (list(cached_split(ex.data_dir, category, s, config.n_points, 0)) for s in ("train", "test"))
     flat, unflatten = flatten(init_params(config, 0))
     state, t0 = {"flat": flat, "unflatten": unflatten, "opt": adam_init(flat), "history": {"train": []}}, time.time()
     train(dataclasses.replace(config, steps=1), train_s, state, optimiser_of(config), model=model_of(config))
     t1 = time.time()
-    sample_results(unflatten(flat), test[:1], config, 0, SETTINGS[name][1])
-    scored = 1 + sum(step < config.steps for step in CURVE_STEPS)      # the curve's steps and the last
-    return config.steps * (t1 - t0) + scored * len(test) * (time.time() - t1)
+    sample_results(unflatten(flat), test[:8], config, 0, SETTINGS[name][1])
+    scored = (1 + sum(step < config.steps for step in CURVE_STEPS) + is_paper_model(config)    # curve, last, w_ij
+              + 3 * any(cell_dir(ex, *k, 0) == cell_dir(ex, name, category, 0) for k in reads("missing")))
+    return config.steps * (t1 - t0) + scored * len(test) / 8 * (time.time() - t1)
 
 
 def progress(jobs, workers, note):
     """The first line: the runs and their wall time, estimated per setting (cell_seconds); then a line as each cell
-    ends, with the cells and the time left: -> done(job, result) -> result."""
+    ends, with the cells left and their time, at the pace of the cells ended: -> done(job, result) -> result."""
     timed = {k: cell_seconds(jobs[0][0], *k) for k in dict.fromkeys(j[1:3] for j in jobs)}
-    t0, ended, cost = time.time(), [], lambda js: sum(timed[j[1:3]] for j in js)
+    ended, cost = [], lambda js: sum(timed[j[1:3]] for j in js) / max(min(workers, len(js)), 1)
     clock = lambda s: f"{s // 3600:.0f} h {s % 3600 // 60:02.0f} min"
-    print(f"experiments: {len(jobs)} training runs to go ({note}), {workers} at a time: about "
-          f"{clock(cost(jobs) / max(min(workers, len(jobs)), 1))} (a training step and a scored test shape timed per "
-          "setting)", flush=True)
+    print(f"experiments: {len(jobs)} training runs to go ({note}), {workers} at a time: about {clock(cost(jobs))} "
+          "(a training step and 8 scored test shapes timed per setting, on idle cores)", flush=True)
 
     def done(job, result):
-        ended.append(job)
-        rest = [j for j in jobs if j not in ended]
+        ended.append((job, result))
+        rest = [j for j in jobs if j not in [e for e, _ in ended]]
+        ran = [(r["seconds"], timed[j[1:3]]) for j, r in ended if r]                # (measured, estimated)
+        pace = sum(a for a, _ in ran) / sum(b for _, b in ran) if ran else 1.0
         said = (f"{result['seconds']:.0f} s, test PA {figure(result['release'], 'PA'):.1f} % (release protocol)"
                 if result else "left to the process that holds its claim.json")
         print(f"cell {len(ended)} of {len(jobs)} ({', '.join(map(str, job[1:]))}): {said}; {len(rest)} left, about "
-              f"{clock((time.time() - t0) * cost(rest) / cost(ended))}", flush=True)
+              f"{clock(pace * cost(rest))}", flush=True)
         return result
     return done
 

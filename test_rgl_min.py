@@ -3274,7 +3274,8 @@ def test_experiments_replicate_trains_the_second_seed_set_and_compares(tmp_path,
     assert "## Replication" in report and "from seeds [1]" in report and "of 6 verdicts agree" in report
     out = capsys.readouterr().out
     assert out.startswith("experiments: 8 training runs to go (of 2 steps; 0 of its 8 cells finished before), 1 at "
-                          "a time: about 0 h 00 min (a training step and a scored test shape timed per setting)\n")
+                          "a time: about 0 h 00 min (a training step and 8 scored test shapes timed per setting, on "
+                          "idle cores)\n")
     lines = [line for line in out.splitlines() if line.startswith("cell ")]
     assert len(lines) == 8 and lines[-1].startswith("cell 8 of 8 (") and "; 0 left, about 0 h 00 min" in lines[-1]
     assert "; 6 left, about 0 h 0" in lines[1]

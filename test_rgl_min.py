@@ -2671,7 +2671,7 @@ def test_release_pooling_pools_equivalent_parts_at_odd_iterations():
     rng = onp.random.default_rng(35)
     v, pose = rng.normal(size=(2, 3, RELEASE.feat_dim)), batch["part_poses"]
     swapped = pose[:, [1, 0, 2]]                   # the poses of the two equivalent parts exchanged
-    pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)
+    pooled = lambda p, t: R.pooled_graph_message(params, v, p, batch, t)[0]
     onp.testing.assert_allclose(pooled(pose, 1), pooled(swapped, 1), atol=1e-12)     # pooled: no difference
     plain = lambda p: R.graph_message(params, v, p, batch["part_valids"], 1)[0]
     assert onp.abs(plain(pose) - plain(swapped)).max() > 1e-6
@@ -3291,7 +3291,7 @@ def test_experiments_refuse_a_finished_cell_whose_config_has_changed(tmp_path, m
     R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, counts={"Chair": 10})
     changed = dataclasses.replace(base, lr=1e-3)                        # the preset changed, the cells' names did not
     monkeypatch.setattr(R.Config, "tiny", classmethod(lambda cls, **kw: dataclasses.replace(changed, **kw)))
-    with pytest.raises(R.DataError, match=r"checkpoint.npz: field 'config': .*lr: 0.006 \(this run: 0.001\)"):
+    with pytest.raises(R.DataError, match=rf"checkpoint.npz: field 'config': .*lr: {base.lr} \(this run: 0.001\)"):
         R.run_experiments(["table3"], (0,), 2, tmp_path, workers=1, counts={"Chair": 10})
 
 

@@ -2277,8 +2277,9 @@ ABLATIONS = {  # Tables 2-4 vary the full RGL-NET (with min-of-N), as the paper'
         ("bottom-to-top", "backward"), ("top-to-bottom", "forward"), ("hidden from previous", "hidden_from_previous"),
         ("noise in decoder", "noise_in_decoder"), ("without graph", "no_graph"),
         ("sequential first", "sequential_first"), ("without attention", "no_attention"))},
-    "all losses": ({}, "stored"), "L2 in Adam (as released)": ({}, "stored"),
-    "decoupled decay": (dict(decoupled_decay=True), "stored"), "no weight decay": (dict(weight_decay=0.0), "stored"),
+    "all losses": ({}, "stored"), "L2 in Adam (as released)": (dict(weight_decay=1e-5, lr=6e-3), "stored"),
+    "decoupled decay": (dict(weight_decay=1e-5, decoupled_decay=True, lr=6e-3), "stored"),
+    "no weight decay": (dict(lr=6e-3), "stored"), "no weight decay, lr 3e-3 (Config.tiny())": ({}, "stored"),
     "without L_s": (dict(w_shape=0.0), "stored"), "without L_t": (dict(w_trans=0.0), "stored"),
     "without L_r": (dict(w_rot=0.0), "stored"), "stored (top-to-bottom)": ({}, "stored"),
     **{o: ({}, o) for o in ("volume", "group-connectivity", "part-connectivity", "central-connectivity", "random")}}
@@ -2300,7 +2301,8 @@ TABLES = {"table1": (["B-Global", "B-Global (as released)", "B-LSTM", "B-LSTM (a
                       "RGL-NET w/o MoN", "RGL-NET"], ("Chair", "Table", "Lamp")),
           "table2": (list(PAPER["table2"]), ("Chair",)), "table3": (list(PAPER["table3"]), ("Chair",)),
           "table4": (list(PAPER["table4"]), ("Chair",)), "recipes": (list(RECIPES), ("Chair",)),
-          "weight decay": (["L2 in Adam (as released)", "decoupled decay", "no weight decay"], ("Chair",))}
+          "weight decay": (["L2 in Adam (as released)", "decoupled decay", "no weight decay",
+                            "no weight decay, lr 3e-3 (Config.tiny())"], ("Chair",))}   # the first three at lr 6e-3
 TABLES["table2"][0].append("without attention")                 # not in the paper's Table 2: do Eqs. 2-3 matter?
 CLAIMS = {  # what the paper's §4 reads in each table: (better, worse) pairs, and the metrics claimed
     "table1": ([("RGL-NET", b) for b in TABLES["table1"][0][:-1] if "as released" not in b], ("SCD", "PA", "CA")),
@@ -2900,7 +2902,7 @@ SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the setting
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
     "recipes": (exp_recipes, *TABLES["recipes"]), "attention": (exp_attention, *TABLES["weight decay"])}
 EXPERIMENTS = tuple(SECTIONS)
-SEEDS, STEPS = 5, 800   # the default run's seeds per setting and steps per run (README: the plateau of the recipe)
+SEEDS, STEPS = 2, 800   # the default run's seeds per setting (as many as fit an hour) and steps (the recipe's plateau)
 HEADLINE = {  # the default run (no --only, no --full): the comparisons the paper rests on, -> (settings, categories)
     "table1": (["B-Global", "B-LSTM", "B-DGL", "RGL-NET w/o MoN", "RGL-NET"], ("Chair",)),
     "table2": (["complete", "without attention"], ("Chair",)), "table3": TABLES["table3"]}

@@ -3050,6 +3050,94 @@ def time_to_accuracy(config, root, counts, target=85.0, every=25, runs=3, max_st
             "test_PA": test["PA"], "test_CA": test["CA"], "blas_threads": blas_threads()}
 
 
+SPREAD_RECIPES = ("L2 in Adam (as released)", "decoupled decay", "no weight decay",   # ABLATIONS' rows, each at
+                  "no weight decay, lr 3e-3 (Config.tiny())")                               # train --tiny's budget
+SPREAD_SOURCES = ("initial weights", "batch order", "noise z", "points", "evaluation")   # bench --spread varies each
+
+
+def spread_run(config, seed, source=None, k=0):
+    """train --tiny --seed seed on data_sample/, and with source (of SPREAD_SOURCES) drawn from its own seed k:
+    init_params', load_split's (points) or evaluate's seed k; "batch order" k > 0 permutes the training list, which
+    changes the shapes each step picks and no draw; "noise z" k > 0 turns every z by a fixed random rotation (still
+    N(0, I), the same batches). -> test PA (paper protocol), CA and SCD (release protocol), best of 10; the own-class
+    share minus uniform at t = 1, 2 (relation_attention); the training loss per step."""
+    seeds, model = {**dict.fromkeys(SPREAD_SOURCES, seed), **({source: k} if source else {})}, model_of(config)
+    with contextlib.redirect_stdout(io.StringIO()):            # (the load lines: one per run, no news)
+        train_s, test_s = (load_split(DATA_SAMPLE, "Chair", split, n_points=config.n_points, seed=seeds["points"])
+                           for split in ("train", "test"))
+    if source == "batch order" and k:
+        train_s = [train_s[i] for i in onp.random.default_rng(k).permutation(len(train_s))]
+    if source == "noise z" and k:
+        turn = onp.linalg.qr(onp.random.default_rng(k).normal(size=(config.noise_dim,) * 2))[0]
+        model = model._replace(network=lambda p, batch, c, z, net=model.network: net(p, batch, c, z @ turn))
+    flat, unflatten = flatten(init_params(config, seeds["initial weights"]))
+    state = {"flat": flat, "unflatten": unflatten, "opt": adam_init(flat), "history": {"train": []}}
+    train(config, train_s, state, optimiser_of(config), seed, model=model)
+    params, s = unflatten(state["flat"]), seeds["evaluation"]
+    paper, release = (evaluate(params, test_s, config, 10, p, seed=s, batch_size=b)["best"]   # as train's summary
+                      for p, b in ((PAPER_PROTOCOL, None), (RELEASE_PROTOCOL, min(4, len(test_s)))))
+    att = relation_attention(params, test_s, config, "Chair", s)
+    return {"PA": paper["PA"], "CA": release["CA"], "SCD": release["SCD"],
+            "share": [att[t]["share"] - att[t]["uniform"] for t in (1, 2)],
+            "loss": [row[1] for row in state["history"]["train"]]}
+
+
+def spread_job(job):
+    """A worker's spread_run: job = (recipe, seed, source, k) -> (job, result)."""
+    recipe, *run = job
+    return job, spread_run(dataclasses.replace(Config.tiny(), **ABLATIONS[recipe][0]), *run)
+
+
+def run_spread(root, seeds=10, workers=2, sources=SPREAD_SOURCES):
+    """bench --spread: train --tiny's outcome over `seeds` seeds for each of SPREAD_RECIPES, and for Config.tiny()'s
+    recipe the spread of each of the sources varied alone (the rest at seed 0). Each run is kept in
+    root/spread.json as it ends (a rerun goes on); -> the path of SPREAD.md, beside it spread.png."""
+    root, chosen = pathlib.Path(root), SPREAD_RECIPES[-1]
+    root.mkdir(parents=True, exist_ok=True)
+    done = json.loads((root / "spread.json").read_text()) if (root / "spread.json").is_file() else {}
+    jobs = [(r, s, None, 0) for r in SPREAD_RECIPES for s in range(seeds)] + [
+        (chosen, 0, source, k) for source in sources for k in range(1, seeds)]
+    todo, saved, t0 = [j for j in jobs if json.dumps(j) not in done], dict(os.environ), time.time()
+    print(f"bench --spread: {len(todo)} train --tiny runs to go (of {len(jobs)}), {workers} at a time")
+    os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
+    pool = multiprocessing.get_context("spawn").Pool(workers, signal.signal, (signal.SIGINT, signal.SIG_IGN)) if (
+        workers > 1) else None                                 # (Ctrl-C is this process's: it terminates the pool)
+    try:
+        for n, (job, result) in enumerate(pool.imap_unordered(spread_job, todo) if pool else map(spread_job, todo), 1):
+            done[json.dumps(job)] = result
+            write_json(root / "spread.json", done)
+            print(f"run {n} of {len(todo)} ({', '.join(map(str, job))}): test PA {result['PA']:.1f} %, "
+                  f"{time.time() - t0:.0f} s", flush=True)
+    finally:
+        if pool:
+            pool.terminate()
+        os.environ.clear()
+        os.environ.update(saved)
+    runs = lambda r, source=None: [done[json.dumps((r, 0, source, k) if source and k else (r, 0 if source else k,
+                                                                                          None, 0))] for k in range(seeds)]
+    t_half = lambda x: scipy.stats.t.ppf(0.975, len(x) - 1) * onp.std(x, ddof=1) / onp.sqrt(len(x))
+    interval = lambda x: f"{onp.mean(x):+.3f} [{onp.mean(x) - t_half(x):+.3f}, {onp.mean(x) + t_half(x):+.3f}]"
+    rows = [[r, mean_std([x["PA"] for x in runs(r)]), f"{min(x['PA'] for x in runs(r)):.1f}",
+             mean_std([x["CA"] for x in runs(r)]), mean_std([x["SCD"] for x in runs(r)], 4)]
+            + [interval([x["share"][t] for x in runs(r)]) for t in (0, 1)] for r in SPREAD_RECIPES]
+    parts = [[source, f"{onp.std([x['PA'] for x in runs(chosen, source)]):.1f}",
+              f"{min(x['PA'] for x in runs(chosen, source)):.1f} to {max(x['PA'] for x in runs(chosen, source)):.1f}"]
+             for source in sources]
+    figure_lines(root / "spread.png", list(range(1, len(runs(chosen)[0]["loss"]) + 1)),
+                 {r: [x["loss"] for x in runs(r)] for r in SPREAD_RECIPES}, "training step", "training loss (Eq. 11)")
+    text = (f"# train --tiny over seeds 0-{seeds - 1}\n\nCommand: `python rgl_min.py bench --spread`. Each row: "
+            f"{seeds} runs of train --tiny on data_sample/ (its seed for every draw); test PA (paper protocol), CA and "
+            "SCD (release protocol), best of 10 samples: mean ± SD over seeds; attention: the own-class share of a "
+            "part's weight minus what uniform weights give, mean [95 % t interval] over seeds (0: uniform). "
+            "spread.png: the training loss, mean ± SD.\n\n" + markdown(
+                ["recipe", "PA %", "PA min", "CA %", "SCD", "attention t = 1", "attention t = 2"], rows) +
+            f"\n\n## Where {chosen}'s spread comes from\n\nOne source of randomness drawn from seeds 0-{seeds - 1}, "
+            "the others at seed 0 (spread_run): the SD of test PA over those runs.\n\n" +
+            markdown(["source varied alone", "PA SD", "PA range"], parts) + "\n")
+    atomic_write(root / "SPREAD.md", lambda f: f.write(text.encode()))
+    return root / "SPREAD.md"
+
+
 def bench_table(rows):
     cells = lambda r: " | ".join(f"{t:.4f}" for t in r) if isinstance(r, tuple) else f"{r} | | "
     return "\n".join(["| what | median (s) | min | max |", "|---|---|---|---|"]
@@ -3871,6 +3959,8 @@ def cmd_export(args):
 
 
 def cmd_bench(args):
+    if args.spread:
+        return print(f"wrote {run_spread(args.spread_out, args.seeds, args.workers)} and spread.png beside it")
     rows = time_to_accuracy(Config.tiny(), "runs", {"Chair": 430}) if args.time_to_accuracy else run_bench(args.repeats)
     print(json.dumps(rows) if args.time_to_accuracy else bench_table(rows))
     if args.json:
@@ -4013,6 +4103,11 @@ def parser():
     bp.add_argument("--repeats", type=at_least(1), default=3, help="runs per figure (median, min and max are shown)")
     bp.add_argument("--time-to-accuracy", action="store_true", help="instead: seconds of train --tiny until val PA "
                     "reaches 85 %% on make-data's 430 chairs (made once in runs/), then test PA and CA")
+    bp.add_argument("--spread", action="store_true", help="instead: train --tiny over --seeds seeds per weight-decay "
+                    "recipe, and the spread of each source of randomness alone -> --spread-out/SPREAD.md")
+    bp.add_argument("--seeds", type=at_least(2), default=10, help="--spread: seeds per recipe and per source")
+    bp.add_argument("--workers", type=at_least(1), default=2, help="--spread: runs at once")
+    bp.add_argument("--spread-out", default="runs/spread", help="--spread: its folder (a rerun goes on)")
     x = sub.add_parser("export", parents=[data], help="one shape's parts assembled, as a coloured PLY point cloud")
     x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
     x.add_argument("--shape", type=int, help="shape id")
@@ -4057,7 +4152,9 @@ def main(argv=None):
         print(MISSING.format(err.name), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: no file is left half-written; train --resume continues a run", file=sys.stderr)
+        again = "run the same command again to go on" if args.command in ("experiments", "bench") else (
+            "train --resume continues a run")
+        print(f"interrupted: no file is left half-written; {again}", file=sys.stderr)
         return 130
 
 

@@ -1876,6 +1876,8 @@ def test_a_signal_recorded_while_the_modules_loaded_stops_the_command(data_dir, 
     assert cli(["train", "--tiny", "--data-dir", data_dir, "--out", tmp_path / "run"], capsys) == (
         130, "interrupted: no file is left half-written; train --resume continues a run")
     assert not (tmp_path / "run").exists()
+    assert cli(["experiments", "--tiny", "--out", tmp_path / "ex"], capsys) == (      # not train's word
+        130, "interrupted: no file is left half-written; run the same command again to go on")
 
 
 def test_sigterm_twice_stops_the_command_line_with_a_checkpoint(data_dir, tmp_path):
@@ -3458,6 +3460,33 @@ def test_time_to_accuracy_stops_at_the_target_and_scores_the_test_split(tmp_path
     miss = R.time_to_accuracy(config, tmp_path, {"Chair": 12}, target=101.0, every=2, runs=2, max_steps=6)
     assert not miss["reached"] and miss["steps"] == 6 and len(miss["val_PA"]) == 3
     assert miss["val_PA"][:2] == hit["val_PA"]             # the same run up to step 4, then on to 6
+
+
+def test_a_spread_run_is_a_train_tiny_run_and_varies_one_source_at_a_time(tmp_path):
+    config = R.Config.tiny(steps=2, n_points=16, match_points=8)
+    got = R.spread_run(config, 1)
+    train_s, test_s = (R.load_split(R.DATA_SAMPLE, "Chair", s, n_points=16, seed=1) for s in ("train", "test"))
+    params, history = R.run_training(config, train_s, [], tmp_path, seed=1)               # what train --seed 1 runs
+    release = R.evaluate(params, test_s, config, 10, R.RELEASE_PROTOCOL, seed=1, batch_size=4)["best"]
+    assert (got["SCD"], got["CA"]) == (release["SCD"], release["CA"])                     # as train's summary line
+    assert got["loss"] == [row[1] for row in history["train"]]
+    changed = {s: R.spread_run(config, 1, s, 2) for s in ("evaluation", "batch order", "noise z")}   # (the others:
+    assert changed["evaluation"]["loss"] == got["loss"] and changed["evaluation"]["SCD"] != got["SCD"]  # seeds)
+    assert changed["batch order"]["loss"] != got["loss"] != changed["noise z"]["loss"]
+
+
+def test_the_spread_report_reads_every_run_once_and_a_rerun_trains_nothing(tmp_path, monkeypatch):
+    fake = lambda config, seed, source=None, k=0: {"PA": 50.0 + seed + 2 * k * (source == "noise z"), "CA": 40.0,
+                                                   "SCD": 0.01, "share": [0.1 * seed, 0.0], "loss": [1.0, 0.5]}
+    monkeypatch.setattr(R, "spread_run", fake)
+    path = R.run_spread(tmp_path, seeds=3, workers=1, sources=("noise z", "points"))
+    text = path.read_text()
+    assert all(f"| {r} | 51.0 ± 0.8 | 50.0 | 40.0 ± 0.0 | 0.0100 ± 0.0000 | +0.100 [" in text for r in R.SPREAD_RECIPES)
+    assert "| noise z | 1.6 | 50.0 to 54.0 |" in text and "| points | 0.0 | 50.0 to 50.0 |" in text
+    assert len(R.json.loads((tmp_path / "spread.json").read_text())) == 3 * len(R.SPREAD_RECIPES) + 2 * 2
+    assert (tmp_path / "spread.png").stat().st_size > 0
+    monkeypatch.setattr(R, "spread_run", None)                                            # a rerun trains nothing
+    assert R.run_spread(tmp_path, seeds=3, workers=1, sources=("noise z", "points")).read_text() == text
 
 
 def test_bench_references_agree_with_the_tree_chamfer():

@@ -2247,7 +2247,7 @@ BASELINES = {"dgl": (init_dgl, forward_dgl), "global": (init_global, forward_glo
 
 
 # ======================================================================================
-# APPENDIX D  EXPERIMENTS: Tables 1-4, noise (Eq. 18), missing parts, sub-parts, recovery
+# APPENDIX D  EXPERIMENTS: Tables 1-4, noise (Eq. 18), missing parts, recovery
 # Each cell = one (setting, category, seed) training run, evaluated once on every test shape
 # of a generated data set; every comparison is a paired difference over those shapes and seeds.
 # ======================================================================================
@@ -2788,43 +2788,6 @@ def exp_missing(ex, res):
             "removed (drop_smallest_parts); PA counts the remaining parts."), claims
 
 
-def class_counts(pred, right, batch, k, counts=contact_counts):
-    """Eqs. 16-17 for the parts i of semantic class k, right [B, P] being part_correct's: (parts right,
-    parts, contacts kept, contacts). A contact (i, j) counts for the class of i (between two classes: both)."""
-    mine = (batch["part_ids"] == k) * batch["part_valids"]       # [B, P]
-    contacts = batch["contact_points"].copy()
-    contacts[..., 0] *= mine[:, :, None]
-    kept, pairs = counts(pred, contacts, batch["part_valids"])
-    return (right * mine).sum(), mine.sum(), kept.sum(), pairs.sum()
-
-
-def exp_subparts(ex, res):
-    """PA and CA (both protocols) per semantic class of the synthetic chairs, one sample per test shape."""
-    names, models, per = {v: k for k, v in CHAIR_IDS.items()}, ("RGL-NET", "B-DGL"), {}
-    for model in models:
-        for seed in ex.seeds:
-            params, config, test = load_cell(ex, model, "Chair", seed)
-            batch = make_batch(test, max_parts=config.max_parts, dtype=config.dtype)
-            net = model_of(config)
-            z = sample_noise(onp.random.default_rng(seed), config, 1, batch, net)
-            pred = predict_samples(params, batch, config, z, net)[0]
-            gt = match_equivalent_parts(pred, batch["part_poses"], batch, config.match_points)
-            placed = part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])      # [B, P], once
-            for k, n in names.items():
-                for metric, counts in (("CA", release_contact_counts), ("CA, Eq. 17", contact_counts)):
-                    right, parts, kept, pairs = class_counts(pred, placed, batch, k, counts)
-                    per.setdefault((model, n, metric), []).append(100 * kept / pairs if pairs else onp.nan)
-                per.setdefault((model, n, "PA"), []).append(100 * right / parts if parts else onp.nan)
-    pa = {m: onp.array([per[m, n, "PA"] for n in names.values()]).T for m in models}       # [seeds, classes]
-    figure_lines(ex.root / "subparts.png", list(names.values()), pa, "class", "PA (%), one sample")
-    rows = [[m, metric] + [mean_std(per[m, n, metric]) for n in names.values()]
-            for m in models for metric in ("PA", "CA", "CA, Eq. 17")]
-    return (markdown(["model", "metric (%)"] + list(names.values()), rows) + "\n\n![subparts](subparts.png)\n\n"
-            "Per semantic class of the synthetic chairs, one sample per shape: PA over the class's parts (equivalent "
-            "parts matched), CA over the contacts of the class's parts (a contact between two classes counts for "
-            "both), with the release's five mirror candidates (CA) and as Eq. 17 writes it."), []
-
-
 def exp_recovery(ex, res):
     """§4.6: whole shapes recovered from the frozen network's last GRU states by a tree decoder."""
     scds = []
@@ -2897,7 +2860,6 @@ SECTIONS = {  # name -> (section(ex, res) -> (markdown, claim rows), the setting
     **{k: (functools.partial(exp_tables, k), *TABLES[k]) for k in PAPER},
     "noise": (exp_noise, [f"noise {d}" for d in NOISE_DIMS], ("Chair",)),
     "missing": (exp_missing, ["RGL-NET", "B-DGL"], ("Chair",)),
-    "subparts": (exp_subparts, ["RGL-NET", "B-DGL"], ("Chair",)),
     "recovery": (exp_recovery, ["RGL-NET"], ("Chair",)),
     "qualitative": (exp_qualitative, ["B-Global", "B-LSTM", "B-DGL", "RGL-NET"], ("Chair", "Table", "Lamp")),
     "recipes": (exp_recipes, *TABLES["recipes"]), "attention": (exp_attention, *TABLES["weight decay"])}

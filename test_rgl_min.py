@@ -3190,7 +3190,7 @@ def test_experiment_runner_writes_every_section(tmp_path, monkeypatch):
     entries = [c for line in grid.splitlines() if line.startswith("| ") and not line.startswith("| comparison")
                for c in line.split(" | ")[1:] if c.strip(" |")]
     assert len(entries) == claims and all(re.search(r"\] [✓✗?]$", c.split(";")[0].strip(" |")) for c in entries)
-    for fig in ("noise.png", "missing.png", "missing_example.png", "subparts.png", "recovery.png", "qualitative.png",
+    for fig in ("noise.png", "missing.png", "missing_example.png", "recovery.png", "qualitative.png",
                 "curves_table1.png", "curves_table4.png", "curves_weight_decay.png"):
         assert (tmp_path / fig).stat().st_size > 0
 
@@ -3507,23 +3507,6 @@ def test_fast_primitives_equal_the_plain_layers():
     rev_check(lambda a: R.take_rows(a, onp.array([[4, 0], [4, 41]])), x.reshape(-1, 5))
     xs = rng.normal(size=(5, 7, 5))
     onp.testing.assert_array_equal(R.argmax_points(xs, W, block=50), R.argmax_points(xs, W))   # 1 part per block
-
-
-def test_class_counts_split_eqs_16_17_by_the_class_of_part_i(micro_data):
-    batch = R.make_batch(micro_data[:4], max_parts=MICRO_TRAIN.max_parts, dtype="float64")
-    pred = R.predict_samples(R.init_params(MICRO_TRAIN, 0), batch, MICRO_TRAIN,
-                             R.sample_noise(onp.random.default_rng(0), MICRO_TRAIN, 1, batch))[0]
-    gt = batch["part_poses"]
-    right = R.part_correct(pred, gt, batch["part_pcs"], batch["part_valids"])
-    for counts in (R.contact_counts, R.release_contact_counts):
-        per = onp.array([R.class_counts(pred, right, batch, k, counts) for k in R.CHAIR_IDS.values()])
-        kept, pairs = counts(pred, batch["contact_points"], batch["part_valids"])
-        assert per[:, 2].sum() == kept.sum() and per[:, 3].sum() == pairs.sum() > 0   # every contact once per end
-        assert per[:, 0].sum() == right.sum()
-        assert per[:, 1].sum() == batch["part_valids"].sum()
-    perfect = R.part_correct(gt, gt, batch["part_pcs"], batch["part_valids"])
-    right, parts, kept, pairs = R.class_counts(gt, perfect, batch, R.CHAIR_IDS["leg"])
-    assert right == parts > 0 and kept == pairs > 0                     # the ground truth places every leg right
 
 
 def test_recipe_settings_turn_back_the_named_switches():

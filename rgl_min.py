@@ -1471,20 +1471,29 @@ def write_torch(path, state):
     atomic_write(path, write)
 
 
-# RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params
-BN_EPS = 1e-5                     # nn.BatchNorm1d's default, the release's (a state_dict does not hold eps)
+# RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params, and B-DGL's
+# (hyperplane-lab/Generative-3D-Part-Assembly, exps/Our_Method-dynamic_graph_learning: models/model_dynamic.py, "md",
+# and model_dynamic_backup.py, the released checkpoints' names) in rgl_min's model "dgl" (init_dgl, forward_dgl)
+BN_EPS = 1e-5                     # nn.BatchNorm1d's default, both releases' (a state_dict does not hold eps)
 UNUSED = ("mlp4_", "seq2seqae_4.", "seq2seqae_5.")    # model_Ours.py holds them; its forward pass never runs them
+NETWORKS = {"rgl": "model_Ours.py's Network", "dgl": "B-DGL's Network (model_dynamic.py)"}
 ALL = slice(None)
 
 
-def authors_tensors(c):
-    """Where rgl_min keeps model_Ours.py's tensors: ([(key, path in params, rows, columns)], [(dense layer, its
-    BatchNorm)]). rgl_min's array is the tensor (a dense layer's weight transposed, [in, out]) with its rows and
-    columns in those orders: the release reads [f_j; f_i] in f_rel, [m; v] into the GRUs and starts them from [0; z]
-    (rgl_min: [z; 0]), so the GRUs' hidden units, and f_concat's inputs, roll by Z in each block of H."""
-    tensors, folds, F, H, P = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths)
+def authors_tensors(c, backup=False):
+    """Where rgl_min keeps the release's tensors (c.model "rgl": model_Ours.py's; "dgl": B-DGL's, its per-iteration
+    modules named mlp3s.{t} as md's, or, backup, mlp3_{t+1} as model_dynamic_backup.py's and model_Ours.py's):
+    ([(key, path in params, rows, columns)], [(dense layer, its BatchNorm)]). rgl_min's array is the tensor (a dense
+    layer's weight transposed, [in, out]) with its rows and columns in those orders: both read [f_j; f_i] in f_rel;
+    RGL-NET reads [m; v] into the GRUs and starts them from [0; z] (rgl_min: [z; 0]), so the GRUs' hidden units, and
+    f_concat's inputs, roll by Z in each block of H; B-DGL's f_pose reads [v0; v; onehot; pose; z] (md :274), rgl_min's
+    [v; v0; pose; onehot; z] (forward_dgl)."""
+    tensors, folds, F, H, P, dgl = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths), c.model == "dgl"
     swap = lambda n: onp.roll(onp.arange(2 * n), n)                                # [x; y] read as [y; x]
     units = lambda n: (onp.arange(n) - c.noise_dim) % H + onp.arange(n) // H * H   # [z; 0] read as [0; z]
+    each = (lambda module, t: f"{module}s.{t}") if dgl and not backup else (lambda module, t: f"{module}_{t + 1}")
+    M, spans = c.max_parts, lambda *s: onp.concatenate([onp.arange(start, start + n) for start, n in s])
+    pose_in = spans((F, F), (0, F), (2 * F + M, 7), (2 * F, M), (2 * F + M + 7, c.part_noise_dim))   # B-DGL's rows
 
     def dense(module, at, bn=None, order=ALL):
         tensors.extend([(module + ".weight", at + ("W",), order, ALL), (module + ".bias", at + ("b",), ALL, ALL)])
@@ -1493,16 +1502,20 @@ def authors_tensors(c):
         dense(f"mlp2.conv{k + 1}" if k < P else "mlp2.mlp1", ("pointnet", k), f"mlp2.bn{k + 1}")
     for k in range(len(c.feat_widths)):
         dense(f"pose_extractor.mlp{k + 1}", ("f_feat", k))                      # the shared f_feat
-    dense("feature_refiner", ("f_concat",), order=units(2 * H))                 # the shared f_concat
-    for t, module in ((1, "relation_predictor"), (2, "relation_predictor_dense")):
+    if not dgl:
+        dense("feature_refiner", ("f_concat",), order=units(2 * H))             # the shared f_concat
+    rel = (("f_rel2",), ("f_rel",)) if dgl else (("iters", 1, "f_rel"), ("iters", 2, "f_rel"))   # md :242-245
+    for at, module in zip(rel, ("relation_predictor", "relation_predictor_dense")):
         for k in range(len(c.rel_widths) + 1):
-            dense(f"{module}.mlp{k + 1}", ("iters", t, "f_rel", k), order=ALL if k else swap(c.feat_widths[-1]))
-    for t in range(c.n_iters):
-        for k in range(len(c.edge_widths) + 1):
-            dense(f"mlp3_{t + 1}.conv{k + 1}", ("iters", t, "f_edge", k), f"mlp3_{t + 1}.bn{k + 1}")
+            dense(f"{module}.mlp{k + 1}", at + (k,), order=ALL if k else swap(c.feat_widths[-1]))
+    for t in range(5 if dgl else c.n_iters):                                    # init_dgl's 5
+        for mod, at in (("mlp3", "f_edge"), ("mlp4", "node"))[:1 + dgl]:
+            for k in range(len(c.edge_widths) + 1):
+                dense(f"{each(mod, t)}.conv{k + 1}", ("iters", t, at, k), f"{each(mod, t)}.bn{k + 1}")
         for module, p in (("mlp", "hidden"), ("trans", "trans"), ("quat", "quat")):
-            dense(f"mlp5_{t + 1}.{module}", ("iters", t, "f_pose", p))
-        for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse")):
+            order = pose_in if dgl and p == "hidden" else ALL
+            dense(f"{each('mlp5', t)}.{module}", ("iters", t, "f_pose", p), order=order)
+        for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse"))[:2 * (not dgl)]:
             gru, at = f"seq2seqae_{t + 1}.forward_decoder.gru.", ("iters", t, d)
             tensors += [(f"{gru}{name}_l0{end}", at + (k,), units(3 * H), cols) for k, name, cols in (
                 ("W_ih", "weight_ih", swap(F)), ("W_hh", "weight_hh", units(H)), ("b_ih", "bias_ih", ALL),
@@ -1515,14 +1528,16 @@ def at_path(tree, path):
 
 
 def from_authors(state, config, path):
-    """model_Ours.py's state_dict -> rgl_min's params (config: `--recipe release`), each eval-mode BatchNorm folded
-    into the layer before it: gamma (W x + b - mean) / sqrt(var + eps) + beta = s W x + s (b - mean) + beta, s =
-    gamma / sqrt(var + eps) per output. A key missing, of another shape, or not the Network's is refused by name."""
-    params, left = init_params(config), {k: v for k, v in state.items() if not k.startswith(UNUSED)}
-    tensors, folds = authors_tensors(config)
+    """model_Ours.py's state_dict -> rgl_min's params (config: `--recipe release`), or B-DGL's, either names, (config:
+    model "dgl"), each eval-mode BatchNorm folded into the layer before it: gamma (W x + b - mean) / sqrt(var + eps)
+    + beta = s W x + s (b - mean) + beta, s = gamma / sqrt(var + eps) per output. A key missing, of another shape, or
+    not the Network's is refused by name."""
+    dgl, network = config.model == "dgl", NETWORKS[config.model]
+    params, left = init_params(config), {k: v for k, v in state.items() if dgl or not k.startswith(UNUSED)}
+    tensors, folds = authors_tensors(config, backup="mlp3_1.conv1.weight" in state)
 
     def take(key, shape):
-        expect(key in left, path, key, "a tensor of model_Ours.py's Network", "none")
+        expect(key in left, path, key, f"a tensor of {network}", "none")
         x = onp.asarray(left.pop(key), "float64")
         expect(x.shape == shape, path, key, f"shape {shape} (the paper's sizes)", x.shape)
         return x
@@ -1539,14 +1554,15 @@ def from_authors(state, config, path):
         s = take(bn + ".weight", n) / onp.sqrt(take(bn + ".running_var", n) + BN_EPS)
         p.update(W=p["W"] * s, b=s * (p["b"] - take(bn + ".running_mean", n)) + take(bn + ".bias", n))
         left.pop(bn + ".num_batches_tracked", None)
-    expect(not left, path, ", ".join(sorted(left)[:3]), "only the tensors of model_Ours.py's Network", "others")
+    expect(not left, path, ", ".join(sorted(left)[:3]), f"only the tensors of {network}", "others")
     return tree_map(lambda x: x.astype(config.dtype), params)
 
 
 def to_authors(params, config):
     """rgl_min's params -> model_Ours.py's state_dict, which Network.load_state_dict takes (strict=False: the UNUSED
-    modules keep their initialisation), each BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0,
-    running variance 1 - eps: sqrt(var + eps) = 1, so from_authors gives the params back bit for bit)."""
+    modules keep their initialisation), or (config model "dgl") model_dynamic.py's (mlp3s.{t} ..., strict), each
+    BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0, running variance 1 - eps: sqrt(var + eps)
+    = 1, so from_authors gives the params back bit for bit)."""
     state, undo = collections.OrderedDict(), lambda order: order if order is ALL else onp.argsort(order)
     tensors, folds = authors_tensors(config)
     for key, at, rows, cols in tensors:

@@ -1523,6 +1523,28 @@ def authors_tensors(c, backup=False):
     return tensors, folds
 
 
+def authors_config(state, path, noise_dim=None):
+    """A release's state_dict -> the Config of the params from_authors maps it to: RGL-NET's `--recipe release` for
+    model_Ours.py's (it alone holds feature_refiner, its f_concat) with noise_dim Z as given (its weights do not hold
+    it); model "dgl" for B-DGL's (mlp4s.0, or its backup's mlp4_1, and no feature_refiner) with the per-part noise
+    width f_pose's input holds beyond [v0; v; onehot; pose], 2F + M + 7 (noise_dim, if given, must agree)."""
+    F, M = Config.feat_dim, Config.max_parts
+    if "feature_refiner.weight" in state:
+        expect(noise_dim is not None, "--noise-dim", "Z", "RGL-NET's noise width (its run's name: -noise-<Z>-)", "none")
+        expect(noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", noise_dim)
+        return Config(release=tuple(RELEASE_SWITCHES), noise_dim=noise_dim)
+    node = next((m for m in ("mlp4s.0", "mlp4_1") if f"{m}.conv1.weight" in state), None)
+    expect(node, path, "feature_refiner.weight", "RGL-NET's network (model_Ours.py) or, with mlp4s.0 or mlp4_1, "
+           "B-DGL's (model_dynamic.py)", "neither")
+    key = node.replace("mlp4", "mlp5") + ".mlp.weight"                       # f_pose's first layer, [512, 555]
+    width = getattr(state.get(key), "shape", (0, 0))
+    expect(len(width) == 2 and width[1] >= 2 * F + M + 7, path, key, f"[{Config.pose_width}, 2 x {F} + {M} + 7 + Z] "
+           "(B-DGL's f_pose at the paper's sizes)", width)
+    expect(noise_dim in (None, width[1] - 2 * F - M - 7), "--noise-dim", "Z",
+           f"{width[1] - 2 * F - M - 7}, B-DGL's noise width in {path} (or no --noise-dim)", noise_dim)
+    return Config(model="dgl", part_noise_dim=width[1] - 2 * F - M - 7)
+
+
 def at_path(tree, path):
     return functools.reduce(lambda node, k: node[k], path, tree)
 
@@ -3878,42 +3900,47 @@ def cmd_make_data(args):
 
 def cmd_import(args):
     """--pth, RGL-NET's network as released and trained (train.py's {"epoch", "state_dict", "acc"}, or a state_dict),
-    as an ordinary rgl_min run in --out: checkpoint.npz at step 0, its run record naming the file (and sha256)."""
+    or B-DGL's (net_network.pth, a state_dict; authors_config tells them apart), as an ordinary rgl_min run in --out:
+    checkpoint.npz at step 0, its run record naming the file (and sha256) and the network."""
     obj, out = read_torch(args.pth), pathlib.Path(args.out)
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
     expect(isinstance(state, dict) and all(isinstance(v, onp.ndarray) for v in state.values()), args.pth,
            "state_dict", "a state_dict (names -> tensors)", type(state).__name__)
-    expect(args.noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", args.noise_dim)
+    config = authors_config(state, args.pth, args.noise_dim)
     expect(args.overwrite or not (out / "checkpoint.npz").exists(), out, "checkpoint.npz",
            "no run there (--overwrite replaces it)", "a run")
-    config = Config(release=tuple(RELEASE_SWITCHES), noise_dim=args.noise_dim)
-    flat, _ = flatten(from_authors(state, config, args.pth))
+    flat, dgl = flatten(from_authors(state, config, args.pth))[0], config.model == "dgl"
     run = {"seed": 0, "order": "stored", "category": args.category, "imported": {
         "file": str(args.pth), "sha256": hashlib.sha256(pathlib.Path(args.pth).read_bytes()).hexdigest(),
-        "skipped": sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
+        "network": NETWORKS[config.model],
+        "skipped": [] if dgl else sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
         **({k: str(v)[:80] for k, v in obj.items() if k != "state_dict"} if state is not obj else {})}}
     ckpt, _, _, opt, history = start_run(out, config, run, resume=False)       # writes config.json
     save_checkpoint(ckpt, flat, opt, run, config, history)
-    print(f"wrote {ckpt}: RGL-NET as released (--recipe release), each BatchNorm folded; eval --ckpt {ckpt} "
-          "--protocol release scores it as the authors' test code")
+    print(f"wrote {ckpt}: {('RGL-NET', 'B-DGL')[dgl]} as released ({('--recipe release', 'model dgl')[dgl]}), each "
+          f"BatchNorm folded; eval --ckpt {ckpt} --protocol release scores it as the authors' test code")
 
 
 def cmd_export(args):
     """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
     or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it);
-    or, --torch, --ckpt's network as model_Ours.py's state_dict (to_authors), a .pth its Network takes."""
+    or, --torch, --ckpt's network as model_Ours.py's or (model dgl) model_dynamic.py's state_dict (to_authors), a
+    .pth its Network takes."""
     if args.torch:
         expect(args.ckpt, "--torch", "--ckpt", "the checkpoint to write for model_Ours.py", "none")
         params, _, config = checkpoint(args)
-        sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
-                             "pose_width", "n_iters", "max_parts") if getattr(config, k) != getattr(Config(), k)]
-        ours = config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES) and not config.variant
-        expect(ours and not sizes, args.ckpt, "config",
-               "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
-               f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
+        dgl = config.model == "dgl"                                 # model_dynamic.py's noise: 16, hard-coded
+        sizes = [k for k in ("pointnet_widths", "feat_dim", "edge_widths", "feat_widths", "rel_widths", "pose_width",
+                             "max_parts") + (("part_noise_dim",) if dgl else ("hidden_dim", "n_iters"))
+                 if getattr(config, k) != getattr(Config(), k)]
+        ours = (dgl or config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES)) and not config.variant
+        expect(ours and not sizes, args.ckpt, "config", "RGL-NET --recipe release or B-DGL at the paper's sizes "
+               "(model_Ours.py's, model_dynamic.py's)", f"{model_name(config)}{', sizes ' * bool(sizes)}"
+               + ", ".join(sizes))
         out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
         write_torch(out, to_authors(params, config))
-        return print(f"wrote {out}: model_Ours.py's state_dict (Network.load_state_dict(..., strict=False))")
+        return print(f"wrote {out}: the state_dict of {NETWORKS[config.model]} (Network.load_state_dict(..."
+                     f"{', strict=False' * (not dgl)}))")
     if args.shape is None:
         raise DataError("export: --shape is needed (or --torch with --ckpt)")
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
@@ -4090,11 +4117,14 @@ def parser():
     x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
     x.add_argument("--shape", type=int, help="shape id")
     x.add_argument("--out", help="PLY path (default runs/shape_<id>.ply, with --ckpt beside it: prediction_<id>.ply)")
-    x.add_argument("--torch", action="store_true", help="instead: --ckpt's network as model_Ours.py's state_dict, a "
-                   ".pth (default --out: network.pth beside the checkpoint)")
-    i = sub.add_parser("import", help="RGL-NET's trained network as released (a torch checkpoint) as an rgl_min run")
-    i.add_argument("--pth", required=True, help="model_Ours.py's weights: best_acc.pth, <epoch>_net_network.pth")
-    i.add_argument("--noise-dim", type=at_least(0), required=True, help="its noise width (its run's name: -noise-<Z>-)")
+    x.add_argument("--torch", action="store_true", help="instead: --ckpt's network as model_Ours.py's state_dict (or "
+                   "B-DGL's model_dynamic.py's), a .pth (default --out: network.pth beside the checkpoint)")
+    i = sub.add_parser("import", help="RGL-NET's or B-DGL's trained network as released (a torch checkpoint) as an "
+                       "rgl_min run")
+    i.add_argument("--pth", required=True, help="model_Ours.py's weights: best_acc.pth, <epoch>_net_network.pth; or "
+                   "B-DGL's (model_dynamic.py's): net_network.pth")
+    i.add_argument("--noise-dim", type=at_least(0), help="RGL-NET's noise width (its run's name: -noise-<Z>-); "
+                   "B-DGL's is read from its weights")
     i.add_argument("--category", required=True, help="the category it was trained on (Chair, Table, Lamp ...)")
     i.add_argument("--out", required=True, help="the run directory to write")
     i.add_argument("--overwrite", action="store_true", help="replace the run in --out (else refused)")

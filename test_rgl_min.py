@@ -3071,7 +3071,7 @@ def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, ca
     flat = R.flatten(R.init_params(MICRO))[0]
     R.save_checkpoint(tmp_path / "tiny.npz", flat, R.adam_init(flat), {}, MICRO, {})
     code, err = cli(["export", "--torch", "--ckpt", tmp_path / "tiny.npz"], capsys)
-    assert code == 2 and "expected RGL-NET --recipe release at the paper's sizes" in err
+    assert code == 2 and "expected RGL-NET --recipe release or B-DGL at the paper's sizes" in err
 
 
 def release_poses(torch, mod, net, batch, z, dtype):

@@ -3074,6 +3074,112 @@ def test_import_and_export_torch_on_the_command_line(tmp_path, release_state, ca
     assert code == 2 and "expected RGL-NET --recipe release or B-DGL at the paper's sizes" in err
 
 
+DGL_PAPER = R.Config(model="dgl", dtype="float64")          # B-DGL at train_dynamic.py's sizes (noise 16 per part)
+
+
+def backup_names(state):
+    """model_dynamic.py's state_dict with model_dynamic_backup.py's names (the released checkpoints'): mlp3s.0 as
+    mlp3_1 ..."""
+    name = lambda k: re.sub(r"^(mlp[345])s\.(\d)\.", lambda m: f"{m[1]}_{int(m[2]) + 1}.", k)
+    return {name(k): x for k, x in state.items()}
+
+
+@pytest.fixture(scope="module")
+def dgl_state():
+    """B-DGL's state_dict (model_dynamic.py's names) of random rgl_min dgl weights, its BatchNorms randomised."""
+    params, rng = R.init_params(DGL_PAPER, 12), onp.random.default_rng(13)
+    state = R.to_authors(params, DGL_PAPER)
+    for key in [k for k in state if ".bn" in k and not k.endswith("tracked")]:
+        state[key] = (rng.uniform(0.5, 1.5, state[key].shape) if key.endswith(("weight", "var"))
+                      else 0.1 * rng.normal(size=state[key].shape))
+    return params, state
+
+
+def test_bdgl_export_and_import_give_back_the_params_bit_for_bit(tmp_path):
+    for dtype in ("float32", "float64"):
+        config = dataclasses.replace(DGL_PAPER, dtype=dtype)
+        params = R.init_params(config, 14)
+        R.write_torch(tmp_path / "net_network.pth", R.to_authors(params, config))
+        state = R.read_torch(tmp_path / "net_network.pth")
+        back = R.from_authors(state, config, tmp_path / "net_network.pth")
+        assert onp.array_equal(R.flatten(back)[0], R.flatten(params)[0]) and R.flatten(back)[0].dtype == dtype
+    assert len(state) == 298 and len([k for k in state if ".bn" not in k]) == 118           # model_dynamic.py's
+    assert {k.split(".")[0] for k in state} == {"mlp2", "mlp3s", "mlp4s", "mlp5s", "relation_predictor",
+                                                "relation_predictor_dense", "pose_extractor"}
+    assert state["mlp5s.4.mlp.weight"].shape == (512, 555) and state["mlp4s.0.conv1.weight"].shape == (512, 512, 1)
+    assert all(onp.all(state[k] == 1) for k in state if k.endswith("bn2.weight"))           # BatchNorms: identity
+    assert R.authors_config(state, "n") == dataclasses.replace(DGL_PAPER, dtype="float32")   # noise 16, from f_pose
+
+
+def test_bdgl_batchnorm_folding_by_hand(dgl_state):
+    params, state = dgl_state
+    bn = {"weight": 2.0, "bias": -0.25, "running_mean": 0.5, "running_var": 16 - 1e-5}
+    state = dict(state, **{f"mlp4s.2.bn3.{k}": onp.full(256, x) for k, x in bn.items()})
+    folded = R.from_authors(state, DGL_PAPER, "x.pth")["iters"][2]["node"][2]
+    # BN(W x + b) = 2 (W x + b - 0.5) / sqrt(16 - 1e-5 + 1e-5) - 0.25 = 0.5 W x + 0.5 b - 0.5
+    W, b = state["mlp4s.2.conv3.weight"][:, :, 0].T, state["mlp4s.2.conv3.bias"]
+    onp.testing.assert_allclose(folded["W"], 0.5 * W, rtol=1e-14)
+    onp.testing.assert_allclose(folded["b"], 0.5 * b - 0.5, rtol=1e-14)
+    onp.testing.assert_array_equal(W, params["iters"][2]["node"][2]["W"])
+
+
+def test_bdgl_f_pose_and_relation_predictors_read_the_imported_weights_in_their_own_orders(dgl_state):
+    _, state = dgl_state
+    params, rng = R.from_authors(state, DGL_PAPER, "x.pth"), onp.random.default_rng(15)
+    v0, v, onehot, pose, z = (rng.normal(size=n) for n in (256, 256, 20, 7, 16))
+    mlp5 = lambda k: {"W": state[f"mlp5s.3.{k}.weight"].T, "b": state[f"mlp5s.3.{k}.bias"]}
+    theirs = relu(dense(mlp5("mlp"), onp.r_[v0, v, onehot, pose, z]))           # md :274
+    ours = R.relu(R.linear(params["iters"][3]["f_pose"]["hidden"], onp.r_[v, v0, pose, onehot, z]))  # forward_dgl
+    onp.testing.assert_allclose(theirs, ours, rtol=1e-12)
+    f = rng.normal(size=(1, 2, 128))
+    for module, ours in (("relation_predictor", "f_rel2"), ("relation_predictor_dense", "f_rel")):   # odd, even t
+        theirs = sig(layers([{"W": state[f"{module}.mlp{k}.weight"].T, "b": state[f"{module}.mlp{k}.bias"]}
+                             for k in (1, 2, 3)], onp.r_[f[0, 1], f[0, 0]], last_relu=False))  # w_01 from [f_1; f_0]
+        onp.testing.assert_allclose(theirs[0], R.relation_weights(params[ours], f)[0, 0, 1], rtol=1e-12)
+
+
+def test_bdgl_either_names_load_and_refusals_name_the_file_and_the_key(dgl_state, tmp_path, capsys):
+    params, state = dgl_state
+    old = backup_names(state)                                  # model_dynamic_backup.py's
+    assert "mlp3_1.conv1.weight" in old and "mlp5_5.quat.bias" in old and not any("s." in k[:5] for k in old)
+    assert R.authors_config(old, "old.pth") == R.authors_config(state, "new.pth")
+    assert onp.array_equal(R.flatten(R.from_authors(old, DGL_PAPER, "old.pth"))[0],
+                           R.flatten(R.from_authors(state, DGL_PAPER, "new.pth"))[0])
+    for names, change, message in [
+            (state, lambda s: s.pop("mlp4s.3.conv2.bias"), "'mlp4s.3.conv2.bias': expected a tensor of B-DGL's"),
+            (old, lambda s: s.pop("mlp4_4.conv2.bias"), "'mlp4_4.conv2.bias': expected a tensor of B-DGL's"),
+            (state, lambda s: s.update({"mlp3_2.bn1.bias": onp.ones(512)}), "'mlp3_2.bn1.bias': expected only the "
+                                                                            "tensors of B-DGL's Network")]:
+        bad = dict(names)
+        change(bad)
+        with pytest.raises(R.DataError, match=re.escape(message)):
+            R.from_authors(bad, DGL_PAPER, "x.pth")
+    R.write_torch(tmp_path / "net_network.pth", old)
+    out = tmp_path / "bdgl"
+    assert R.main([str(a) for a in ["import", "--pth", tmp_path / "net_network.pth", "--category", "Lamp", "--out",
+                                    out]]) == 0                # no --noise-dim: 16, read from f_pose
+    imported, _, run, config, _ = R.load_checkpoint(out / "checkpoint.npz")
+    assert config.model == "dgl" and config.part_noise_dim == 16 and run["imported"]["skipped"] == []
+    assert run["imported"]["network"] == "B-DGL's Network (model_dynamic.py)" and run["category"] == "Lamp"
+    assert R.main(["export", "--torch", "--ckpt", str(out / "checkpoint.npz")]) == 0
+    again = R.read_torch(out / "network.pth")
+    assert set(again) == set(state) and onp.array_equal(R.flatten(R.from_authors(again, config, "n"))[0],
+                                                        R.flatten(imported)[0])
+    R.write_torch(tmp_path / "other.pth", {"mlp2.conv1.weight": onp.ones((64, 3, 1))})
+    new, other = tmp_path / "net_network.pth", tmp_path / "other.pth"
+    for pth, flags, message in [(new, ["--noise-dim", 8], f"--noise-dim: field 'Z': expected 16, B-DGL's noise width "
+                                 f"in {new} (or no --noise-dim), found 8"),
+                                (other, [], f"{other}: field 'feature_refiner.weight': expected RGL-NET's network "
+                                 "(model_Ours.py) or, with mlp4s.0 or mlp4_1, B-DGL's")]:
+        code, err = cli(["import", "--pth", pth, "--category", "Lamp", "--out", tmp_path / "x", *flags], capsys)
+        assert code == 2 and err.startswith("error: " + message) and "\n" not in err, err
+    z8 = dataclasses.replace(DGL_PAPER, part_noise_dim=8)
+    flat = R.flatten(R.init_params(z8))[0]
+    R.save_checkpoint(tmp_path / "z8.npz", flat, R.adam_init(flat), {}, z8, {})
+    code, err = cli(["export", "--torch", "--ckpt", tmp_path / "z8.npz"], capsys)
+    assert code == 2 and err.endswith("found B-DGL, sizes part_noise_dim")         # model_dynamic.py's: 16
+
+
 def release_poses(torch, mod, net, batch, z, dtype):
     """model_Ours.py's Network.forward on an rgl_min batch (its inputs as train.py builds them), noise z [B, Z]."""
     valid, geo = batch["part_valids"], batch["geo_part_ids"]

@@ -3180,18 +3180,66 @@ def test_bdgl_either_names_load_and_refusals_name_the_file_and_the_key(dgl_state
     assert code == 2 and err.endswith("found B-DGL, sizes part_noise_dim")         # model_dynamic.py's: 16
 
 
-def release_poses(torch, mod, net, batch, z, dtype):
-    """model_Ours.py's Network.forward on an rgl_min batch (its inputs as train.py builds them), noise z [B, Z]."""
+def release_poses(torch, mod, net, batch, z, dtype, dgl=False):
+    """model_Ours.py's (or, dgl, B-DGL's model_dynamic.py's) Network.forward on an rgl_min batch (its inputs as
+    train.py builds them), noise z as it draws it: [1, B, Z] (RGL-NET's), [B, P, 16] (B-DGL's); the instance one-hot
+    [B, P, P] (model_Ours.py pads it to max_num_part) or [B, P, 20] (B-DGL's data holds 20 parts)."""
     valid, geo = batch["part_valids"], batch["geo_part_ids"]
     classes = [[list(onp.flatnonzero((geo[b] == g) & (valid[b] > 0))) for g in onp.unique(geo[b][valid[b] > 0])]
                for b in range(len(valid))]                          # utils.obtain_same_class_list
     onehot = batch["instance_onehot"] * (geo != 0)[..., None]      # class 0: zeros (utils.py)
-    mod.np = type("numpy", (), {"float32": onp.float32, "random": type("r", (), {"normal": lambda **k: z[None]})})
+    mod.np = type("numpy", (), {"float32": onp.float32, "random": type("r", (), {"normal": lambda size, **k: z})})
     t = lambda x: torch.tensor(x, dtype=dtype)
     with torch.no_grad():
         poses = net(mod.conf, t(valid[:, :, None] * valid[:, None, :]), t(valid), t(batch["part_pcs"]),
-                    t(onehot[:, :, :valid.shape[1]]), classes)
+                    t(onehot[:, :, :20 if dgl else valid.shape[1]]), classes)
     return [p.numpy() for p in poses]
+
+
+def release_module(monkeypatch, torch, path):
+    """A release's model file (model_Ours.py, model_dynamic.py) as a module, the imports its forward pass never uses
+    stubbed, .cuda() a no-op (on the CPU)."""
+    import importlib.util
+    for name in ("ipdb", "cd", "cd.chamfer", "quaternion"):
+        monkeypatch.setitem(sys.modules, name, type(sys)(name))
+    sys.modules["cd.chamfer"].chamfer_distance = sys.modules["quaternion"].qrot = None
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    monkeypatch.setattr(torch.Tensor, "cuda", lambda self, *args, **kwargs: self)
+    return mod
+
+
+def release_differences(torch, mod, net, config, rng, monkeypatch, tmp_path):
+    """net (loaded with rgl_min's export) with its BatchNorm statistics randomised, saved by torch and imported by
+    rgl_min, in eval mode, against that import: {category: [max |pose difference| over every iteration and valid
+    part, the release in float64 (its .float() casts no-ops), in float32]}, a chair, table and lamp batch of 3 sizes
+    (padding); z as rgl_min draws it, [B, Z] or (model dgl) [B, P, Z], and to the release as it draws it."""
+    for bn in [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)]:
+        for x, low, high in ((bn.weight.data, 0.5, 1.5), (bn.bias.data, -0.2, 0.2), (bn.running_mean, -0.2, 0.2),
+                             (bn.running_var, 0.5, 1.5)):
+            x.copy_(torch.tensor(rng.uniform(low, high, x.shape)))
+    torch.save(net.state_dict(), tmp_path / "randomised.pth")
+    params = R.from_authors(R.read_torch(tmp_path / "randomised.pth"), config, "randomised.pth")
+    net.eval()
+    worst, dgl = {}, config.model == "dgl"
+    for category in ("Chair", "Table", "Lamp"):
+        shapes = R.load_split(R.DATA_SAMPLE, category, "test", n_points=200)[:3]      # 3 sizes: padding
+        batch = R.make_batch(shapes, dtype="float64")
+        shape = R.model_of(config).noise_shape(config, *batch["part_valids"].shape)
+        z = rng.normal(size=shape).astype("float32")                                  # as the release draws it
+        ours = R.model_of(config).network(params, batch, config, z.astype("float64"))
+        z = z if dgl else z[None]
+        with monkeypatch.context() as m:
+            m.setattr(torch.Tensor, "float", lambda self, *args, **kwargs: self)
+            torch.set_default_dtype(torch.float64)
+            theirs64 = release_poses(torch, mod, net.double(), batch, z, torch.float64, dgl)
+            torch.set_default_dtype(torch.float32)
+        theirs32 = release_poses(torch, mod, net.float(), batch, z, torch.float32, dgl)
+        valid = batch["part_valids"] > 0
+        worst[category] = [max(float(onp.abs(a - b)[valid].max()) for a, b in zip(ours, theirs))
+                           for theirs in (theirs64, theirs32)]
+    return worst
 
 
 @pytest.mark.skipif(not R.os.environ.get("RGL_NET_RELEASE"), reason="RGL_NET_RELEASE names no checkout of the release")
@@ -3202,15 +3250,7 @@ def test_the_release_network_in_torch_computes_what_rgl_min_imports(tmp_path, mo
     (its .float() casts made no-ops) to 1e-12, in its own float32 to 1e-6. And torch_zip and torch_legacy above
     write what torch.save writes, byte for byte."""
     torch = pytest.importorskip("torch")
-    import importlib.util
-    for name in ("ipdb", "cd", "cd.chamfer", "quaternion"):       # imported by model_Ours.py, unused in forward
-        monkeypatch.setitem(sys.modules, name, type(sys)(name))
-    sys.modules["cd.chamfer"].chamfer_distance = sys.modules["quaternion"].qrot = None
-    release = pathlib.Path(R.os.environ["RGL_NET_RELEASE"]) / "models" / "model_Ours.py"
-    spec = importlib.util.spec_from_file_location("model_Ours", release)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    monkeypatch.setattr(torch.Tensor, "cuda", lambda self, *args, **kwargs: self)     # on the CPU
+    mod = release_module(monkeypatch, torch, pathlib.Path(R.os.environ["RGL_NET_RELEASE"], "models", "model_Ours.py"))
     config, rng = RELEASE_PAPER, onp.random.default_rng(10)
     mod.conf = type("conf", (), dict(feat_len=256, max_num_part=20, hidden_size=256, noise_dim=config.noise_dim,
                                      iter=3, noise_scale=1.0, device="cpu"))
@@ -3219,28 +3259,7 @@ def test_the_release_network_in_torch_computes_what_rgl_min_imports(tmp_path, mo
     net = mod.Network(mod.conf)
     left = net.load_state_dict(torch.load(tmp_path / "export.pth"), strict=False)
     assert not left.unexpected_keys and all(k.startswith(R.UNUSED) for k in left.missing_keys)
-    for bn in [m for m in net.modules() if isinstance(m, torch.nn.BatchNorm1d)]:
-        for x, low, high in ((bn.weight.data, 0.5, 1.5), (bn.bias.data, -0.2, 0.2), (bn.running_mean, -0.2, 0.2),
-                             (bn.running_var, 0.5, 1.5)):
-            x.copy_(torch.tensor(rng.uniform(low, high, x.shape)))
-    torch.save(net.state_dict(), tmp_path / "randomised.pth")
-    params = R.from_authors(R.read_torch(tmp_path / "randomised.pth"), config, "randomised.pth")
-    net.eval()
-    worst = {}
-    for category in ("Chair", "Table", "Lamp"):
-        shapes = R.load_split(R.DATA_SAMPLE, category, "test", n_points=200)[:3]      # 3 sizes: padding
-        batch = R.make_batch(shapes, dtype="float64")
-        z = rng.normal(size=(len(shapes), config.noise_dim)).astype("float32")        # as the release draws it
-        ours = R.model_of(config).network(params, batch, config, z.astype("float64"))
-        with monkeypatch.context() as m:
-            m.setattr(torch.Tensor, "float", lambda self, *args, **kwargs: self)
-            torch.set_default_dtype(torch.float64)
-            theirs64 = release_poses(torch, mod, net.double(), batch, z, torch.float64)
-            torch.set_default_dtype(torch.float32)
-        theirs32 = release_poses(torch, mod, net.float(), batch, z, torch.float32)
-        valid = batch["part_valids"] > 0
-        worst[category] = [max(float(onp.abs(a - b)[valid].max()) for a, b in zip(ours, theirs))
-                           for theirs in (theirs64, theirs32)]
+    worst = release_differences(torch, mod, net, config, rng, monkeypatch, tmp_path)
     with capsys.disabled():
         print("\nmodel_Ours.py (torch) vs rgl_min's import, max |pose difference| over 3 iterations, float64 / "
               "the release in float32:", {k: f"{a:.1e} / {b:.1e}" for k, (a, b) in worst.items()})
@@ -3256,6 +3275,26 @@ def test_the_release_network_in_torch_computes_what_rgl_min_imports(tmp_path, mo
     legacy = {k: (keys[k],) + t[1:] for k, t in contiguous(arrays).items()}
     assert (tmp_path / "legacy.pth").read_bytes() == torch_legacy(tmp_path / "ours.pth", legacy, "cpu",
                                                                   metadata).read_bytes()
+
+
+@pytest.mark.skipif(not R.os.environ.get("BDGL_RELEASE"), reason="BDGL_RELEASE names no checkout of B-DGL's release")
+def test_the_bdgl_network_in_torch_computes_what_rgl_min_imports(tmp_path, monkeypatch, capsys):
+    """As the test above, for B-DGL's models/model_dynamic.py (BDGL_RELEASE=<exps/Our_Method-dynamic_graph_learning>,
+    train_dynamic.py's defaults: feat_len 256, iter 5, max_num_part 20), strictly loaded with rgl_min's export of
+    model dgl, against rgl_min's import (forward_dgl): the poses of all 5 iterations. Measured (torch 2.13): 6e-13 in
+    float64, the size of MLP5's q / sqrt(1e-12 + |q|^2) against pose_head's (release_pose_head); 1.3e-7 in float32."""
+    torch = pytest.importorskip("torch")
+    mod = release_module(monkeypatch, torch, pathlib.Path(R.os.environ["BDGL_RELEASE"], "models", "model_dynamic.py"))
+    mod.conf = type("conf", (), dict(feat_len=256, max_num_part=20, iter=5, device="cpu"))
+    R.write_torch(tmp_path / "export.pth", R.to_authors(R.init_params(DGL_PAPER, 16), DGL_PAPER))
+    torch.manual_seed(0)
+    net = mod.Network(mod.conf)
+    net.load_state_dict(torch.load(tmp_path / "export.pth"), strict=True)
+    worst = release_differences(torch, mod, net, DGL_PAPER, onp.random.default_rng(17), monkeypatch, tmp_path)
+    with capsys.disabled():
+        print("\nmodel_dynamic.py (torch) vs rgl_min's import, max |pose difference| over 5 iterations, float64 / "
+              "the release in float32:", {k: f"{a:.1e} / {b:.1e}" for k, (a, b) in worst.items()})
+    assert all(a <= 1e-12 and b <= 1e-5 for a, b in worst.values())
 
 
 # ---------------------------------------------------------------- experiments

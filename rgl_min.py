@@ -1471,20 +1471,29 @@ def write_torch(path, state):
     atomic_write(path, write)
 
 
-# RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params
-BN_EPS = 1e-5                     # nn.BatchNorm1d's default, the release's (a state_dict does not hold eps)
+# RGL-NET's network as released (model_Ours.py at 051f41e) in rgl_min's `--recipe release` params, and B-DGL's
+# (hyperplane-lab/Generative-3D-Part-Assembly, exps/Our_Method-dynamic_graph_learning: models/model_dynamic.py, "md",
+# and model_dynamic_backup.py, the released checkpoints' names) in rgl_min's model "dgl" (init_dgl, forward_dgl)
+BN_EPS = 1e-5                     # nn.BatchNorm1d's default, both releases' (a state_dict does not hold eps)
 UNUSED = ("mlp4_", "seq2seqae_4.", "seq2seqae_5.")    # model_Ours.py holds them; its forward pass never runs them
+NETWORKS = {"rgl": "model_Ours.py's Network", "dgl": "B-DGL's Network (model_dynamic.py)"}
 ALL = slice(None)
 
 
-def authors_tensors(c):
-    """Where rgl_min keeps model_Ours.py's tensors: ([(key, path in params, rows, columns)], [(dense layer, its
-    BatchNorm)]). rgl_min's array is the tensor (a dense layer's weight transposed, [in, out]) with its rows and
-    columns in those orders: the release reads [f_j; f_i] in f_rel, [m; v] into the GRUs and starts them from [0; z]
-    (rgl_min: [z; 0]), so the GRUs' hidden units, and f_concat's inputs, roll by Z in each block of H."""
-    tensors, folds, F, H, P = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths)
+def authors_tensors(c, backup=False):
+    """Where rgl_min keeps the release's tensors (c.model "rgl": model_Ours.py's; "dgl": B-DGL's, its per-iteration
+    modules named mlp3s.{t} as md's, or, backup, mlp3_{t+1} as model_dynamic_backup.py's and model_Ours.py's):
+    ([(key, path in params, rows, columns)], [(dense layer, its BatchNorm)]). rgl_min's array is the tensor (a dense
+    layer's weight transposed, [in, out]) with its rows and columns in those orders: both read [f_j; f_i] in f_rel;
+    RGL-NET reads [m; v] into the GRUs and starts them from [0; z] (rgl_min: [z; 0]), so the GRUs' hidden units, and
+    f_concat's inputs, roll by Z in each block of H; B-DGL's f_pose reads [v0; v; onehot; pose; z] (md :274), rgl_min's
+    [v; v0; pose; onehot; z] (forward_dgl)."""
+    tensors, folds, F, H, P, dgl = [], [], c.feat_dim, c.hidden_dim, len(c.pointnet_widths), c.model == "dgl"
     swap = lambda n: onp.roll(onp.arange(2 * n), n)                                # [x; y] read as [y; x]
     units = lambda n: (onp.arange(n) - c.noise_dim) % H + onp.arange(n) // H * H   # [z; 0] read as [0; z]
+    each = (lambda module, t: f"{module}s.{t}") if dgl and not backup else (lambda module, t: f"{module}_{t + 1}")
+    M, spans = c.max_parts, lambda *s: onp.concatenate([onp.arange(start, start + n) for start, n in s])
+    pose_in = spans((F, F), (0, F), (2 * F + M, 7), (2 * F, M), (2 * F + M + 7, c.part_noise_dim))   # B-DGL's rows
 
     def dense(module, at, bn=None, order=ALL):
         tensors.extend([(module + ".weight", at + ("W",), order, ALL), (module + ".bias", at + ("b",), ALL, ALL)])
@@ -1493,16 +1502,20 @@ def authors_tensors(c):
         dense(f"mlp2.conv{k + 1}" if k < P else "mlp2.mlp1", ("pointnet", k), f"mlp2.bn{k + 1}")
     for k in range(len(c.feat_widths)):
         dense(f"pose_extractor.mlp{k + 1}", ("f_feat", k))                      # the shared f_feat
-    dense("feature_refiner", ("f_concat",), order=units(2 * H))                 # the shared f_concat
-    for t, module in ((1, "relation_predictor"), (2, "relation_predictor_dense")):
+    if not dgl:
+        dense("feature_refiner", ("f_concat",), order=units(2 * H))             # the shared f_concat
+    rel = (("f_rel2",), ("f_rel",)) if dgl else (("iters", 1, "f_rel"), ("iters", 2, "f_rel"))   # md :242-245
+    for at, module in zip(rel, ("relation_predictor", "relation_predictor_dense")):
         for k in range(len(c.rel_widths) + 1):
-            dense(f"{module}.mlp{k + 1}", ("iters", t, "f_rel", k), order=ALL if k else swap(c.feat_widths[-1]))
-    for t in range(c.n_iters):
-        for k in range(len(c.edge_widths) + 1):
-            dense(f"mlp3_{t + 1}.conv{k + 1}", ("iters", t, "f_edge", k), f"mlp3_{t + 1}.bn{k + 1}")
+            dense(f"{module}.mlp{k + 1}", at + (k,), order=ALL if k else swap(c.feat_widths[-1]))
+    for t in range(5 if dgl else c.n_iters):                                    # init_dgl's 5
+        for mod, at in (("mlp3", "f_edge"), ("mlp4", "node"))[:1 + dgl]:
+            for k in range(len(c.edge_widths) + 1):
+                dense(f"{each(mod, t)}.conv{k + 1}", ("iters", t, at, k), f"{each(mod, t)}.bn{k + 1}")
         for module, p in (("mlp", "hidden"), ("trans", "trans"), ("quat", "quat")):
-            dense(f"mlp5_{t + 1}.{module}", ("iters", t, "f_pose", p))
-        for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse")):
+            order = pose_in if dgl and p == "hidden" else ALL
+            dense(f"{each('mlp5', t)}.{module}", ("iters", t, "f_pose", p), order=order)
+        for d, end in (("gru_fwd", ""), ("gru_bwd", "_reverse"))[:2 * (not dgl)]:
             gru, at = f"seq2seqae_{t + 1}.forward_decoder.gru.", ("iters", t, d)
             tensors += [(f"{gru}{name}_l0{end}", at + (k,), units(3 * H), cols) for k, name, cols in (
                 ("W_ih", "weight_ih", swap(F)), ("W_hh", "weight_hh", units(H)), ("b_ih", "bias_ih", ALL),
@@ -1510,19 +1523,43 @@ def authors_tensors(c):
     return tensors, folds
 
 
+def authors_config(state, path, noise_dim=None):
+    """A release's state_dict -> the Config of the params from_authors maps it to: RGL-NET's `--recipe release` for
+    model_Ours.py's (it alone holds feature_refiner, its f_concat) with noise_dim Z as given (its weights do not hold
+    it); model "dgl" for B-DGL's (mlp4s.0, or its backup's mlp4_1, and no feature_refiner) with the per-part noise
+    width f_pose's input holds beyond [v0; v; onehot; pose], 2F + M + 7 (noise_dim, if given, must agree)."""
+    F, M = Config.feat_dim, Config.max_parts
+    if "feature_refiner.weight" in state:
+        expect(noise_dim is not None, "--noise-dim", "Z", "RGL-NET's noise width (its run's name: -noise-<Z>-)", "none")
+        expect(noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", noise_dim)
+        return Config(release=tuple(RELEASE_SWITCHES), noise_dim=noise_dim)
+    node = next((m for m in ("mlp4s.0", "mlp4_1") if f"{m}.conv1.weight" in state), None)
+    expect(node, path, "feature_refiner.weight", "RGL-NET's network (model_Ours.py) or, with mlp4s.0 or mlp4_1, "
+           "B-DGL's (model_dynamic.py)", "neither")
+    key = node.replace("mlp4", "mlp5") + ".mlp.weight"                       # f_pose's first layer, [512, 555]
+    width = getattr(state.get(key), "shape", (0, 0))
+    expect(len(width) == 2 and width[1] >= 2 * F + M + 7, path, key, f"[{Config.pose_width}, 2 x {F} + {M} + 7 + Z] "
+           "(B-DGL's f_pose at the paper's sizes)", width)
+    expect(noise_dim in (None, width[1] - 2 * F - M - 7), "--noise-dim", "Z",
+           f"{width[1] - 2 * F - M - 7}, B-DGL's noise width in {path} (or no --noise-dim)", noise_dim)
+    return Config(model="dgl", part_noise_dim=width[1] - 2 * F - M - 7)
+
+
 def at_path(tree, path):
     return functools.reduce(lambda node, k: node[k], path, tree)
 
 
 def from_authors(state, config, path):
-    """model_Ours.py's state_dict -> rgl_min's params (config: `--recipe release`), each eval-mode BatchNorm folded
-    into the layer before it: gamma (W x + b - mean) / sqrt(var + eps) + beta = s W x + s (b - mean) + beta, s =
-    gamma / sqrt(var + eps) per output. A key missing, of another shape, or not the Network's is refused by name."""
-    params, left = init_params(config), {k: v for k, v in state.items() if not k.startswith(UNUSED)}
-    tensors, folds = authors_tensors(config)
+    """model_Ours.py's state_dict -> rgl_min's params (config: `--recipe release`), or B-DGL's, either names, (config:
+    model "dgl"), each eval-mode BatchNorm folded into the layer before it: gamma (W x + b - mean) / sqrt(var + eps)
+    + beta = s W x + s (b - mean) + beta, s = gamma / sqrt(var + eps) per output. A key missing, of another shape, or
+    not the Network's is refused by name."""
+    dgl, network = config.model == "dgl", NETWORKS[config.model]
+    params, left = init_params(config), {k: v for k, v in state.items() if dgl or not k.startswith(UNUSED)}
+    tensors, folds = authors_tensors(config, backup="mlp3_1.conv1.weight" in state)
 
     def take(key, shape):
-        expect(key in left, path, key, "a tensor of model_Ours.py's Network", "none")
+        expect(key in left, path, key, f"a tensor of {network}", "none")
         x = onp.asarray(left.pop(key), "float64")
         expect(x.shape == shape, path, key, f"shape {shape} (the paper's sizes)", x.shape)
         return x
@@ -1539,14 +1576,15 @@ def from_authors(state, config, path):
         s = take(bn + ".weight", n) / onp.sqrt(take(bn + ".running_var", n) + BN_EPS)
         p.update(W=p["W"] * s, b=s * (p["b"] - take(bn + ".running_mean", n)) + take(bn + ".bias", n))
         left.pop(bn + ".num_batches_tracked", None)
-    expect(not left, path, ", ".join(sorted(left)[:3]), "only the tensors of model_Ours.py's Network", "others")
+    expect(not left, path, ", ".join(sorted(left)[:3]), f"only the tensors of {network}", "others")
     return tree_map(lambda x: x.astype(config.dtype), params)
 
 
 def to_authors(params, config):
     """rgl_min's params -> model_Ours.py's state_dict, which Network.load_state_dict takes (strict=False: the UNUSED
-    modules keep their initialisation), each BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0,
-    running variance 1 - eps: sqrt(var + eps) = 1, so from_authors gives the params back bit for bit)."""
+    modules keep their initialisation), or (config model "dgl") model_dynamic.py's (mlp3s.{t} ..., strict), each
+    BatchNorm the identity in eval mode (weight 1, bias 0, running mean 0, running variance 1 - eps: sqrt(var + eps)
+    = 1, so from_authors gives the params back bit for bit)."""
     state, undo = collections.OrderedDict(), lambda order: order if order is ALL else onp.argsort(order)
     tensors, folds = authors_tensors(config)
     for key, at, rows, cols in tensors:
@@ -3862,42 +3900,47 @@ def cmd_make_data(args):
 
 def cmd_import(args):
     """--pth, RGL-NET's network as released and trained (train.py's {"epoch", "state_dict", "acc"}, or a state_dict),
-    as an ordinary rgl_min run in --out: checkpoint.npz at step 0, its run record naming the file (and sha256)."""
+    or B-DGL's (net_network.pth, a state_dict; authors_config tells them apart), as an ordinary rgl_min run in --out:
+    checkpoint.npz at step 0, its run record naming the file (and sha256) and the network."""
     obj, out = read_torch(args.pth), pathlib.Path(args.out)
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else obj
     expect(isinstance(state, dict) and all(isinstance(v, onp.ndarray) for v in state.values()), args.pth,
            "state_dict", "a state_dict (names -> tensors)", type(state).__name__)
-    expect(args.noise_dim <= Config.hidden_dim, "--noise-dim", "Z", f"at most {Config.hidden_dim}", args.noise_dim)
+    config = authors_config(state, args.pth, args.noise_dim)
     expect(args.overwrite or not (out / "checkpoint.npz").exists(), out, "checkpoint.npz",
            "no run there (--overwrite replaces it)", "a run")
-    config = Config(release=tuple(RELEASE_SWITCHES), noise_dim=args.noise_dim)
-    flat, _ = flatten(from_authors(state, config, args.pth))
+    flat, dgl = flatten(from_authors(state, config, args.pth))[0], config.model == "dgl"
     run = {"seed": 0, "order": "stored", "category": args.category, "imported": {
         "file": str(args.pth), "sha256": hashlib.sha256(pathlib.Path(args.pth).read_bytes()).hexdigest(),
-        "skipped": sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
+        "network": NETWORKS[config.model],
+        "skipped": [] if dgl else sorted({k.split(".")[0] for k in state if k.startswith(UNUSED)}),
         **({k: str(v)[:80] for k, v in obj.items() if k != "state_dict"} if state is not obj else {})}}
     ckpt, _, _, opt, history = start_run(out, config, run, resume=False)       # writes config.json
     save_checkpoint(ckpt, flat, opt, run, config, history)
-    print(f"wrote {ckpt}: RGL-NET as released (--recipe release), each BatchNorm folded; eval --ckpt {ckpt} "
-          "--protocol release scores it as the authors' test code")
+    print(f"wrote {ckpt}: {('RGL-NET', 'B-DGL')[dgl]} as released ({('--recipe release', 'model dgl')[dgl]}), each "
+          f"BatchNorm folded; eval --ckpt {ckpt} --protocol release scores it as the authors' test code")
 
 
 def cmd_export(args):
     """--shape's parts as an ASCII PLY, coloured per part as the figures' C0-C9, placed by the ground truth poses
     or by --ckpt's prediction (T(3) of one noise sample, from the points it was trained with, as plot draws it);
-    or, --torch, --ckpt's network as model_Ours.py's state_dict (to_authors), a .pth its Network takes."""
+    or, --torch, --ckpt's network as model_Ours.py's or (model dgl) model_dynamic.py's state_dict (to_authors), a
+    .pth its Network takes."""
     if args.torch:
         expect(args.ckpt, "--torch", "--ckpt", "the checkpoint to write for model_Ours.py", "none")
         params, _, config = checkpoint(args)
-        sizes = [k for k in ("pointnet_widths", "feat_dim", "hidden_dim", "edge_widths", "feat_widths", "rel_widths",
-                             "pose_width", "n_iters", "max_parts") if getattr(config, k) != getattr(Config(), k)]
-        ours = config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES) and not config.variant
-        expect(ours and not sizes, args.ckpt, "config",
-               "RGL-NET --recipe release at the paper's sizes (model_Ours.py's)",
-               f"{model_name(config)}{', sizes ' * bool(sizes)}{', '.join(sizes)}")
+        dgl = config.model == "dgl"                                 # model_dynamic.py's noise: 16, hard-coded
+        sizes = [k for k in ("pointnet_widths", "feat_dim", "edge_widths", "feat_widths", "rel_widths", "pose_width",
+                             "max_parts") + (("part_noise_dim",) if dgl else ("hidden_dim", "n_iters"))
+                 if getattr(config, k) != getattr(Config(), k)]
+        ours = (dgl or config.model == "rgl" and set(config.release) == set(RELEASE_SWITCHES)) and not config.variant
+        expect(ours and not sizes, args.ckpt, "config", "RGL-NET --recipe release or B-DGL at the paper's sizes "
+               "(model_Ours.py's, model_dynamic.py's)", f"{model_name(config)}{', sizes ' * bool(sizes)}"
+               + ", ".join(sizes))
         out = pathlib.Path(args.out or pathlib.Path(args.ckpt).with_name("network.pth"))
         write_torch(out, to_authors(params, config))
-        return print(f"wrote {out}: model_Ours.py's state_dict (Network.load_state_dict(..., strict=False))")
+        return print(f"wrote {out}: the state_dict of {NETWORKS[config.model]} (Network.load_state_dict(..."
+                     f"{', strict=False' * (not dgl)}))")
     if args.shape is None:
         raise DataError("export: --shape is needed (or --torch with --ckpt)")
     params, config = None, Config.tiny()                      # the ground truth: config only checks the shape
@@ -4074,11 +4117,14 @@ def parser():
     x.add_argument("--ckpt", help="assembled by this checkpoint's prediction (default: by the ground truth)")
     x.add_argument("--shape", type=int, help="shape id")
     x.add_argument("--out", help="PLY path (default runs/shape_<id>.ply, with --ckpt beside it: prediction_<id>.ply)")
-    x.add_argument("--torch", action="store_true", help="instead: --ckpt's network as model_Ours.py's state_dict, a "
-                   ".pth (default --out: network.pth beside the checkpoint)")
-    i = sub.add_parser("import", help="RGL-NET's trained network as released (a torch checkpoint) as an rgl_min run")
-    i.add_argument("--pth", required=True, help="model_Ours.py's weights: best_acc.pth, <epoch>_net_network.pth")
-    i.add_argument("--noise-dim", type=at_least(0), required=True, help="its noise width (its run's name: -noise-<Z>-)")
+    x.add_argument("--torch", action="store_true", help="instead: --ckpt's network as model_Ours.py's state_dict (or "
+                   "B-DGL's model_dynamic.py's), a .pth (default --out: network.pth beside the checkpoint)")
+    i = sub.add_parser("import", help="RGL-NET's or B-DGL's trained network as released (a torch checkpoint) as an "
+                       "rgl_min run")
+    i.add_argument("--pth", required=True, help="model_Ours.py's weights: best_acc.pth, <epoch>_net_network.pth; or "
+                   "B-DGL's (model_dynamic.py's): net_network.pth")
+    i.add_argument("--noise-dim", type=at_least(0), help="RGL-NET's noise width (its run's name: -noise-<Z>-); "
+                   "B-DGL's is read from its weights")
     i.add_argument("--category", required=True, help="the category it was trained on (Chair, Table, Lamp ...)")
     i.add_argument("--out", required=True, help="the run directory to write")
     i.add_argument("--overwrite", action="store_true", help="replace the run in --out (else refused)")

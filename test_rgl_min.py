@@ -1649,7 +1649,9 @@ def test_plot_refuses_what_it_cannot_draw(tmp_path, data_dir, micro_data, capsys
 
 
 README_SKIPS = {"pip install": "installs the packages, which this interpreter has", "python -m pytest": "these tests",
-                "/path/to/": "needs the prepared PartNet data"}
+                "/path/to/": "needs the prepared PartNet data", "sbatch": "needs a SLURM cluster",
+                "--full": "every section: the experiments tests run each", "bench --spread": "85 train --tiny runs: "
+                "its tests run shortened ones"}
 SHORTER = {"train": ["--steps", "2"], "make-data": ["--counts", "Chair=3"],   # appended to the README's flags, and
            "experiments": ["--seeds", "1", "--steps", "1", "--workers", "1"]}   # --data-dir: one train shape each
 

@@ -148,10 +148,10 @@ class Config:
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: under 30 s),
+        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: about 50 s here),
         lr 3e-3 halved every 200 steps, no weight decay: of the recipes tried, the smallest spread over seeds (README).
         NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on).
-        NOTE: paper: weight decay not stated; release: L2 1e-5 inside Adam; here (tiny): none (seed SD 3.3, not 9.7)."""
+        NOTE: paper: weight decay not stated; release: L2 1e-5 inside Adam; here (tiny): none (seed SD 3.7, not 9.3)."""
         small = dict(n_points=64, pointnet_widths=(32, 64, 128), feat_dim=64, hidden_dim=64,
                      edge_widths=(128,), feat_widths=(64, 32), rel_widths=(64,), pose_width=128, match_points=32,
                      batch_size=8, mon=1, steps=120, lr=3e-3, lr_decay=0.5, decay_every=200, weight_decay=0.0)

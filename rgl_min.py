@@ -148,7 +148,7 @@ class Config:
 
     @classmethod
     def tiny(cls, **changes):
-        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: about 50 s here),
+        """A small CPU preset: narrower layers, 64 points per part, 120 steps of 8 shapes (train --tiny: 50 s here),
         lr 3e-3 halved every 200 steps, no weight decay: of the recipes tried, the smallest spread over seeds (README).
         NOTE: paper: min-of-N (Eq. 11); here (tiny): mon = 1, min-of-N would double the time (--mon turns it on).
         NOTE: paper: weight decay not stated; release: L2 1e-5 inside Adam; here (tiny): none (seed SD 3.7, not 9.3)."""
@@ -1318,6 +1318,19 @@ def on_stop_signals(handler):
     finally:
         for s, h in zip(STOP_SIGNALS, old):
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """Inside the block, processes started get one BLAS thread (their environment's OPENBLAS/OMP/MKL_NUM_THREADS);
+    after it, this process's environment as it was."""
+    saved = dict(os.environ)
+    os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
+    try:
+        yield
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 @contextlib.contextmanager
@@ -2563,16 +2576,15 @@ def run_cells(jobs, workers, note):
     """Train the cells, `workers` processes at a time, each with one BLAS thread (two processes of two threads on
     this 2-core machine ran a training step at half the speed), a line as each ends (progress). On Ctrl-C or SIGTERM
     the workers are stopped with SIGTERM (a cell being trained keeps its checkpoint), killed after STOP_WAIT s."""
-    done, todo, running, saved = progress(jobs, workers, note), list(jobs), {}, dict(os.environ)
+    done, todo, running = progress(jobs, workers, note), list(jobs), {}
     if workers <= 1:
         return [done(j, run_cell(j)) for j in jobs]
-    os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
     multiprocessing.resource_tracker.ensure_running()          # (its start unblocks this process's SIGINT)
     try:
         while todo or running:
             while todo and len(running) < workers:
                 worker = multiprocessing.get_context("spawn").Process(target=cell_process, args=todo[:1], daemon=True)
-                with stop_signals_held():                              # (this process's stop: after the start)
+                with stop_signals_held(), one_blas_thread():           # (this process's stop: after the start)
                     signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGINT])      # the worker inherits it blocked
                     worker.start()
                     running[worker] = todo.pop(0)
@@ -2586,8 +2598,6 @@ def run_cells(jobs, workers, note):
                     raise DataError(f"{cell_dir(*job)}: its worker process ended with exit code {worker.exitcode}")
                 done(job, cell_result(job))
     finally:
-        os.environ.clear()
-        os.environ.update(saved)
         with stop_signals_held():                              # (a second Ctrl-C waits for the workers' end)
             for worker in running:
                 worker.terminate()
@@ -2619,6 +2629,11 @@ def stack(dicts):
     return {k: onp.array([d[k] for d in dicts], float) for k in dicts[0]}
 
 
+def t_half(x):
+    """The half-width of the 95 % t interval of the mean of x [S] (inf for one value)."""
+    return scipy.stats.t.ppf(0.975, len(x) - 1) * onp.std(x, ddof=1) / onp.sqrt(len(x)) if len(x) > 1 else onp.inf
+
+
 def paired(a, b, stat, n=2000, seed=0):
     """a ahead of b: a, b are per-seed lists of dicts of per-shape arrays [B] on the same shapes; stat maps
     [..., B] -> [...]. -> (mean of stat(a), of stat(b), 95 % interval of their difference). The seed is the
@@ -2627,7 +2642,7 @@ def paired(a, b, stat, n=2000, seed=0):
     rng, A, B = onp.random.default_rng(seed), stack(a), stack(b)
     S, n_shapes = next(iter(A.values())).shape
     gap = stat(A) - stat(B)                                    # [S]: each seed's paired difference
-    half = scipy.stats.t.ppf(0.975, S - 1) * gap.std(ddof=1) / onp.sqrt(S) if S > 1 else onp.inf
+    half = t_half(gap)
     s, i = rng.integers(S, size=(n, S, 1)), rng.integers(n_shapes, size=(n, S, n_shapes))
     gaps = (stat({k: v[s, i] for k, v in A.items()}) - stat({k: v[s, i] for k, v in B.items()})).mean(-1)
     lo, hi = onp.percentile(gaps, [2.5, 97.5])
@@ -3095,27 +3110,26 @@ def run_spread(root, seeds=10, workers=2, sources=SPREAD_SOURCES):
     root, chosen = pathlib.Path(root), SPREAD_RECIPES[-1]
     root.mkdir(parents=True, exist_ok=True)
     done = json.loads((root / "spread.json").read_text()) if (root / "spread.json").is_file() else {}
-    jobs = [(r, s, None, 0) for r in SPREAD_RECIPES for s in range(seeds)] + [
-        (chosen, 0, source, k) for source in sources for k in range(1, seeds)]
-    todo, saved, t0 = [j for j in jobs if json.dumps(j) not in done], dict(os.environ), time.time()
+    job = lambda r, s, source=None, k=0: (r, s, source if k else None, k)   # source k = 0: the seed-0 run itself
+    jobs = list(dict.fromkeys([job(r, s) for r in SPREAD_RECIPES for s in range(seeds)] +
+                              [job(chosen, 0, source, k) for source in sources for k in range(seeds)]))
+    todo, t0 = [j for j in jobs if json.dumps(j) not in done], time.time()
     print(f"bench --spread: {len(todo)} train --tiny runs to go (of {len(jobs)}), {workers} at a time")
-    os.environ.update(dict.fromkeys(("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"), "1"))
-    pool = multiprocessing.get_context("spawn").Pool(workers, signal.signal, (signal.SIGINT, signal.SIG_IGN)) if (
-        workers > 1) else None                                 # (Ctrl-C is this process's: it terminates the pool)
+    with one_blas_thread():                                    # (Ctrl-C is this process's: it terminates the pool)
+        pool = multiprocessing.get_context("spawn").Pool(workers, signal.signal, (signal.SIGINT, signal.SIG_IGN)) if (
+            workers > 1) else None
     try:
-        for n, (job, result) in enumerate(pool.imap_unordered(spread_job, todo) if pool else map(spread_job, todo), 1):
-            done[json.dumps(job)] = result
+        results = pool.imap_unordered(spread_job, todo) if pool else map(spread_job, todo)
+        for n, (ran, result) in enumerate(results, 1):
+            done[json.dumps(ran)] = result
             write_json(root / "spread.json", done)
-            print(f"run {n} of {len(todo)} ({', '.join(map(str, job))}): test PA {result['PA']:.1f} %, "
+            print(f"run {n} of {len(todo)} ({', '.join(map(str, ran))}): test PA {result['PA']:.1f} %, "
                   f"{time.time() - t0:.0f} s", flush=True)
     finally:
         if pool:
             pool.terminate()
-        os.environ.clear()
-        os.environ.update(saved)
-    runs = lambda r, source=None: [done[json.dumps((r, 0, source, k) if source and k else (r, 0 if source else k,
-                                                                                          None, 0))] for k in range(seeds)]
-    t_half = lambda x: scipy.stats.t.ppf(0.975, len(x) - 1) * onp.std(x, ddof=1) / onp.sqrt(len(x))
+    runs = lambda r, source=None: [done[json.dumps(job(r, 0, source, k) if source else job(r, k))]
+                                   for k in range(seeds)]
     interval = lambda x: f"{onp.mean(x):+.3f} [{onp.mean(x) - t_half(x):+.3f}, {onp.mean(x) + t_half(x):+.3f}]"
     rows = [[r, mean_std([x["PA"] for x in runs(r)]), f"{min(x['PA'] for x in runs(r)):.1f}",
              mean_std([x["CA"] for x in runs(r)]), mean_std([x["SCD"] for x in runs(r)], 4)]

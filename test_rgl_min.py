@@ -3001,14 +3001,21 @@ def test_the_releases_gru_f_rel_and_f_concat_read_the_imported_weights_in_their_
     onp.testing.assert_allclose(theirs, R.f_concat(params["f_concat"], a, b)[0, 0], rtol=1e-12)
 
 
-def test_export_and_import_give_back_the_params_bit_for_bit(tmp_path):
+def round_trip(path, paper, seed):
+    """export --torch then import of init_params, in float32 and float64: the params back bit for bit, in their
+    dtype. -> the last state_dict read."""
     for dtype in ("float32", "float64"):
-        config = dataclasses.replace(RELEASE_PAPER, dtype=dtype)
-        params = R.init_params(config, 9)
-        R.write_torch(tmp_path / "net.pth", R.to_authors(params, config))
-        state = R.read_torch(tmp_path / "net.pth")
-        back = R.from_authors(state, config, tmp_path / "net.pth")
+        config = dataclasses.replace(paper, dtype=dtype)
+        params = R.init_params(config, seed)
+        R.write_torch(path, R.to_authors(params, config))
+        state = R.read_torch(path)
+        back = R.from_authors(state, config, path)
         assert onp.array_equal(R.flatten(back)[0], R.flatten(params)[0]) and R.flatten(back)[0].dtype == dtype
+    return state
+
+
+def test_export_and_import_give_back_the_params_bit_for_bit(tmp_path):
+    state = round_trip(tmp_path / "net.pth", RELEASE_PAPER, 9)
     assert len([k for k in state if ".bn" not in k]) == 90 and not any(k.startswith(R.UNUSED) for k in state)
     identity = {"weight": 1, "bias": 0, "running_mean": 0, "num_batches_tracked": 0}     # each BatchNorm's
     for key in [k for k in state if ".bn" in k]:
@@ -3098,13 +3105,7 @@ def dgl_state():
 
 
 def test_bdgl_export_and_import_give_back_the_params_bit_for_bit(tmp_path):
-    for dtype in ("float32", "float64"):
-        config = dataclasses.replace(DGL_PAPER, dtype=dtype)
-        params = R.init_params(config, 14)
-        R.write_torch(tmp_path / "net_network.pth", R.to_authors(params, config))
-        state = R.read_torch(tmp_path / "net_network.pth")
-        back = R.from_authors(state, config, tmp_path / "net_network.pth")
-        assert onp.array_equal(R.flatten(back)[0], R.flatten(params)[0]) and R.flatten(back)[0].dtype == dtype
+    state = round_trip(tmp_path / "net_network.pth", DGL_PAPER, 14)
     assert len(state) == 298 and len([k for k in state if ".bn" not in k]) == 118           # model_dynamic.py's
     assert {k.split(".")[0] for k in state} == {"mlp2", "mlp3s", "mlp4s", "mlp5s", "relation_predictor",
                                                 "relation_predictor_dense", "pose_extractor"}
